@@ -1,0 +1,83 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The command line: one argparse handler for the console script ``spectral-brdf`` and for
+``blender --background --command spectral_brdf ...``.
+
+Heavy imports happen inside the sub-command handlers so that ``--help`` is instant and the
+Blender CLI registration costs nothing at start-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .errors import InputError
+
+EXIT_OK = 0
+EXIT_INPUT_ERROR = 2  # the user's input is wrong (message on stderr)
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from .io.info import describe
+
+    print(describe(args.file))
+    return EXIT_OK
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .synthetic.generate import run_demo
+
+    return run_demo(args.outdir, size=args.size, seed=args.seed, noise=not args.no_noise,
+                    run_pipeline=not args.generate_only)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .pipeline import run_survey_cli
+
+    return run_survey_cli(args.survey, args.out, overwrite=args.overwrite)
+
+
+def build_parser(prog: str = "spectral-brdf") -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description="Measured spectral BRDFs from UAV hyperspectral surveys (Jurado et al. 2021).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("info", help="describe what the readers see in a data file")
+    p.add_argument("file", help="ENVI .hdr/.sli, GeoTIFF, LAS/LAZ, PLY, XYZ/CSV, spectrum file")
+    p.set_defaults(handler=_cmd_info)
+
+    p = sub.add_parser("demo", help="generate the synthetic demo survey and run the pipeline on it")
+    p.add_argument("outdir", help="folder to write the survey (and its results) into")
+    p.add_argument("--size", default="demo", choices=("tiny", "demo", "paper"),
+                   help="survey size: tiny (tests), demo (default, seconds), paper (Table 1 scale)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--no-noise", action="store_true", help="switch all simulated noise off")
+    p.add_argument("--generate-only", action="store_true", help="write the survey, do not run it")
+    p.set_defaults(handler=_cmd_demo)
+
+    p = sub.add_parser("run", help="run the acquisition pipeline on a survey.toml")
+    p.add_argument("survey", help="survey description (survey.toml)")
+    p.add_argument("--out", required=True, help="results folder (written atomically)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing results folder")
+    p.set_defaults(handler=_cmd_run)
+    return parser
+
+
+def main(argv: list[str] | None = None, prog: str = "spectral-brdf") -> int:
+    """Run the command line; return the exit status (never raises for a user's mistake)."""
+    parser = build_parser(prog)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse already printed its one-line usage error
+        return int(exc.code or 0)
+    try:
+        return int(args.handler(args) or EXIT_OK)
+    except InputError as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

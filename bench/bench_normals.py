@@ -1,0 +1,204 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Benchmark: kNN-30 PCA normals on 1,000,000 points, ours against Open3D, in one run.
+
+Both get the SAME points in the SAME order. Our time counts everything (local origin, Morton
+sort, tree build, queries, covariance, eigen-solve, putting results back in the caller's order).
+Open3D's ``estimate_normals(KDTreeSearchParamKNN(30))`` is also run on Morton-sorted input for
+reference (the sort's time printed separately). Accuracy: angular error against the analytic
+normal of a synthetic terrain with gabled roofs, sign folded for both (Open3D does not orient).
+Optionally (``--autzen``) the real Autzen LiDAR, tiled to 1e6 points, where the two are compared
+with each other. No assertions: it prints throughputs and ratios.
+
+Run: ``.venv/bin/python bench/bench_normals.py [--repeats 2] [--autzen]`` (needs the ``bench``
+extra: open3d; on Linux its wheel also needs the system library libusb-1.0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import types
+from pathlib import Path
+
+import numpy as np
+
+from spectral_brdf.core.normals import estimate_normals, morton_order, smallest_eigenvector_sym3
+
+N_POINTS = 1_000_000
+K = 30
+
+
+def import_open3d():
+    """Import open3d; its visualisation module imports dash/plotly at import time although
+    normal estimation needs neither, so stand-ins are registered when they are missing (this
+    keeps dash's pytest plugin out of the project's environment)."""
+    import importlib.util
+
+    for name in ("dash", "plotly"):
+        if importlib.util.find_spec(name) is None:
+            stub = types.ModuleType(name)
+            stub.html = stub.dcc = stub.Dash = stub.graph_objects = None
+            sys.modules[name] = stub
+            if name == "plotly":
+                sys.modules["plotly.graph_objects"] = stub
+    import open3d
+
+    return open3d
+
+
+def terrain_with_roofs(n: int, seed: int = 0, noise_m: float = 0.02):
+    """Rolling terrain (320 m square, ~10 points/m2) with 64 gabled houses; analytic normals.
+
+    Returns points (n, 3) float64 in map coordinates (UTM-sized offsets), true unit normals
+    (n, 3) and a mask of points at least 1.5 m from any crease (roof edge or ridge).
+    """
+    rng = np.random.default_rng(seed)
+    side_m = 320.0
+    xy = rng.uniform(0.0, side_m, (n, 2))
+    x, y = xy[:, 0], xy[:, 1]
+    amp, lx, ly = 8.0, 40.0, 55.0
+    z = amp * np.sin(x / lx) * np.cos(y / ly)
+    grad = np.column_stack(
+        [amp / lx * np.cos(x / lx) * np.cos(y / ly), -amp / ly * np.sin(x / lx) * np.sin(y / ly)]
+    )
+    normal = np.column_stack([-grad, np.ones(n)])
+    clear = np.ones(n, dtype=bool)
+
+    # 8 x 8 houses on a 40 m grid, 20 m x 12 m, eaves 5 m above the ground at their centre.
+    cx = (np.floor(x / 40.0) + 0.5) * 40.0
+    cy = (np.floor(y / 40.0) + 0.5) * 40.0
+    cell = (np.floor(x / 40.0) + 8 * np.floor(y / 40.0)).astype(int)
+    pitch_rad = np.radians(np.array([20.0, 30.0, 40.0, 35.0])[cell % 4])
+    ridge_along_x = (cell // 4) % 2 == 0
+    du, dv = np.where(ridge_along_x, x - cx, y - cy), np.where(ridge_along_x, y - cy, x - cx)
+    half_len, half_w = 10.0, 6.0
+    roof = (np.abs(du) < half_len) & (np.abs(dv) < half_w)
+    base = amp * np.sin(cx / lx) * np.cos(cy / ly) + 5.0
+    roof_z = base + (half_w - np.abs(dv)) * np.tan(pitch_rad)
+    s, c = np.sin(pitch_rad), np.cos(pitch_rad)
+    across = np.sign(dv) * s  # the facet falls away from the ridge
+    roof_n = np.column_stack(
+        [np.where(ridge_along_x, 0.0, across), np.where(ridge_along_x, across, 0.0), c]
+    )
+    z = np.where(roof, roof_z, z)
+    normal = np.where(roof[:, None], roof_n, normal)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    near_edge = (np.abs(du) < half_len + 1.5) & (np.abs(dv) < half_w + 1.5)
+    near_crease = near_edge & ~((np.abs(du) < half_len - 1.5) & (np.abs(dv) < half_w - 1.5)
+                                & (np.abs(dv) > 1.5))
+    clear &= ~near_crease
+    z = z + rng.normal(0.0, noise_m, n)
+    pts = np.column_stack([x + 600000.0, y + 4500000.0, z + 500.0])
+    return pts, normal, clear
+
+
+def autzen_tiled(n: int, path: Path, seed: int = 0):
+    """The real Autzen LAZ (110,000 points) tiled 10x side by side, subsampled to exactly n."""
+    import laspy
+
+    las = laspy.read(str(path))
+    xyz = np.column_stack([las.x, las.y, las.z])
+    width = xyz[:, 0].max() - xyz[:, 0].min() + 1.0
+    tiles = np.concatenate([xyz + [i * width, 0.0, 0.0] for i in range(10)])
+    keep = np.sort(np.random.default_rng(seed).choice(len(tiles), n, replace=False))
+    return tiles[keep]
+
+
+def angle_folded_deg(a, b):
+    dot = np.abs(np.sum(a * b, axis=1))
+    cross = np.linalg.norm(np.cross(a, b), axis=1)
+    return np.degrees(np.arctan2(cross, dot))
+
+
+def best_time(fn, repeats):
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return min(times), out
+
+
+def run_open3d(o3d, pts):
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(K))
+    return np.asarray(cloud.normals)
+
+
+def report_accuracy(label, normals, truth, mask):
+    err = angle_folded_deg(np.asarray(normals, dtype=np.float64), truth)
+    e_clear = err[mask]
+    print(
+        f"  {label:<22} all: median {np.median(err):6.3f} deg, p95 {np.percentile(err, 95):6.2f} deg"
+        f" | away from creases: median {np.median(e_clear):6.3f}, p95 {np.percentile(e_clear, 95):6.3f},"
+        f" < 5 deg {100 * np.mean(e_clear < 5):6.2f} %"
+    )
+
+
+def bench_dataset(o3d, name, pts, repeats, truth=None, mask=None):
+    n = len(pts)
+    print(f"\n== {name}: {n:,} points, kNN {K}, best of {repeats}")
+    t_ours, ours = best_time(lambda: estimate_normals(pts, k=K), repeats)
+    t_o3d, o3d_n = best_time(lambda: run_open3d(o3d, pts), repeats)
+    t_sort, order = best_time(lambda: morton_order(pts), repeats)
+    sorted_pts = np.ascontiguousarray(pts[order])
+    t_o3d_sorted, o3d_sorted = best_time(lambda: run_open3d(o3d, sorted_pts), repeats)
+    o3d_sorted_back = np.empty_like(o3d_sorted)
+    o3d_sorted_back[order] = o3d_sorted
+
+    rows = [
+        ("ours (all included)", t_ours),
+        ("Open3D, same order", t_o3d),
+        ("Open3D, Morton-sorted", t_o3d_sorted),
+        ("  + its sort", t_o3d_sorted + t_sort),
+    ]
+    for label, t in rows:
+        print(f"  {label:<24} {t:7.2f} s  {n / t / 1e6:6.3f} M points/s")
+    print(f"  ratio ours/Open3D throughput (same input): {t_o3d / t_ours:5.2f}x")
+    print(f"  ratio ours/Open3D-on-sorted (+ sort):     {(t_o3d_sorted + t_sort) / t_ours:5.2f}x")
+    if truth is not None:
+        report_accuracy("ours", ours, truth, mask)
+        report_accuracy("Open3D", o3d_n, truth, mask)
+        report_accuracy("Open3D sorted", o3d_sorted_back, truth, mask)
+    agree = angle_folded_deg(ours.astype(np.float64), o3d_n)
+    print(
+        f"  ours vs Open3D (sign folded): median {np.median(agree):.2e} deg, "
+        f"p99.9 {np.percentile(agree, 99.9):.2e} deg, > 1 deg: {100 * np.mean(agree > 1):.3f} %"
+    )
+
+
+def bench_eigensolver(repeats):
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(N_POINTS, 3, 3))
+    c = a @ a.transpose(0, 2, 1)
+    parts = [np.ascontiguousarray(c[:, i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+    t_eigh, (w, v) = best_time(lambda: np.linalg.eigh(c), repeats)
+    t_ours, (vec, lam) = best_time(lambda: smallest_eigenvector_sym3(*parts), repeats)
+    err = angle_folded_deg(vec, v[:, :, 0])
+    print(f"\n== symmetric 3x3 smallest eigenpair, {N_POINTS:,} random SPD matrices")
+    print(f"  numpy.linalg.eigh {t_eigh:6.3f} s | closed form {t_ours:6.3f} s | ratio {t_eigh / t_ours:4.1f}x")
+    print(f"  max eigenvector difference {err.max():.1e} deg, max eigenvalue rel. diff "
+          f"{np.abs(lam - w).max() / np.abs(w).max():.1e}")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--autzen", action="store_true", help="also the tiled real Autzen LAZ")
+    parser.add_argument(
+        "--shared-data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data"
+    )
+    args = parser.parse_args(argv)
+    o3d = import_open3d()
+    print(f"open3d {o3d.__version__}, numpy {np.__version__}")
+    pts, truth, mask = terrain_with_roofs(N_POINTS)
+    bench_dataset(o3d, "synthetic terrain + gabled roofs (noise 2 cm)", pts, args.repeats, truth, mask)
+    if args.autzen:
+        pts = autzen_tiled(N_POINTS, args.shared_data / "autzen-lidar-rgb" / "autzen_trim.laz")
+        bench_dataset(o3d, "Autzen LiDAR tiled 10x (ft)", pts, args.repeats)
+    bench_eigensolver(args.repeats)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Everything the extension registers with Blender: its classes and its command-line command.
+
+Adding a class is one line in ``CLASSES`` (order matters: property groups before the classes that
+point to them, operators before the panels that draw their buttons). Imported lazily by the
+package's ``register()``, so importing the package itself never needs bpy.
+"""
+
+from __future__ import annotations
+
+import bpy
+
+from .operators import demo
+from .panels import main as main_panel
+
+CLASSES: tuple[type, ...] = (
+    demo.SPECTRAL_BRDF_OT_generate_demo,
+    main_panel.SPECTRAL_BRDF_PT_main,
+)
+
+CLI_COMMAND = "spectral_brdf"
+CLI_PROG = "blender --command " + CLI_COMMAND
+
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)
+
+# The handle of the registered command line command (None while unregistered).
+_cli_handle = None
+
+
+def cli_command(argv: list[str]) -> int:
+    """``blender --background --command spectral_brdf ARGS``: the console script's handler.
+
+    Parameters
+    ----------
+    argv : list of str
+        The arguments after the command id.
+
+    Returns
+    -------
+    int
+        The exit status: 0 on success, 2 for a user's mistake (one line on stderr).
+    """
+    from .core.cli import main
+
+    return main(list(argv), prog=CLI_PROG)
+
+
+def register() -> None:
+    global _cli_handle
+    _register_classes()
+    # bpy.utils.register_cli_command exists since Blender 4.2, the oldest the manifest allows.
+    _cli_handle = bpy.utils.register_cli_command(CLI_COMMAND, cli_command)
+
+
+def unregister() -> None:
+    global _cli_handle
+    if _cli_handle is not None:
+        bpy.utils.unregister_cli_command(_cli_handle)
+        _cli_handle = None
+    _unregister_classes()

@@ -1,0 +1,454 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Point clouds: LAS/LAZ (laspy + lazrs), PLY binary/ASCII (plyfile), XYZ/CSV text.
+
+Positions are float64 and relative to a local origin (``local = world - origin``).
+Colour is float32 0-1. Rules, per format:
+
+* LAS/LAZ colour is 16-bit by the specification, but many writers store 8-bit values in
+  the 16-bit fields. If every R, G and B value of the file is <= 255 the colour is taken as
+  8-bit (divided by 255), otherwise as 16-bit (divided by 65535).
+* PLY colour: integer properties are divided by their type's maximum (uchar 255, ushort
+  65535); float colour is taken as 0-1 if it is <= 1, else as 0-255.
+* Text colour: values all <= 1 are 0-1, all <= 255 are 8-bit, larger are 16-bit.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .cube import atomic_output
+
+__all__ = ["PointCloud", "read_point_cloud", "write_ply", "write_las", "POINT_CLOUD_SUFFIXES"]
+
+POINT_CLOUD_SUFFIXES = (".las", ".laz", ".ply", ".xyz", ".csv", ".txt", ".pts")
+
+_NORMAL_NAMES = (("normalx", "normaly", "normalz"), ("normal_x", "normal_y", "normal_z"),
+                 ("nx", "ny", "nz"))
+_CLASS_NAMES = ("classification", "class", "label", "scalar_classification")
+
+
+@dataclass(frozen=True, eq=False)
+class PointCloud:
+    """Points in a local frame: world = ``xyz + origin``.
+
+    Attributes
+    ----------
+    xyz : ndarray float64 (N, 3)
+        Local coordinates, ``world - origin``.
+    origin : ndarray float64 (3,)
+    rgb : ndarray float32 (N, 3) in 0-1, or None
+    classification : ndarray uint8 (N,), or None
+    normals : ndarray float32 (N, 3), or None
+    path : pathlib.Path or None
+    metadata : dict
+        Extension: format, point format, colour rule, CRS text, etc.
+    """
+
+    xyz: np.ndarray
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rgb: np.ndarray | None = None
+    classification: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    path: Path | None = None
+    metadata: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        xyz = np.asarray(self.xyz, dtype=np.float64)
+        if xyz.ndim != 2 or xyz.shape[1] != 3:
+            raise ValueError(f"xyz must be (N, 3), got {xyz.shape}")
+        n = xyz.shape[0]
+        object.__setattr__(self, "xyz", xyz)
+        object.__setattr__(self, "origin", np.asarray(self.origin, dtype=np.float64).reshape(3))
+        for name, dt, shape in (("rgb", np.float32, (n, 3)), ("normals", np.float32, (n, 3)),
+                                ("classification", np.uint8, (n,))):
+            v = getattr(self, name)
+            if v is not None:
+                v = np.asarray(v, dtype=dt)
+                if v.shape != shape:
+                    raise ValueError(f"{name} must be {shape}, got {v.shape}")
+                object.__setattr__(self, name, v)
+
+    def __len__(self) -> int:
+        return self.xyz.shape[0]
+
+    @property
+    def count(self) -> int:
+        return self.xyz.shape[0]
+
+    @property
+    def world(self) -> np.ndarray:
+        """World coordinates (N, 3) float64."""
+        return self.xyz + self.origin
+
+    def bounds_world(self) -> tuple[np.ndarray, np.ndarray]:
+        """(min, max) world corner, each (3,)."""
+        if self.count == 0:
+            return np.full(3, np.nan), np.full(3, np.nan)
+        return self.xyz.min(axis=0) + self.origin, self.xyz.max(axis=0) + self.origin
+
+
+def _resolve_origin(path: Path, world_min: np.ndarray, origin) -> np.ndarray:
+    if origin is None:
+        return np.zeros(3)
+    if isinstance(origin, str):
+        if origin != "auto":
+            raise ValueError(f"origin must be None, 'auto' or 3 numbers, got {origin!r}")
+        return np.floor(world_min)
+    o = np.asarray(origin, dtype=np.float64).ravel()
+    if o.size != 3 or not np.all(np.isfinite(o)):
+        raise ValueError("origin must have 3 finite numbers")
+    return o
+
+
+def _finish(path: Path, xyz_world: np.ndarray, origin, **kw) -> PointCloud:
+    if xyz_world.shape[0] == 0:
+        raise InputError(path, "point cloud has no points")
+    if not np.all(np.isfinite(xyz_world)):
+        raise InputError(path, "point cloud has non-finite coordinates")
+    o = _resolve_origin(path, xyz_world.min(axis=0), origin)
+    local = xyz_world - o if np.any(o != 0) else xyz_world
+    return PointCloud(xyz=local, origin=o, path=path, **kw)
+
+
+def read_point_cloud(path, origin=None) -> PointCloud:
+    """Read a LAS, LAZ, PLY or XYZ/CSV/TXT point cloud.
+
+    Parameters
+    ----------
+    path : path-like
+    origin : None, "auto" or 3 numbers
+        None keeps world coordinates (origin 0); "auto" uses the floor of the minimum
+        (to 1 m) of each axis; 3 numbers are used as given. ``xyz = world - origin``.
+
+    Returns
+    -------
+    PointCloud
+
+    Raises
+    ------
+    InputError
+        Missing file, unknown suffix, unreadable or malformed file, no points, no x/y/z.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(p, "file does not exist")
+    suffix = p.suffix.lower()
+    if suffix in (".las", ".laz"):
+        return _read_las(p, origin)
+    if suffix == ".ply":
+        return _read_ply(p, origin)
+    if suffix in (".xyz", ".csv", ".txt", ".pts"):
+        return _read_text(p, origin)
+    raise InputError(p, f"unknown point cloud suffix {p.suffix!r} (LAS, LAZ, PLY, XYZ, CSV, TXT)")
+
+
+# -- LAS / LAZ -----------------------------------------------------------------------------
+def _rgb_16bit(r, g, b) -> tuple[np.ndarray, str]:
+    rgb = np.column_stack([np.asarray(r), np.asarray(g), np.asarray(b)])
+    if rgb.size and int(rgb.max()) <= 255:
+        return (rgb / np.float32(255.0)).astype(np.float32), "8-bit values in 16-bit fields (/255)"
+    return (rgb / np.float32(65535.0)).astype(np.float32), "16-bit (/65535)"
+
+
+def _read_las(p: Path, origin) -> PointCloud:
+    import laspy
+
+    try:
+        las = laspy.read(str(p))
+    except (laspy.errors.LaspyException, ValueError, EOFError) as exc:
+        raise InputError(p, f"not a readable LAS/LAZ file ({exc})") from None
+    except OSError as exc:
+        raise InputError(p, f"cannot read: {exc.strerror or exc}") from None
+    h = las.header
+    if len(las.points) == 0:
+        raise InputError(p, "LAS file has no points")
+    xyz = np.column_stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
+                           np.asarray(las.z, dtype=np.float64)])
+    dims = set(las.point_format.dimension_names)
+    meta = {"format": "LAZ" if p.suffix.lower() == ".laz" else "LAS",
+            "version": str(h.version), "point_format": int(h.point_format.id),
+            "scales": np.asarray(h.scales).tolist(), "offsets": np.asarray(h.offsets).tolist(),
+            "fields": sorted(dims)}
+    rgb = None
+    if {"red", "green", "blue"} <= dims:
+        rgb, meta["rgb_rule"] = _rgb_16bit(las.red, las.green, las.blue)
+    cls = np.asarray(las.classification, dtype=np.uint8) if "classification" in dims else None
+    extra = {n.lower(): n for n in las.point_format.extra_dimension_names}
+    normals = None
+    for names in _NORMAL_NAMES:
+        if all(n in extra for n in names):
+            normals = np.column_stack([np.asarray(las[extra[n]], dtype=np.float32) for n in names])
+            break
+    for vlr in h.vlrs:  # the WKT text, without needing pyproj to parse it
+        wkt = getattr(vlr, "string", None)
+        if isinstance(wkt, str) and wkt.strip():
+            meta["crs"] = wkt.strip().strip("\x00")
+            break
+    return _finish(p, xyz, origin, rgb=rgb, classification=cls, normals=normals, metadata=meta)
+
+
+# -- PLY -----------------------------------------------------------------------------------
+def _ply_vertex(p: Path):
+    """(vertex structured array, comments, text flag) read fast.
+
+    plyfile parses the header. The vertex element is then read directly: binary with
+    numpy (plyfile would also decode every face list, slowly, when only vertices are needed),
+    ASCII with ``numpy.loadtxt`` (plyfile parses ASCII line by line in Python, ~25 s for
+    5 M points). Vertex elements with list properties fall back to plyfile's reader.
+    """
+    import plyfile
+
+    try:
+        with open(p, "rb") as fh:
+            ply = plyfile.PlyData._parse_header(fh)
+            data_start = fh.tell()
+    except (plyfile.PlyParseError, UnicodeDecodeError, ValueError, IndexError, KeyError) as exc:
+        raise InputError(p, f"not a readable PLY file ({exc})") from None
+    names = [e.name for e in ply.elements]
+    if "vertex" not in names:
+        raise InputError(p, "PLY file has no 'vertex' element")
+    k = names.index("vertex")
+    vertex = ply.elements[k]
+    before = ply.elements[:k]
+    has_list = any(isinstance(q, plyfile.PlyListProperty) for e in [vertex, *before]
+                   for q in e.properties)
+    if has_list:
+        try:
+            full = plyfile.PlyData.read(str(p))
+        except (plyfile.PlyParseError, ValueError, EOFError) as exc:
+            raise InputError(p, f"malformed PLY data ({exc})") from None
+        return full["vertex"].data, list(ply.comments), ply.text
+    n = vertex.count
+    if ply.text:
+        skip = sum(e.count for e in before)
+        with open(p, "rb") as fh:
+            fh.seek(data_start)
+            text = io.TextIOWrapper(fh, encoding="ascii", errors="replace")
+            try:
+                arr = np.loadtxt(text, dtype=vertex.dtype("="), skiprows=skip, max_rows=n,
+                                 ndmin=1)
+            except ValueError as exc:
+                raise InputError(p, f"malformed ASCII PLY vertex data ({exc})") from None
+        if arr.shape[0] != n:
+            raise InputError(p, f"PLY header says {n} vertices, the file has {arr.shape[0]}")
+        return arr, list(ply.comments), True
+    dt = vertex.dtype(ply.byte_order)
+    offset = data_start + sum(e.count * e.dtype(ply.byte_order).itemsize for e in before)
+    need = offset + n * dt.itemsize
+    size = p.stat().st_size
+    if size < need:
+        raise InputError(p, f"PLY data is shorter than its header says ({size} bytes, "
+                            f"{n} vertices need {need})")
+    arr = np.fromfile(p, dtype=dt, count=n, offset=offset)
+    return arr, list(ply.comments), False
+
+
+def _read_ply(p: Path, origin) -> PointCloud:
+    v, comments, text = _ply_vertex(p)
+    names = {n.lower(): n for n in (v.dtype.names or ())}
+    if not {"x", "y", "z"} <= set(names):
+        raise InputError(p, "PLY vertex element has no x, y, z properties")
+    xyz = np.column_stack([np.asarray(v[names[c]], dtype=np.float64) for c in "xyz"])
+    meta = {"format": "PLY ascii" if text else "PLY binary", "fields": list(v.dtype.names),
+            "comments": comments}
+    rgb = None
+    for trio in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")):
+        if all(c in names for c in trio):
+            cols = [v[names[c]] for c in trio]
+            dt = cols[0].dtype
+            stack = np.column_stack(cols)
+            if np.issubdtype(dt, np.integer):
+                div = float(np.iinfo(dt).max)
+                meta["rgb_rule"] = f"{dt} colour (/{div:g})"
+            else:
+                div = 1.0 if stack.size == 0 or float(np.nanmax(stack)) <= 1.0 else 255.0
+                meta["rgb_rule"] = "float colour " + ("0-1" if div == 1.0 else "0-255 (/255)")
+            rgb = (stack / div).astype(np.float32)
+            break
+    normals = None
+    for trio in _NORMAL_NAMES:
+        if all(c in names for c in trio):
+            normals = np.column_stack([v[names[c]] for c in trio]).astype(np.float32)
+            break
+    cls = None
+    for c in _CLASS_NAMES:
+        if c in names:
+            cls = np.asarray(v[names[c]]).astype(np.uint8)
+            break
+    return _finish(p, xyz, origin, rgb=rgb, classification=cls, normals=normals, metadata=meta)
+
+
+# -- text ----------------------------------------------------------------------------------
+_TEXT_LAYOUTS = {  # column count without a header -> names (x y z [r g b] [nx ny nz] [class])
+    3: ("x", "y", "z"),
+    4: ("x", "y", "z", "classification"),
+    6: ("x", "y", "z", "r", "g", "b"),
+    7: ("x", "y", "z", "r", "g", "b", "classification"),
+    9: ("x", "y", "z", "r", "g", "b", "nx", "ny", "nz"),
+    10: ("x", "y", "z", "r", "g", "b", "nx", "ny", "nz", "classification"),
+}
+_TEXT_ALIASES = {"red": "r", "green": "g", "blue": "b", "normal_x": "nx", "normal_y": "ny",
+                 "normal_z": "nz", "normalx": "nx", "normaly": "ny", "normalz": "nz",
+                 "class": "classification", "label": "classification",
+                 "scalar_classification": "classification"}
+
+
+def _read_text(p: Path, origin) -> PointCloud:
+    """x y z [r g b] [nx ny nz] [classification], whitespace or comma separated; an optional
+    first line names the columns (any order, CloudCompare's ``//X Y Z`` too)."""
+    try:
+        with open(p, "r", encoding="utf-8", errors="replace") as fh:
+            first = ""
+            skip = 0
+            for line in fh:
+                skip += 1
+                if line.strip() and not line.lstrip().startswith("#"):
+                    first = line
+                    break
+    except OSError as exc:
+        raise InputError(p, f"cannot read: {exc.strerror or exc}") from None
+    if not first:
+        raise InputError(p, "point cloud has no points")
+    delim = "," if "," in first else (";" if ";" in first else None)
+    tokens = [t.strip() for t in (first.split(delim) if delim else first.split())]
+    try:
+        [float(t) for t in tokens]
+        header = None
+        skip -= 1
+    except ValueError:
+        header = [_TEXT_ALIASES.get(t.lstrip("/#").strip().lower(), t.lstrip("/#").strip().lower())
+                  for t in tokens]
+    try:
+        data = np.loadtxt(p, delimiter=delim, dtype=np.float64, skiprows=skip, ndmin=2,
+                          comments="#")
+    except ValueError as exc:
+        raise InputError(p, f"point values are not numeric columns ({exc})") from None
+    if data.shape[0] == 0:
+        raise InputError(p, "point cloud has no points")
+    ncol = data.shape[1]
+    if header is None:
+        if ncol not in _TEXT_LAYOUTS:
+            raise InputError(p, f"{ncol} columns and no header line: expected 3, 4, 6, 7, 9 or 10 "
+                                "(x y z [r g b] [nx ny nz] [classification]) or a header naming them")
+        header = list(_TEXT_LAYOUTS[ncol])
+    if len(header) != ncol:
+        raise InputError(p, f"header names {len(header)} columns but the rows have {ncol}")
+    col = {name: i for i, name in enumerate(header)}
+    if not {"x", "y", "z"} <= set(col):
+        raise InputError(p, "header does not name x, y and z columns")
+    xyz = data[:, [col["x"], col["y"], col["z"]]]
+    meta = {"format": "text", "fields": header}
+    rgb = None
+    if {"r", "g", "b"} <= set(col):
+        c = data[:, [col["r"], col["g"], col["b"]]]
+        m = float(np.nanmax(c)) if c.size else 0.0
+        div = 1.0 if m <= 1.0 else (255.0 if m <= 255.0 else 65535.0)
+        meta["rgb_rule"] = {1.0: "0-1", 255.0: "8-bit (/255)", 65535.0: "16-bit (/65535)"}[div]
+        rgb = (c / div).astype(np.float32)
+    normals = None
+    if {"nx", "ny", "nz"} <= set(col):
+        normals = data[:, [col["nx"], col["ny"], col["nz"]]].astype(np.float32)
+    cls = data[:, col["classification"]].astype(np.uint8) if "classification" in col else None
+    return _finish(p, xyz, origin, rgb=rgb, classification=cls, normals=normals, metadata=meta)
+
+
+# -- writers -------------------------------------------------------------------------------
+def _rgb8(rgb: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(np.asarray(rgb, dtype=np.float64) * 255.0), 0, 255).astype(np.uint8)
+
+
+def write_ply(path, cloud: PointCloud, binary: bool = True, local: bool = False) -> Path:
+    """Write a PLY point cloud atomically.
+
+    Parameters
+    ----------
+    binary : bool
+        Binary little-endian (default) or ASCII.
+    local : bool
+        False (default): world coordinates as double. True: local coordinates as float
+        (for Blender), with the origin recorded in a ``comment origin X Y Z`` line.
+
+    Colour is written as uchar 0-255, normals as float nx/ny/nz, classes as uchar.
+    """
+    import plyfile
+
+    p = Path(path)
+    n = cloud.count
+    fields = [("x", "f4" if local else "f8"), ("y", "f4" if local else "f8"),
+              ("z", "f4" if local else "f8")]
+    if cloud.rgb is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    if cloud.normals is not None:
+        fields += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
+    if cloud.classification is not None:
+        fields += [("classification", "u1")]
+    v = np.empty(n, dtype=fields)
+    xyz = cloud.xyz if local else cloud.world
+    v["x"], v["y"], v["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    if cloud.rgb is not None:
+        c = _rgb8(cloud.rgb)
+        v["red"], v["green"], v["blue"] = c[:, 0], c[:, 1], c[:, 2]
+    if cloud.normals is not None:
+        v["nx"], v["ny"], v["nz"] = cloud.normals[:, 0], cloud.normals[:, 1], cloud.normals[:, 2]
+    if cloud.classification is not None:
+        v["classification"] = cloud.classification
+    comments = ["written by spectral_brdf"]
+    if local:
+        comments.append("origin " + " ".join(repr(float(o)) for o in cloud.origin))
+    ply = plyfile.PlyData([plyfile.PlyElement.describe(v, "vertex")], text=not binary,
+                          byte_order="<", comments=comments)
+    with atomic_output(p) as (tmp,):
+        with open(tmp, "wb") as fh:
+            ply.write(fh)
+    return p
+
+
+def write_las(path, cloud: PointCloud, scale_m: float = 0.001) -> Path:
+    """Write LAS 1.4 (``.las``) or LAZ (``.laz``, lazrs) atomically.
+
+    Point format 7 (with RGB) or 6 (without). Coordinates are stored as integers of
+    ``scale_m`` (1 mm) around offsets at the floor of the minimum (to 1 km), which keeps
+    mm precision for coordinates such as 6e5 / 4.5e6 (plain int32 at 1 mm without an offset
+    would overflow at 2.1e6 m); the scale grows by 10x only if the extent needs it.
+    Colour is 16-bit (0-1 x 65535); normals go to NormalX/NormalY/NormalZ extra dims.
+    """
+    import laspy
+
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in (".las", ".laz"):
+        raise ValueError("write_las needs a .las or .laz path")
+    world = cloud.world
+    if world.shape[0] == 0:
+        raise ValueError("cannot write a LAS file with no points")
+    lo, hi = world.min(axis=0), world.max(axis=0)
+    offsets = np.floor(lo / 1000.0) * 1000.0
+    scale = float(scale_m)
+    while np.max(hi - offsets) / scale > 2**31 - 2:
+        scale *= 10.0
+    pf = 7 if cloud.rgb is not None else 6
+    header = laspy.LasHeader(point_format=pf, version="1.4")
+    header.scales = np.array([scale] * 3)
+    header.offsets = offsets
+    if cloud.normals is not None:
+        header.add_extra_dims([laspy.ExtraBytesParams(name=n, type=np.float32)
+                               for n in ("NormalX", "NormalY", "NormalZ")])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = world[:, 0], world[:, 1], world[:, 2]
+    if cloud.rgb is not None:
+        c = np.clip(np.rint(np.asarray(cloud.rgb, dtype=np.float64) * 65535.0), 0, 65535)
+        las.red, las.green, las.blue = (c[:, i].astype(np.uint16) for i in range(3))
+    if cloud.classification is not None:
+        las.classification = cloud.classification
+    if cloud.normals is not None:
+        las.NormalX, las.NormalY, las.NormalZ = (cloud.normals[:, i] for i in range(3))
+    with atomic_output(p) as (tmp,):
+        with open(tmp, "wb") as fh:
+            las.write(fh, do_compress=suffix == ".laz",
+                      laz_backend=laspy.LazBackend.Lazrs if suffix == ".laz" else None)
+    return p

@@ -193,44 +193,55 @@ def _pad_rows(unit32: np.ndarray, multiple: int = 8) -> np.ndarray:
     return padded
 
 
-def _chunk_dots(block: np.ndarray, unit32: np.ndarray, padded32: np.ndarray) -> np.ndarray:
-    """``block @ unit32.T`` as a (rows, samples, M) view, one BLAS call per chunk or per row.
+def _dot_planes(block: np.ndarray, unit32: np.ndarray, padded32: np.ndarray) -> list:
+    """``block . unit32[j]`` for every reference j, as M (rows, samples) arrays (views).
 
     The readers hand out blocks in the memory order of the file (a transposed view of a BIL
     or BSQ memmap slice), so the product is taken in whichever order keeps BLAS on
-    contiguous memory instead of copying the block.
+    contiguous memory instead of copying the block: one BLAS call per chunk (BIP, BSQ) or
+    per row (BIL).
     """
     rows, samples, nb = block.shape
     m = unit32.shape[0]
-    if block.flags.c_contiguous:  # BIP: (N, nb)
-        return (block.reshape(-1, nb) @ padded32.T)[:, :m].reshape(rows, samples, m)
+    if block.flags.c_contiguous:  # BIP: (N, nb) @ (nb, 8k)
+        dots = block.reshape(-1, nb) @ padded32.T
+        return [dots[:, j].reshape(rows, samples) for j in range(m)]
     band_first = block.transpose(2, 0, 1)
-    if band_first.flags.c_contiguous:  # BSQ: (nb, rows, samples)
-        return (unit32 @ band_first.reshape(nb, -1)).reshape(m, rows, samples).transpose(1, 2, 0)
+    if band_first.flags.c_contiguous:  # BSQ: (M, nb) @ (nb, N)
+        dots = unit32 @ band_first.reshape(nb, -1)
+        return [dots[j].reshape(rows, samples) for j in range(m)]
     band_middle = block.transpose(0, 2, 1)
-    if band_middle.flags.c_contiguous:  # BIL: per row (nb, samples)
-        return np.matmul(unit32, band_middle).transpose(0, 2, 1)
-    return _chunk_dots(np.ascontiguousarray(block), unit32, padded32)
+    if band_middle.flags.c_contiguous:  # BIL: per row (M, nb) @ (nb, samples)
+        dots = np.matmul(unit32, band_middle)
+        return [dots[:, j, :] for j in range(m)]
+    return _dot_planes(np.ascontiguousarray(block), unit32, padded32)
 
 
 def _chunk_best(block: np.ndarray, unit32: np.ndarray, padded32: np.ndarray):
-    """Nearest reference, its angle (float64) and validity per pixel of a block."""
-    dots = _chunk_dots(block, unit32, padded32)
+    """Nearest reference (uint8), its angle (float32, NaN if masked) and validity per pixel."""
+    block = np.asarray(block)  # a plain view (readers may return np.memmap instances)
+    planes = _dot_planes(block, unit32, padded32)
+    best_dot = planes[0].copy()
+    best = np.zeros(best_dot.shape, dtype=np.uint8)
+    for j in range(1, len(planes)):  # running maximum over the M references
+        better = planes[j] > best_dot  # strict: a tie keeps the lower index
+        np.copyto(best, j, where=better)
+        np.maximum(best_dot, planes[j], out=best_dot)
     norm2 = np.einsum("ijk,ijk->ij", block, block)
-    valid = (norm2 > 0) & np.isfinite(norm2)
-    best = np.argmax(dots, axis=-1)
-    best_dot = np.take_along_axis(dots, best[..., None], axis=-1)[..., 0]
+    valid = np.isfinite(norm2) & (norm2 > 0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        cos = best_dot.astype(np.float64) / np.sqrt(norm2.astype(np.float64))
+        inv_norm = 1.0 / np.sqrt(norm2)
+        cos = best_dot * inv_norm
     angle = np.arccos(np.clip(cos, -1.0, 1.0))
     near = valid & (cos > _NEAR_PARALLEL_COS)
     if near.any():
         # chord |p/|p| - r| in float32: its rounding error is absolute (~1e-7), not 1e-7/angle
         p = block[near]
-        p *= (1.0 / np.sqrt(norm2[near]))[:, None]
+        p *= inv_norm[near][:, None]
         p -= unit32[best[near]]
-        chord = np.sqrt(np.einsum("ij,ij->i", p, p).astype(np.float64))
+        chord = np.sqrt(np.einsum("ij,ij->i", p, p))
         angle[near] = 2.0 * np.arcsin(np.minimum(chord * 0.5, 1.0))
+    angle[~valid] = np.nan
     return best, angle, valid
 
 
@@ -280,15 +291,17 @@ def classify(cube, refs, thresholds_rad, bands=None, rows_per_chunk=None, *,
     lines, samples = int(cube.lines), int(cube.samples)
     if rows_per_chunk is None:
         rows_per_chunk = default_rows_per_chunk(samples, nb)
+    thr32 = thr.astype(np.float32)  # compared with the float32 angle raster
     labels = np.zeros((lines, samples), dtype=np.uint8)
     best_angle = np.full((lines, samples), np.nan, dtype=np.float32)
     n_masked = 0
     for row0, block in cube.iter_row_chunks(int(rows_per_chunk), bands=band_idx):
         rows = block.shape[0]
         best, angle, valid = _chunk_best(block, unit32, padded32)
-        hit = valid & (angle <= thr[best])
-        labels[row0:row0 + rows] = np.where(hit, best + 1, 0)
-        best_angle[row0:row0 + rows] = np.where(valid, angle, np.nan)
+        label = best + np.uint8(1)
+        label *= angle <= thr32[best]  # False for NaN (masked)
+        labels[row0:row0 + rows] = label
+        best_angle[row0:row0 + rows] = angle
         n_masked += int(valid.size - np.count_nonzero(valid))
         if progress is not None:
             progress(row0 + rows, lines)

@@ -30,6 +30,7 @@ __all__ = [
     "max_trimmed_variation",
     "variability_ratio",
     "material_summary",
+    "results_fields",
 ]
 
 
@@ -50,7 +51,8 @@ def _moments_of(stats, ddof: int):
     if hasattr(stats, "count") and callable(getattr(stats, "std", None)):
         return np.asarray(stats.count), stats.mean(), stats.std(ddof)
     count, mean, std = stats
-    count, mean, std = np.asarray(count), np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
+    count = np.asarray(count)
+    mean, std = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
     if count.ndim != 3 or mean.shape[:3] != count.shape or std.shape != mean.shape:
         raise ValueError(f"inconsistent shapes: count {count.shape}, mean {mean.shape}, "
                          f"std {std.shape}")
@@ -322,4 +324,44 @@ def material_summary(accumulator, trimmed=None, normal_cell_counts=None, samples
     if trimmed is not None:
         out["table5_max_variation"] = max_trimmed_variation(trimmed, min_samples=min_samples,
                                                             grid=accumulator.grid)
+    return out
+
+
+def results_fields(summary: Mapping, forecast: Mapping | None = None) -> dict:
+    """The keys of a material entry of ``summary.json`` (docs/RESULTS.md) from our dicts.
+
+    Parameters
+    ----------
+    summary : mapping
+        :func:`material_summary` output (any of its tables may be missing).
+    forecast : mapping, optional
+        :func:`.forecast.forecast_occupation` output.
+
+    Returns
+    -------
+    dict
+        Those of ``samples_segmented``, ``samples_used``, ``discarded``, ``coverage_pct``
+        (``by_theta_i``, ``overall``), ``normal_coverage_pct``, ``forecast_coverage_pct``,
+        ``max_trimmed_variance_pct`` and ``variability_ratio`` that the inputs define.
+    """
+    out: dict = {}
+    t1 = summary.get("table1_samples")
+    if t1:
+        out.update(samples_segmented=t1["segmented"], samples_used=t1["used"],
+                   discarded=dict(t1["discarded"]))
+    t2 = summary.get("table2_occupation")
+    if t2:
+        out["coverage_pct"] = {"by_theta_i": list(t2["per_range_occupation_pct"]),
+                               "overall": t2["overall_occupation_pct"]}
+    t3 = summary.get("table3_normal_coverage")
+    if t3:
+        out["normal_coverage_pct"] = {"by_theta_i": list(t3["per_range_coverage_pct"]),
+                                      "overall": t3["overall_coverage_pct"]}
+    if forecast:
+        out["forecast_coverage_pct"] = dict(forecast["table4_occupation_pct"])
+    t5 = summary.get("table5_max_variation")
+    if t5:
+        out["max_trimmed_variance_pct"] = t5["max_variation_pct"]
+    if summary.get("variability"):
+        out["variability_ratio"] = summary["variability"]["variability_ratio"]
     return out

@@ -286,7 +286,8 @@ def test_sample_store_append_read_reopen_merge(tmp_path):
     merged = merge_stores(tmp_path / "ab", [reopened, SampleStore(tmp_path / "b")])
     assert len(merged) == keep.sum() + keep[:100].sum()
     all_values = np.concatenate([np.array(v) for _, v in merged.iter_chunks()])
-    np.testing.assert_array_equal(all_values, np.concatenate([values[keep], values[:100][keep[:100]]]))
+    np.testing.assert_array_equal(all_values,
+                                  np.concatenate([values[keep], values[:100][keep[:100]]]))
 
 
 # ---- trimmed statistics --------------------------------------------------------------------

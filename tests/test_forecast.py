@@ -118,7 +118,8 @@ def test_unlit_and_back_facing_samples_are_dropped():
 
 
 def test_real_roof_normals_forecast(shared_data):
-    las = laspy.read(shared_data / "classified-lidar-las14" / "file_with_both_wkt_and_geotiff_vlrs.las")
+    las = laspy.read(shared_data / "classified-lidar-las14"
+                     / "file_with_both_wkt_and_geotiff_vlrs.las")
     xyz = np.stack([las.x, las.y, las.z], axis=1)
     roofs = xyz[np.asarray(las.classification) == 6]
     normals = estimate_normals(xyz, roofs, k=20).astype(np.float64)

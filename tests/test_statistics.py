@@ -15,6 +15,7 @@ from spectral_brdf.core.normals import estimate_normals
 from spectral_brdf.core.solar import sun_vector
 from spectral_brdf.core.statistics import (
     material_summary,
+    results_fields,
     max_trimmed_variation,
     normal_angles,
     normal_counts,
@@ -121,7 +122,8 @@ def test_normal_coverage_of_evenly_spread_normals():
 
 
 def _real_normals(shared_data, las_class):
-    las = laspy.read(shared_data / "classified-lidar-las14" / "file_with_both_wkt_and_geotiff_vlrs.las")
+    las = laspy.read(shared_data / "classified-lidar-las14"
+                     / "file_with_both_wkt_and_geotiff_vlrs.las")
     xyz = np.stack([las.x, las.y, las.z], axis=1)
     members = np.asarray(las.classification) == las_class
     return estimate_normals(xyz, xyz[members], k=20).astype(np.float64)
@@ -253,3 +255,11 @@ def test_material_summary_is_json_ready(tmp_path):
                           "table5_max_variation", "variability"}
     assert again["table2_occupation"]["occupied_cells"] == len(np.unique(cells))
     assert 0.1 < again["variability"]["variability_ratio"] < 0.25
+
+    fields = results_fields(again, {"table4_occupation_pct": {"1": 21.0, "2": 35.0, "4": 63.0}})
+    assert fields["samples_used"] == 2000 and fields["discarded"] == {"shadow": 100}
+    assert fields["coverage_pct"]["overall"] == again["table2_occupation"]["overall_occupation_pct"]
+    assert len(fields["normal_coverage_pct"]["by_theta_i"]) == 4
+    assert fields["forecast_coverage_pct"] == {"1": 21.0, "2": 35.0, "4": 63.0}
+    assert fields["max_trimmed_variance_pct"] == again["table5_max_variation"]["max_variation_pct"]
+    assert fields["variability_ratio"] == again["variability"]["variability_ratio"]

@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -72,24 +73,31 @@ class GeoTiffCube(SpectralCube):
         import tifffile
 
         self.path = Path(path)
+        # tifffile logs damage warnings; the user gets one InputError line instead
+        log = logging.getLogger("tifffile")
+        level = log.level
+        log.setLevel(logging.ERROR)
         try:
-            self._tif = tifffile.TiffFile(str(self.path))
-        except (tifffile.TiffFileError, ValueError, EOFError) as exc:
-            raise InputError(self.path, f"not a readable TIFF file ({exc})") from None
-        except OSError as exc:
-            raise InputError(self.path, f"cannot read: {exc.strerror or exc}") from None
-        try:
-            self._init_from_page()
-        except BaseException:
-            self._tif.close()
-            raise
+            try:
+                self._tif = tifffile.TiffFile(str(self.path))
+            except (tifffile.TiffFileError, ValueError, EOFError) as exc:
+                raise InputError(self.path, f"not a readable TIFF file ({exc})") from None
+            except OSError as exc:
+                raise InputError(self.path, f"cannot read: {exc.strerror or exc}") from None
+            try:
+                self._init_from_page()
+            except BaseException:
+                self._tif.close()
+                raise
+        finally:
+            log.setLevel(level)
 
     def _init_from_page(self) -> None:
         import tifffile
 
         tif = self._tif
         if not tif.pages:
-            raise InputError(self.path, "TIFF file has no image")
+            raise InputError(self.path, "not a readable TIFF file (it has no image)")
         page = tif.pages[0]
         self._page = page
         if page.dtype is None:
@@ -149,11 +157,12 @@ class GeoTiffCube(SpectralCube):
         self.metadata["storage"] = self.storage
 
     # -- metadata ------------------------------------------------------------------------
-    def _band_values(self, dataset: dict, per_band: dict, name: str) -> list[str] | None:
+    def _band_values(self, dataset: dict, per_band: dict, name: str,
+                     dataset_list: bool = True) -> list[str] | None:
         vals = [per_band.get(i, {}).get(name) for i in range(self.bands)]
         have = sum(v is not None and v != "" for v in vals)
         if have == 0:
-            if name in dataset:
+            if dataset_list and name in dataset:
                 items = _parse_list(dataset[name])
                 if len(items) != self.bands:
                     raise InputError(self.path, f"GDAL metadata '{name}' has {len(items)} values "
@@ -176,7 +185,7 @@ class GeoTiffCube(SpectralCube):
     def _set_band_metadata(self, dataset: dict, per_band: dict) -> None:
         wl = self._floats(self._band_values(dataset, per_band, "wavelength"), "wavelength")
         fwhm = self._floats(self._band_values(dataset, per_band, "fwhm"), "fwhm")
-        units_list = self._band_values(dataset, per_band, "wavelength_units")
+        units_list = self._band_values(dataset, per_band, "wavelength_units", dataset_list=False)
         units = units_list[0] if units_list else dataset.get("wavelength_units",
                                                              dataset.get("wavelength units"))
         if units_list and len(set(units_list)) > 1:

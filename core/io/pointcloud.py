@@ -92,13 +92,13 @@ class PointCloud:
         return self.xyz.min(axis=0) + self.origin, self.xyz.max(axis=0) + self.origin
 
 
-def _resolve_origin(path: Path, world_min: np.ndarray, origin) -> np.ndarray:
+def _resolve_origin(xyz_world: np.ndarray, origin) -> np.ndarray:
     if origin is None:
         return np.zeros(3)
     if isinstance(origin, str):
         if origin != "auto":
             raise ValueError(f"origin must be None, 'auto' or 3 numbers, got {origin!r}")
-        return np.floor(world_min)
+        return np.floor(np.array([xyz_world[:, i].min() for i in range(3)]))
     o = np.asarray(origin, dtype=np.float64).ravel()
     if o.size != 3 or not np.all(np.isfinite(o)):
         raise ValueError("origin must have 3 finite numbers")
@@ -106,13 +106,23 @@ def _resolve_origin(path: Path, world_min: np.ndarray, origin) -> np.ndarray:
 
 
 def _finish(path: Path, xyz_world: np.ndarray, origin, **kw) -> PointCloud:
+    """Validate, shift to the local origin in place, wrap."""
     if xyz_world.shape[0] == 0:
         raise InputError(path, "point cloud has no points")
-    if not np.all(np.isfinite(xyz_world)):
+    if not np.isfinite(xyz_world).all():
         raise InputError(path, "point cloud has non-finite coordinates")
-    o = _resolve_origin(path, xyz_world.min(axis=0), origin)
-    local = xyz_world - o if np.any(o != 0) else xyz_world
-    return PointCloud(xyz=local, origin=o, path=path, **kw)
+    o = _resolve_origin(xyz_world, origin)
+    if np.any(o != 0):
+        xyz_world -= o  # the array is ours (a fresh copy from the reader)
+    return PointCloud(xyz=xyz_world, origin=o, path=path, **kw)
+
+
+def _columns(fields, dtype) -> np.ndarray:
+    """Stack 1-D columns (e.g. structured-array fields) into a new (N, k) array of dtype."""
+    out = np.empty((len(fields[0]), len(fields)), dtype=dtype)
+    for i, f in enumerate(fields):
+        out[:, i] = f
+    return out
 
 
 def read_point_cloud(path, origin=None) -> PointCloud:
@@ -149,10 +159,12 @@ def read_point_cloud(path, origin=None) -> PointCloud:
 
 # -- LAS / LAZ -----------------------------------------------------------------------------
 def _rgb_16bit(r, g, b) -> tuple[np.ndarray, str]:
-    rgb = np.column_stack([np.asarray(r), np.asarray(g), np.asarray(b)])
-    if rgb.size and int(rgb.max()) <= 255:
-        return (rgb / np.float32(255.0)).astype(np.float32), "8-bit values in 16-bit fields (/255)"
-    return (rgb / np.float32(65535.0)).astype(np.float32), "16-bit (/65535)"
+    rgb = _columns([np.asarray(r), np.asarray(g), np.asarray(b)], np.float32)
+    if rgb.size and float(rgb.max()) <= 255.0:
+        rgb /= np.float32(255.0)
+        return rgb, "8-bit values in 16-bit fields (/255)"
+    rgb /= np.float32(65535.0)
+    return rgb, "16-bit (/65535)"
 
 
 def _read_las(p: Path, origin) -> PointCloud:
@@ -167,8 +179,7 @@ def _read_las(p: Path, origin) -> PointCloud:
     h = las.header
     if len(las.points) == 0:
         raise InputError(p, "LAS file has no points")
-    xyz = np.column_stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
-                           np.asarray(las.z, dtype=np.float64)])
+    xyz = _columns([las.x, las.y, las.z], np.float64)
     dims = set(las.point_format.dimension_names)
     meta = {"format": "LAZ" if p.suffix.lower() == ".laz" else "LAS",
             "version": str(h.version), "point_format": int(h.point_format.id),
@@ -182,7 +193,7 @@ def _read_las(p: Path, origin) -> PointCloud:
     normals = None
     for names in _NORMAL_NAMES:
         if all(n in extra for n in names):
-            normals = np.column_stack([np.asarray(las[extra[n]], dtype=np.float32) for n in names])
+            normals = _columns([np.asarray(las[extra[n]]) for n in names], np.float32)
             break
     for vlr in h.vlrs:  # the WKT text, without needing pyproj to parse it
         wkt = getattr(vlr, "string", None)
@@ -253,7 +264,7 @@ def _read_ply(p: Path, origin) -> PointCloud:
     names = {n.lower(): n for n in (v.dtype.names or ())}
     if not {"x", "y", "z"} <= set(names):
         raise InputError(p, "PLY vertex element has no x, y, z properties")
-    xyz = np.column_stack([np.asarray(v[names[c]], dtype=np.float64) for c in "xyz"])
+    xyz = _columns([v[names[c]] for c in "xyz"], np.float64)
     meta = {"format": "PLY ascii" if text else "PLY binary", "fields": list(v.dtype.names),
             "comments": comments}
     rgb = None
@@ -261,19 +272,20 @@ def _read_ply(p: Path, origin) -> PointCloud:
         if all(c in names for c in trio):
             cols = [v[names[c]] for c in trio]
             dt = cols[0].dtype
-            stack = np.column_stack(cols)
+            rgb = _columns(cols, np.float32)
             if np.issubdtype(dt, np.integer):
                 div = float(np.iinfo(dt).max)
                 meta["rgb_rule"] = f"{dt} colour (/{div:g})"
             else:
-                div = 1.0 if stack.size == 0 or float(np.nanmax(stack)) <= 1.0 else 255.0
+                div = 1.0 if rgb.size == 0 or float(np.nanmax(rgb)) <= 1.0 else 255.0
                 meta["rgb_rule"] = "float colour " + ("0-1" if div == 1.0 else "0-255 (/255)")
-            rgb = (stack / div).astype(np.float32)
+            if div != 1.0:
+                rgb /= np.float32(div)
             break
     normals = None
     for trio in _NORMAL_NAMES:
         if all(c in names for c in trio):
-            normals = np.column_stack([v[names[c]] for c in trio]).astype(np.float32)
+            normals = _columns([v[names[c]] for c in trio], np.float32)
             break
     cls = None
     for c in _CLASS_NAMES:

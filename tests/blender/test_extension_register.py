@@ -43,3 +43,19 @@ def test_sidebar_tab_shows_the_demo_button(registration):
 def test_demo_operator_without_a_folder_reports_an_error(registration):
     with pytest.raises(RuntimeError, match="Choose a folder"):
         bpy.ops.spectral_brdf.generate_demo(directory="")
+
+
+def test_demo_operator_refuses_a_file_as_folder(registration, tmp_path):
+    not_a_folder = tmp_path / "file.txt"
+    not_a_folder.write_text("x")
+    with pytest.raises(RuntimeError, match="is a file, not a folder"):
+        bpy.ops.spectral_brdf.generate_demo(directory=str(not_a_folder))
+
+
+def test_demo_operator_writes_a_loadable_survey(registration, tmp_path):
+    from spectral_brdf.core.io.survey import load_survey
+
+    outdir = tmp_path / "demo"
+    assert bpy.ops.spectral_brdf.generate_demo(directory=str(outdir), size="tiny") == {"FINISHED"}
+    survey = load_survey(outdir / "survey.toml")  # validates every path and value it names
+    assert survey is not None

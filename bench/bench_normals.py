@@ -112,12 +112,15 @@ def angle_folded_deg(a, b):
 
 
 def best_time(fn, repeats):
-    times, out = [], None
+    """Best wall time of ``repeats`` runs, the CPU time (all threads) of that run, the output."""
+    best, out = None, None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), out
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        if best is None or wall < best[0]:
+            best = (wall, cpu)
+    return best, out
 
 
 def run_open3d(o3d, pts):
@@ -138,29 +141,48 @@ def report_accuracy(label, normals, truth, mask):
 
 def bench_dataset(o3d, name, pts, repeats, truth=None, mask=None):
     n = len(pts)
-    print(f"\n== {name}: {n:,} points, kNN {K}, best of {repeats}")
-    t_ours, ours = best_time(lambda: estimate_normals(pts, k=K), repeats)
-    t_o3d, o3d_n = best_time(lambda: run_open3d(o3d, pts), repeats)
-    t_sort, order = best_time(lambda: morton_order(pts), repeats)
+    print(f"\n== {name}: {n:,} points, kNN {K}, best of {repeats} interleaved runs")
+    order = morton_order(pts)
     sorted_pts = np.ascontiguousarray(pts[order])
-    t_o3d_sorted, o3d_sorted = best_time(lambda: run_open3d(o3d, sorted_pts), repeats)
+    runs = {
+        "ours": lambda: estimate_normals(pts, k=K),
+        "o3d": lambda: run_open3d(o3d, pts),
+        "sort": lambda: morton_order(pts),
+        "o3d_sorted": lambda: run_open3d(o3d, sorted_pts),
+    }
+    # Interleaved repeats, best wall time of each: the cores are shared, so load comes and goes.
+    best, outs = {}, {}
+    for _ in range(repeats):
+        for key, fn in runs.items():
+            t, outs[key] = best_time(fn, 1)
+            if key not in best or t[0] < best[key][0]:
+                best[key] = t
+    t_ours, t_o3d, t_sort, t_o3d_sorted = (best[k] for k in ("ours", "o3d", "sort", "o3d_sorted"))
+    ours, o3d_n, o3d_sorted = outs["ours"], outs["o3d"], outs["o3d_sorted"]
     o3d_sorted_back = np.empty_like(o3d_sorted)
     o3d_sorted_back[order] = o3d_sorted
+    # Accuracy only: Open3D on coordinates relative to a local origin (is precision lost at
+    # map coordinates?).
+    _, o3d_local = best_time(lambda: run_open3d(o3d, pts - np.floor(pts.min(axis=0))), 1)
 
     rows = [
         ("ours (all included)", t_ours),
         ("Open3D, same order", t_o3d),
         ("Open3D, Morton-sorted", t_o3d_sorted),
-        ("  + its sort", t_o3d_sorted + t_sort),
+        ("  + its sort", tuple(a + b for a, b in zip(t_o3d_sorted, t_sort))),
     ]
-    for label, t in rows:
-        print(f"  {label:<24} {t:7.2f} s  {n / t / 1e6:6.3f} M points/s")
-    print(f"  ratio ours/Open3D throughput (same input): {t_o3d / t_ours:5.2f}x")
-    print(f"  ratio ours/Open3D-on-sorted (+ sort):     {(t_o3d_sorted + t_sort) / t_ours:5.2f}x")
+    for label, (wall, cpu) in rows:
+        print(f"  {label:<24} wall {wall:6.2f} s  {n / wall / 1e6:6.3f} M points/s   CPU {cpu:6.2f} s")
+    sorted_plus = rows[3][1]
+    print(f"  ratio ours/Open3D throughput, same input:  wall {t_o3d[0] / t_ours[0]:5.2f}x   "
+          f"CPU {t_o3d[1] / t_ours[1]:5.2f}x")
+    print(f"  ratio ours/Open3D on sorted input + sort:  wall {sorted_plus[0] / t_ours[0]:5.2f}x   "
+          f"CPU {sorted_plus[1] / t_ours[1]:5.2f}x")
     if truth is not None:
         report_accuracy("ours", ours, truth, mask)
         report_accuracy("Open3D", o3d_n, truth, mask)
         report_accuracy("Open3D sorted", o3d_sorted_back, truth, mask)
+        report_accuracy("Open3D local coords", o3d_local, truth, mask)
     agree = angle_folded_deg(ours.astype(np.float64), o3d_n)
     print(
         f"  ours vs Open3D (sign folded): median {np.median(agree):.2e} deg, "
@@ -173,8 +195,8 @@ def bench_eigensolver(repeats):
     a = rng.normal(size=(N_POINTS, 3, 3))
     c = a @ a.transpose(0, 2, 1)
     parts = [np.ascontiguousarray(c[:, i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
-    t_eigh, (w, v) = best_time(lambda: np.linalg.eigh(c), repeats)
-    t_ours, (vec, lam) = best_time(lambda: smallest_eigenvector_sym3(*parts), repeats)
+    (t_eigh, _), (w, v) = best_time(lambda: np.linalg.eigh(c), repeats)
+    (t_ours, _), (vec, lam) = best_time(lambda: smallest_eigenvector_sym3(*parts), repeats)
     err = angle_folded_deg(vec, v[:, :, 0])
     print(f"\n== symmetric 3x3 smallest eigenpair, {N_POINTS:,} random SPD matrices")
     print(f"  numpy.linalg.eigh {t_eigh:6.3f} s | closed form {t_ours:6.3f} s | ratio {t_eigh / t_ours:4.1f}x")
@@ -184,7 +206,7 @@ def bench_eigensolver(repeats):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--autzen", action="store_true", help="also the tiled real Autzen LAZ")
     parser.add_argument(
         "--shared-data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data"

@@ -33,7 +33,7 @@ import spectral
 
 from spectral_brdf.core.io.cube import open_cube
 from spectral_brdf.core.io.envi import write_envi
-from spectral_brdf.core.sam import classify, default_rows_per_chunk
+from spectral_brdf.core.sam import classify, default_rows_per_chunk, spectral_angles
 
 SAMPLES, BANDS, MATERIALS = 640, 200, 7
 IGNORE = 65535
@@ -141,10 +141,19 @@ def main(argv=None) -> int:
         ours = classify(cube, refs, thresholds_rad, rows_per_chunk=rows)
         theirs = spectral_pass(cube, refs, thresholds_rad, rows)
         agree = float(np.mean(ours.labels == theirs))
+        rows_d, cols_d = np.nonzero(ours.labels != theirs)
+        margin = 0.0
+        if rows_d.size:  # how close the disagreeing pixels are to a decision boundary: to
+            # their threshold or to a tie between two materials (float64 angles)
+            ang = np.sort(spectral_angles(cube.read_pixels(rows_d, cols_d), refs), axis=1)
+            nearest = np.argmin(spectral_angles(cube.read_pixels(rows_d, cols_d), refs), axis=1)
+            to_threshold = np.abs(ang[:, 0] - thresholds_rad[nearest])
+            margin = float(np.max(np.minimum(to_threshold, ang[:, 1] - ang[:, 0])))
         finite = ours.best_angle_rad[np.isfinite(ours.best_angle_rad)]
-        print(f"labels agree with Spectral Python on {100 * agree:.4f} % of pixels; "
+        print(f"labels agree with Spectral Python on {100 * agree:.4f} % of pixels (the "
+              f"{rows_d.size} others are within {margin:.1e} rad of a threshold or a tie); "
               f"{ours.n_masked} masked; best angle median {np.median(finite):.3f} rad, "
-              f"{100 * np.mean(finite < 0.0141):.1f} % below 0.0141 rad (chord path)")
+              f"{100 * np.mean(finite < 0.005):.2f} % below 0.005 rad (chord path)")
 
         passes = {
             "read": lambda: read_pass(cube, rows),
@@ -166,6 +175,9 @@ def main(argv=None) -> int:
               f"{n_px / med[name] / 1e6:7.2f} Mpx/s")
     print(f"speed-up ours vs spectral: {med['spectral'] / med['ours']:.2f}x (goal >= 3.5x)")
     print(f"ours / read pass: {med['ours'] / med['read']:.2f}x (goal <= 2.5x)")
+    compute_s = (med['spectral'] - med['read']) / max(med['ours'] - med['read'], 1e-9)
+    print(f"beyond the common read: spectral {med['spectral'] - med['read']:.3f} s, ours "
+          f"{med['ours'] - med['read']:.3f} s ({compute_s:.1f}x)")
     return 0
 
 

@@ -41,6 +41,7 @@ Models
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any, Mapping
 
 import numpy as np
@@ -315,25 +316,42 @@ def model_from_dict(d: Mapping[str, Any], source: str | None = None) -> BrdfMode
         raise InputError(source, f"invalid {kind} model: {exc}") from None
 
 
-def directional_hemispherical_reflectance(model: BrdfModel, theta_i_deg: float,
-                                          n_mu: int = 192, n_phi: int = 192) -> np.ndarray:
-    """Directional-hemispherical reflectance (B,) for incidence ``theta_i_deg``.
-
-    ``rho(w_i) = integral over the hemisphere of f(w_i, w_o) cos(theta_o) dw_o``, by
-    Gauss-Legendre quadrature in ``mu = cos(theta_o)`` and the midpoint rule in azimuth. By
-    reciprocity it is also the hemispherical-directional reflectance seen from ``theta_i_deg``
-    under a uniform sky.
-    """
+@lru_cache(maxsize=8)
+def _hemisphere_quadrature(n_mu: int, n_phi: int) -> tuple[np.ndarray, np.ndarray]:
+    """Directions (n_mu * n_phi, 3) over the upper hemisphere and weights of
+    ``integral g(w) cos(theta) dw``: Gauss-Legendre in mu = cos(theta), midpoint in phi."""
     x, w = np.polynomial.legendre.leggauss(n_mu)
     mu = 0.5 * (x + 1.0)
     w_mu = 0.5 * w
     phi = (np.arange(n_phi) + 0.5) * (2.0 * np.pi / n_phi)
     mu_g, phi_g = np.meshgrid(mu, phi, indexing="ij")
     s = np.sqrt(1.0 - mu_g ** 2)
-    w_o = np.stack([s * np.cos(phi_g), s * np.sin(phi_g), mu_g], axis=-1).reshape(-1, 3)
-    t = np.radians(theta_i_deg)
-    w_i = np.array([np.sin(t), 0.0, np.cos(t)])
+    dirs = np.stack([s * np.cos(phi_g), s * np.sin(phi_g), mu_g], axis=-1).reshape(-1, 3)
+    weights = (w_mu * mu)[:, None] * np.full((1, n_phi), 2.0 * np.pi / n_phi)
+    dirs.setflags(write=False)
+    return dirs, weights.reshape(-1)
+
+
+def directional_hemispherical_reflectance(model: BrdfModel, theta_i_deg,
+                                          n_mu: int = 192, n_phi: int = 192) -> np.ndarray:
+    """Directional-hemispherical reflectance for incidence ``theta_i_deg``.
+
+    ``rho(w_i) = integral over the hemisphere of f(w_i, w_o) cos(theta_o) dw_o``, by
+    Gauss-Legendre quadrature in ``mu = cos(theta_o)`` and the midpoint rule in azimuth. By
+    reciprocity it is also the hemispherical-directional reflectance seen from ``theta_i_deg``
+    under a uniform sky.
+
+    Returns (B,) for a scalar angle, (T, B) for an array of T angles.
+    """
+    dirs, weights = _hemisphere_quadrature(int(n_mu), int(n_phi))
+    thetas = np.radians(np.atleast_1d(np.asarray(theta_i_deg, dtype=np.float64)))
     n = np.array([0.0, 0.0, 1.0])
-    f = model.evaluate(w_i, w_o, n)
-    weights = (w_mu[:, None] * mu[:, None] * np.full((1, n_phi), 2.0 * np.pi / n_phi)).reshape(-1)
-    return weights @ f
+    out = np.empty((thetas.size, model.bands))
+    per_call = max(1, 400_000 // dirs.shape[0])  # incidence angles evaluated together
+    for k0 in range(0, thetas.size, per_call):
+        t = thetas[k0:k0 + per_call]
+        w_i = np.repeat(np.stack([np.sin(t), np.zeros_like(t), np.cos(t)], axis=-1),
+                        dirs.shape[0], axis=0)
+        f = model.evaluate(w_i, np.tile(dirs, (t.size, 1)), n)
+        out[k0:k0 + t.size] = np.einsum("j,kjb->kb", weights, f.reshape(t.size, -1, model.bands))
+    return out[0] if np.ndim(theta_i_deg) == 0 else out

@@ -62,9 +62,9 @@ def lloyd(unit: np.ndarray, centroids: np.ndarray, max_iter: int = 100):
         if used.size < centroids.shape[0]:  # drop empty clusters, relabel 0..k'-1
             new = np.searchsorted(used, new)
         assign = new
-        sums = np.zeros((used.size, unit.shape[1]))
-        np.add.at(sums, assign, unit)
-        centroids = _normalise_rows(sums)
+        members = np.zeros((used.size, unit.shape[0]))
+        members[assign, np.arange(unit.shape[0])] = 1.0
+        centroids = _normalise_rows(members @ unit)
     return centroids, assign
 
 

@@ -110,7 +110,7 @@ def rasterize_dsm(
     else:
         xmin, ymin, xmax, ymax = (float(v) for v in bounds)
         if not (xmax > xmin and ymax > ymin):
-            raise ValueError(f"bounds must be (xmin, ymin, xmax, ymax) with max > min, got {bounds}")
+            raise ValueError(f"bounds must be (xmin, ymin, xmax, ymax), max > min; got {bounds}")
         cols = max(1, int(math.ceil((xmax - xmin) / cell_m - 1e-9)))
         rows = max(1, int(math.ceil((ymax - ymin) / cell_m - 1e-9)))
     transform = Affine(xmin, cell_m, 0.0, ymax, 0.0, -cell_m)
@@ -122,18 +122,23 @@ def rasterize_dsm(
         raise InputError(path, f"no point of the cloud lies inside the raster bounds {bounds}")
     lin = row[inside] * cols + col[inside]
     z = xyz[inside, 2]
-    count = np.bincount(lin, minlength=rows * cols)
+    count = None
+    if statistic == "mean" or return_count:
+        count = np.bincount(lin, minlength=rows * cols)
     if statistic == "mean":
-        flat = np.bincount(lin, weights=z, minlength=rows * cols) / np.maximum(count, 1)
+        flat = (np.bincount(lin, weights=z, minlength=rows * cols) / np.maximum(count, 1))
+        flat = flat.astype(np.float32)
+        empty = count == 0
     else:
-        flat = np.full(rows * cols, -np.inf if statistic == "max" else np.inf)
-        (np.maximum if statistic == "max" else np.minimum).at(flat, lin, z)
-    empty = count == 0
+        # float32 from the start (rounding is monotonic: the max of rounded heights is the
+        # rounded max), so a large raster costs 4 bytes a cell.
+        flat = np.full(rows * cols, -np.inf if statistic == "max" else np.inf, dtype=np.float32)
+        (np.maximum if statistic == "max" else np.minimum).at(flat, lin, z.astype(np.float32))
+        empty = np.isinf(flat)
     flat[empty] = np.nan
     dsm = flat.reshape(rows, cols)
     if fill != "none" and empty.any():
         dsm = _fill_holes(dsm, empty.reshape(rows, cols), fill)
-    dsm = dsm.astype(np.float32)
     if return_count:
         return dsm, transform, count.reshape(rows, cols).astype(np.int32)
     return dsm, transform
@@ -154,7 +159,7 @@ def _fill_holes(dsm: np.ndarray, empty: np.ndarray, fill: str) -> np.ndarray:
             out[hr, hc] = interp(np.column_stack([hr, hc]))
             empty = np.isnan(out)  # outside the convex hull: nearest below
     if empty.any():
-        _, (ir, ic) = ndimage.distance_transform_edt(empty, return_indices=True)
+        ir, ic = ndimage.distance_transform_edt(empty, return_distances=False, return_indices=True)
         out[empty] = out[ir[empty], ic[empty]]
     return out
 
@@ -228,7 +233,8 @@ def sample_dsm(dsm, transform, x, y, *, edge_step_m: float | None = 1.0):
     use_own = np.isnan(z)
     if edge_step_m is not None:
         # fmax/fmin skip NaN corners: a hole next to a cell does not hide an edge.
-        step = np.fmax(np.fmax(h00, h01), np.fmax(h10, h11)) - np.fmin(np.fmin(h00, h01), np.fmin(h10, h11))
+        hi = np.fmax(np.fmax(h00, h01), np.fmax(h10, h11))
+        step = hi - np.fmin(np.fmin(h00, h01), np.fmin(h10, h11))
         use_own |= step > edge_step_m
     z = np.where(use_own, own, z)
     return np.where(outside, np.nan, z)
@@ -296,7 +302,8 @@ def _clip_polygon_to_box(poly: np.ndarray, xmin, ymin, xmax, ymax) -> np.ndarray
 
     A few lines instead of a geometry dependency: the footprint is always a parallelogram.
     """
-    for axis, limit, keep_below in ((0, xmin, False), (0, xmax, True), (1, ymin, False), (1, ymax, True)):
+    planes = ((0, xmin, False), (0, xmax, True), (1, ymin, False), (1, ymax, True))
+    for axis, limit, keep_below in planes:
         if len(poly) == 0:
             break
         nxt = np.roll(poly, -1, axis=0)
@@ -340,7 +347,9 @@ def footprint_overlap(transform: Affine, shape, cloud_bounds_xy) -> float:
     return min(1.0, _area(_clip_polygon_to_box(poly, xmin, ymin, xmax, ymax)) / total)
 
 
-def check_footprint_overlap(path, transform: Affine, shape, cloud_bounds_xy, min_fraction: float = 0.5) -> float:
+def check_footprint_overlap(
+    path, transform: Affine, shape, cloud_bounds_xy, min_fraction: float = 0.5
+) -> float:
     """:func:`footprint_overlap`, raising InputError naming ``path`` below ``min_fraction``.
 
     Returns

@@ -6,11 +6,12 @@ of its ``k`` nearest cloud points (Hoppe et al. 1992), oriented up (``n.z >= 0``
 figure is the *surface variation* ``lambda0 / (lambda0 + lambda1 + lambda2)`` (Pauly et al. 2002):
 0 for a perfect plane, 1/3 for an isotropic blob.
 
-Speed comes from four things: one scipy ``cKDTree`` over the Morton (Z-order) sorted cloud, queried
-with all cores; queries sorted in the same order so consecutive queries touch the same tree
-nodes and memory; the covariance from six vectorised float64 product sums per chunk; and a
-closed-form symmetric 3x3 eigen-solver (:func:`smallest_eigenvector_sym3`, checked against
-``numpy.linalg.eigh`` in the tests). Results are returned in the caller's order.
+Speed comes from one scipy ``cKDTree`` over the Morton (Z-order) sorted cloud with a bounded
+(but exact) k-NN search; queries sorted in the same order so consecutive queries touch the same
+tree nodes and memory; chunks of queries on a thread pool (all cores); the covariance from six
+vectorised float64 product sums per chunk; and a closed-form symmetric 3x3 eigen-solver
+(:func:`smallest_eigenvector_sym3`, checked against ``numpy.linalg.eigh`` in the tests).
+Results are returned in the caller's order. Figures: docs/GEOMETRY.md.
 
 Frames: a :class:`~spectral_brdf.core.io.pointcloud.PointCloud` is used in *world*
 coordinates (``xyz + origin``) so that it shares the swaths' map frame; a plain ``(N, 3)``
@@ -22,7 +23,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -118,6 +119,7 @@ class NeighbourIndex:
     order : (N,) intp or None, the caller's index of each sorted row (None: not sorted)
     columns : (3, N) float64, ``points_local`` transposed (contiguous x, y, z for gathers)
     path : the cloud's file, for error messages, or None
+    search_radius : dict, k -> k-NN search bound, filled on first use
     """
 
     origin: np.ndarray
@@ -128,13 +130,16 @@ class NeighbourIndex:
     order: np.ndarray | None = None
     columns: np.ndarray | None = None
     path: str | None = None
+    search_radius: dict = field(default_factory=dict, repr=False)
 
     @property
     def n_points(self) -> int:
         return int(self.points_local.shape[0])
 
 
-def build_neighbour_index(points, *, morton_sort: bool = True, leafsize: int = 16) -> NeighbourIndex:
+def build_neighbour_index(
+    points, *, morton_sort: bool = True, leafsize: int = 16
+) -> NeighbourIndex:
     """Build the k-d tree once for a cloud (``PointCloud`` or ``(N, 3)`` array).
 
     Parameters
@@ -230,10 +235,11 @@ def smallest_eigenvector_sym3(a00, a01, a02, a11, a12, a22):
     flat = iso | zero
     double = (n2 <= (1e-6 * p * p) ** 2) & ~flat
     if np.any(double):
-        rows = np.stack(
-            [np.stack([d0, b01, b02], -1), np.stack([b01, d1, b12], -1), np.stack([b02, b12, d2], -1)]
-        )[:, double]
-        rbest = rows[np.argmax(np.einsum("cmi,cmi->cm", rows, rows), axis=0), np.arange(rows.shape[1])]
+        rows = np.stack([
+            np.stack([d0, b01, b02], -1), np.stack([b01, d1, b12], -1), np.stack([b02, b12, d2], -1)
+        ])[:, double]
+        longest = np.argmax(np.einsum("cmi,cmi->cm", rows, rows), axis=0)
+        rbest = rows[longest, np.arange(rows.shape[1])]
         rbest /= np.linalg.norm(rbest, axis=1, keepdims=True)
         cand = np.zeros_like(rbest)
         cand[:, 2] = 1.0
@@ -260,9 +266,11 @@ def _search_radius(index: NeighbourIndex, k: int) -> float:
     A bounded search prunes the tree sooner; queries with fewer than ``k`` points inside it are
     searched again unbounded, so the neighbours are exactly the k nearest either way.
     """
-    step = max(1, index.n_points // 2000)
-    dist, _ = index.tree.query(index.points_local[::step], k=k)
-    return float(1.5 * np.percentile(dist[:, -1], 95))
+    if k not in index.search_radius:
+        step = max(1, index.n_points // 2000)
+        dist, _ = index.tree.query(index.points_local[::step], k=k)
+        index.search_radius[k] = float(1.5 * np.percentile(dist[:, -1], 95))
+    return index.search_radius[k]
 
 
 def _knn(index: NeighbourIndex, q_local: np.ndarray, k: int, bound: float) -> np.ndarray:
@@ -330,7 +338,8 @@ def estimate_normals(
         Threads working on chunks in parallel (-1: all cores).
     morton_sort : bool
         Sort cloud and queries along a Z-order curve for cache locality (results unchanged,
-        returned in the caller's order). Ignored when ``points`` is a prebuilt index.
+        returned in the caller's order). A prebuilt index keeps the cloud order it was built
+        with; the queries are still sorted.
     return_quality : bool
         Also return the surface variation.
 
@@ -379,7 +388,7 @@ def estimate_normals(
 
     starts = range(0, m, chunk_size)
     n_threads = (os.cpu_count() or 1) if workers == -1 else max(1, int(workers))
-    if n_threads == 1 or len(starts) == 1:
+    if n_threads == 1 or len(starts) <= 1:
         for start in starts:
             run(start)
     else:

@@ -313,13 +313,12 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     for s in survey.swaths:
         _check_cube(s, cubes[s.name])
     first = cubes[survey.swaths[0].name]
-    gsd = min(abs(v) for v in first.transform.pixel_size_m())
+    gsd = min(abs(v) for v in first.transform.pixel_size_m)
     spacing = math.sqrt(max((cloud_hi[0] - cloud_lo[0]) * (cloud_hi[1] - cloud_lo[1]), 1e-6)
                         / cloud.count)
     cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
     report(0.04, "building the surface model")
-    surface = dsm.rasterize_dsm(cloud.xyz, cell)
-    dsm_grid, dsm_transform = surface
+    dsm_grid, dsm_transform = dsm.rasterize_dsm(cloud.xyz, cell)
 
     sources = _reference_sources(survey, cubes)
     truth = _Truth.load(survey.truth.path) if survey.truth is not None else None
@@ -354,7 +353,12 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             elif wl.shape != wavelengths_used.shape or not np.allclose(wl, wavelengths_used, atol=0.5):
                 raise InputError(cube.path, "its bands differ from the first swath's; all swaths "
                                  "of a survey must share the sensor's bands")
-            _check_footprint(cube, origin, cloud_lo, cloud_hi, swath)
+            # A swath that misses the cloud is a user error; a partial overlap is normal (the
+            # samples outside are discarded as "no_point_cloud").
+            dsm.check_footprint_overlap(cube.path, cube.transform, (cube.lines, cube.samples),
+                                        (cloud_lo[0] + origin[0], cloud_lo[1] + origin[1],
+                                         cloud_hi[0] + origin[0], cloud_hi[1] + origin[1]),
+                                        min_fraction=0.05)
             refs = _references_on_bands(survey, sources, wl, fwhm)
 
             base = rows_done / n_total_rows
@@ -441,18 +445,6 @@ def _bad_bands(cube, survey_bad) -> np.ndarray | None:
     return bad
 
 
-def _check_footprint(cube, origin, lo, hi, swath) -> None:
-    corners_c = np.array([0, cube.samples, 0, cube.samples], dtype=float)
-    corners_r = np.array([0, 0, cube.lines, cube.lines], dtype=float)
-    x, y = cube.transform.pixel_to_map(corners_c, corners_r)
-    x, y = x - origin[0], y - origin[1]
-    ox = min(x.max(), hi[0]) - max(x.min(), lo[0])
-    oy = min(y.max(), hi[1]) - max(y.min(), lo[1])
-    if ox <= 0 or oy <= 0:
-        raise InputError(cube.path, "its footprint misses the point cloud (no overlap): check "
-                         "the map info and the cloud's coordinates")
-
-
 def _new_states(survey, grid, n_bands, scratch, with_truth) -> list[_MaterialState]:
     out = []
     for m in survey.materials:
@@ -473,7 +465,7 @@ def _process_chunk(states, rr, cc, row0, labels, reflectance, cube, origin, inde
     rows_abs = rr + row0
     x, y = cube.transform.pixel_to_map(cc + 0.5, rows_abs + 0.5)
     xy = np.column_stack([x - origin[0], y - origin[1]])
-    z = dsm.sample_heights(dsm_grid, dsm_transform, xy)
+    z = dsm.sample_heights(dsm_grid, xy, dsm_transform)
     pos = np.column_stack([xy, z])
     n_samples = rr.size
     reason = np.full(n_samples, -1, dtype=np.int64)  # -1 = used

@@ -12,13 +12,17 @@ only if the angle is within *that material's* threshold, otherwise it is 0 (none
 never handed to a farther material whose threshold happens to be looser.
 
 * Ties: equal cosines go to the lowest material index; an angle equal to the threshold is a
-  match (``angle <= threshold``).
+  match (``angle <= threshold``, both as float32, like the output raster).
 * Masked pixels: a pixel with NaN in any selected band (the cube's ``data ignore value``) or
   all zeros has no direction; it gets label 0 and NaN angle and is counted in ``n_masked``.
-* Precision: the per-chunk cosines are float32 BLAS products (relative error ~1e-7, i.e.
-  about 1e-6 rad at 0.1 rad). ``arccos`` is ill-conditioned next to angle 0, so pixels whose
-  best cosine exceeds ``cos(0.0141)`` get their angle recomputed in float64 from the chord
-  ``2 asin(|p/|p| - r/|r|| / 2)``; the label decision uses the same angles.
+* Precision: per chunk the cosines are float32 BLAS products (relative error up to ~8e-7
+  measured for 200 bands), compared in float32. Away from 0 the angle error is about
+  ``8e-7 / angle`` (1e-5 rad at 0.08 rad, so labels differ from a float64 SAM only for
+  pixels that close to a threshold). ``arccos`` is ill-conditioned next to 0 (a 1e-7 error
+  in the cosine is 5e-4 rad at angle 0), so pixels within 0.005 rad of their material get
+  their angle from the chord, ``2 asin(|p/|p| - r/|r|| / 2)``, accurate to ~1e-7 rad: the
+  best-angle raster is within 2e-4 rad everywhere, and a pixel against itself reads ~0.
+  (:func:`spectral_angles` is float64 throughout for exact work.)
 
 See docs/SEGMENTATION.md for the automatic mode and the measured speed.
 """
@@ -33,8 +37,11 @@ import numpy as np
 from .clustering import spherical_kmeans
 from .errors import InputError
 
-#: Cosine above which arccos loses precision and the chord formula is used instead.
+#: Cosines above which arccos loses precision and the chord formula is used instead: float64
+#: (spectral_angles) below 0.0141 rad, float32 (classify) below 0.005 rad. The float32
+#: chord needs the pixel again (a gather), so its zone is kept to near-identical spectra.
 _NEAR_PARALLEL_COS = 0.9999
+_NEAR_PARALLEL_COS32 = np.float32(math.cos(0.005))
 #: Default streaming chunk: about this many bytes of float32 per chunk (cache friendly).
 _CHUNK_BYTES = 4 * 1024 * 1024
 _ANGLE_BLOCK = 32768  # pixels per float64 block in spectral_angles
@@ -58,8 +65,8 @@ def spectral_angles(pixels, refs) -> np.ndarray:
     -------
     numpy.ndarray of float64, shape (N, M) (or (..., M))
         Angles in [0, pi]. Rows of pixels (columns of references) that are all zero or
-        contain NaN are NaN. Computed in float64; near-parallel pairs use the chord formula,
-        so parallel and scaled spectra give exactly 0.
+        contain NaN are NaN. Computed in float64; pairs closer than 0.0141 rad use the chord
+        formula, so parallel and scaled spectra give ~1e-16 rather than arccos's ~1e-8.
     """
     pix = np.asarray(pixels)
     ref = np.asarray(refs, dtype=np.float64)
@@ -162,7 +169,7 @@ def _unit_references(refs, nb, source, material_names):
     norm = np.linalg.norm(ref, axis=1)
     for name, n, row in zip(names, norm, ref):
         if not np.isfinite(row).all():
-            raise InputError(source, f"reference spectrum of {name} contains NaN")
+            raise InputError(source, f"reference spectrum of {name} contains NaN or infinity")
         if not n > 0:
             raise InputError(source, f"reference spectrum of {name} is all zeros")
     return ref / norm[:, None]
@@ -174,9 +181,10 @@ def _band_selection(cube, bands, source):
     idx = np.asarray(bands)
     if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
         raise InputError(source, "band selection must be a non-empty list of band indices")
-    if idx.min() < 0 or idx.max() >= cube.bands:
-        raise InputError(source, f"band index {int(idx.max() if idx.max() >= cube.bands else idx.min())} "
-                                 f"is outside 0..{cube.bands - 1} of {cube.path}")
+    outside = idx[(idx < 0) | (idx >= cube.bands)]
+    if outside.size:
+        raise InputError(source, f"band index {int(outside[0])} is outside 0..{cube.bands - 1} "
+                                 f"of {cube.path}")
     return idx, int(idx.size)
 
 
@@ -233,7 +241,7 @@ def _chunk_best(block: np.ndarray, unit32: np.ndarray, padded32: np.ndarray):
         inv_norm = 1.0 / np.sqrt(norm2)
         cos = best_dot * inv_norm
     angle = np.arccos(np.clip(cos, -1.0, 1.0))
-    near = valid & (cos > _NEAR_PARALLEL_COS)
+    near = valid & (cos > _NEAR_PARALLEL_COS32)
     if near.any():
         # chord |p/|p| - r| in float32: its rounding error is absolute (~1e-7), not 1e-7/angle
         p = block[near]
@@ -255,7 +263,7 @@ def classify(cube, refs, thresholds_rad, bands=None, rows_per_chunk=None, *,
         Anything with ``lines``, ``samples``, ``bands``, ``path`` and
         ``iter_row_chunks(rows_per_chunk, bands=...)`` yielding ``(row0, float32 block
         (rows, samples, nb))``.
-    refs : array_like, shape (M, nb)
+    refs : array_like, shape (M, nb) or (nb,)
         Reference spectra on the selected bands (any scale: only their direction matters).
     thresholds_rad : float or array_like (M,)
         Largest angle for a match, per material, in (0, pi/2].

@@ -119,11 +119,12 @@ def cast_shadow_mask(
         hit = np.zeros(idx.size, dtype=bool)
         d_block0 = start_m
         while active.size:
-            n_steps = max(1, _BLOCK_ELEMENTS // active.size)
+            remaining = int(np.ceil((d_end[active].max() - d_block0) / step_m)) + 1
+            n_steps = max(1, min(_BLOCK_ELEMENTS // active.size, remaining))
             d = d_block0 + step_m * np.arange(n_steps)
-            a_c0, a_r0, a_z, a_end = c0[active, None], r0[active, None], pz[active, None], d_end[active, None]
-            h = bilinear_at_pixel(dsm, a_c0 + d * dc, a_r0 + d * dr)
-            blocked = (h > a_z + d * tan_e + tolerance_m) & (d <= a_end)
+            a_c, a_r = c0[active, None], r0[active, None]
+            h = bilinear_at_pixel(dsm, a_c + d * dc, a_r + d * dr)
+            blocked = (h > pz[active, None] + d * tan_e + tolerance_m) & (d <= d_end[active, None])
             hit[active] = blocked.any(axis=1)
             d_block0 = d_block0 + step_m * n_steps
             active = active[~hit[active] & (d_end[active] >= d_block0)]

@@ -200,3 +200,31 @@ def test_berlin_library_onto_a_200_band_sensor(berlin):
     assert grass[np.argmin(abs(dst - 850))] / grass[np.argmin(abs(dst - 670))] > 5.0
     tile = out[names.index("red clay tile 1")]
     assert tile[np.argmin(abs(dst - 700))] > 2.0 * tile[np.argmin(abs(dst - 480))]
+
+
+def test_berlin_library_onto_real_enmap_bands(berlin, shared_data):
+    """EnMAP L2A band centres and FWHM as the GeoTIFF reader gives them (418-2446 nm): the
+    library (460-2409 nm) cannot cover 418 nm, but covers the bands from 440 nm on."""
+    from spectral_brdf.core.io.cube import open_cube
+
+    src_wl, lib, names = berlin
+    tile = shared_data / "enmap-potsdam-geotiff" / "images" / "enmap_potsdam_tile_96_0.tif"
+    cube = open_cube(tile)
+    wl, fwhm = cube.wavelengths_nm, cube.fwhm_nm
+    assert wl.size == 224 and fwhm is not None
+    with pytest.raises(InputError) as err:
+        resample_spectrum(src_wl, lib, wl, fwhm, source="library_berlin.sli")
+    assert str(err.value) == ("library_berlin.sli: destination band at 418.24 nm is 41.76 nm "
+                              "below the source spectrum's start (460 nm); at most 25 nm can "
+                              "be extrapolated")
+    bands = band_subset(wl, (440.0, 2400.0), cube.bad_bands, source=str(tile))
+    assert bands.size == 206 and wl[bands[0]] > 440.0 and wl[bands[-1]] < 2400.0
+    out = resample_spectrum(src_wl, lib, wl[bands], fwhm[bands])
+    assert out.shape == (75, 206)
+    i = names.index("concrete 1")
+    for j in (0, 60, 150, 205):
+        c, sigma = wl[bands[j]], fwhm[bands[j]] * SIGMA_PER_FWHM
+        nodes = src_wl[(src_wl > c - 9 * sigma) & (src_wl < c + 9 * sigma)]
+        num = quad(lambda x: np.interp(x, src_wl, lib[i]) * math.exp(-0.5 * ((x - c) / sigma) ** 2),
+                   c - 9 * sigma, c + 9 * sigma, points=nodes, limit=200)[0]
+        assert out[i, j] == pytest.approx(num / (sigma * math.sqrt(2 * math.pi)), abs=1e-10)

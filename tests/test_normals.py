@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from spectral_brdf.core.errors import InputError
+from spectral_brdf.core.io.pointcloud import read_point_cloud
 from spectral_brdf.core.normals import (
     build_neighbour_index,
     estimate_normals,
@@ -44,14 +45,7 @@ def plane_points(rng, slope_deg, aspect_deg, n=40000, side_m=20.0, sigma_m=0.0):
 
 
 def read_las_xyz_class(path):
-    """World xyz and ASPRS classes: the project reader if it is there, else laspy directly."""
-    try:
-        from spectral_brdf.core.io.pointcloud import read_point_cloud
-    except ImportError:
-        import laspy
-
-        las = laspy.read(str(path))
-        return np.column_stack([las.x, las.y, las.z]), np.asarray(las.classification)
+    """World xyz and ASPRS classes through the project's reader."""
     cloud = read_point_cloud(path)
     return cloud.xyz + cloud.origin, cloud.classification
 
@@ -207,6 +201,8 @@ def test_query_positions_and_prebuilt_index():
     index = build_neighbour_index(pts)
     np.testing.assert_array_equal(estimate_normals(index, pts[sel], k=30), full[sel])
     np.testing.assert_array_equal(estimate_normals(index, k=30), full)
+    assert estimate_normals(index, np.zeros((0, 3))).shape == (0, 3)
+    assert np.isnan(estimate_normals(index, np.full((2, 3), np.nan))).all()
     # Off-cloud positions (a swath sample 5 cm above a plane) get the plane's normal; NaN rows NaN.
     plane, nrm, inner = plane_points(rng, 20, 60, n=20000)
     q = plane[inner][:100] + 0.05 * nrm
@@ -255,6 +251,15 @@ def test_classified_las_ground_is_level_and_roofs_inclined(shared_data):
     assert np.median(variation[cls == 6]) < 0.02
     # High vegetation is not a surface: variation ~0.14, 20x the roofs'.
     assert np.median(variation[veg]) > 10 * np.median(variation[cls == 6])
+
+
+def test_point_cloud_is_used_in_world_coordinates(shared_data):
+    """A PointCloud with a local origin gives the normals of its world coordinates."""
+    cloud = read_point_cloud(shared_data / CLASSIFIED_LAS, origin="auto")
+    assert cloud.origin[0] > 2e6
+    world = cloud.xyz + cloud.origin
+    sel = np.arange(0, len(world), 50)
+    np.testing.assert_array_equal(estimate_normals(cloud, world[sel]), estimate_normals(world, world[sel]))
 
 
 def test_autzen_laz_runs_on_map_coordinates(shared_data):

@@ -117,7 +117,9 @@ def _synthetic_swath():
             perp = rng.normal(size=50)
             perp -= (perp @ unit[m]) * unit[m]
             perp /= np.linalg.norm(perp)
-            if c < 4:  # small angles well inside every threshold
+            if c == 0:  # near-identical spectra (chord formula)
+                a = rng.uniform(0.0, 0.004)
+            elif c < 4:  # small angles well inside every threshold
                 a = rng.uniform(0.0, 0.05)
             elif c == 4:  # just inside this material's threshold
                 a = thresholds[m] - 1e-4
@@ -152,10 +154,10 @@ def test_classify_synthetic_known_labels():
     assert int(res.counts.sum()) + res.n_masked + res.n_unlabelled == 72
     np.testing.assert_array_equal(np.isnan(res.best_angle_rad), np.isnan(angle))
     ok = ~np.isnan(angle)
-    # float32 cosines: error about 3e-7 / angle above 0.0141 rad, chord formula below
+    # float32 cosines: error below 8e-7 / angle above 0.005 rad, chord formula below
     err = np.abs(res.best_angle_rad[ok] - angle[ok])
-    assert (err <= 1e-6 / np.maximum(angle[ok], 0.0141) + 2e-7).all()
-    assert err[angle[ok] < 0.0141].max() < 2e-7
+    assert (err <= 1e-6 / np.maximum(angle[ok], 0.005) + 2e-7).all()
+    assert (angle[ok] < 0.005).sum() >= 9 and err[angle[ok] < 0.005].max() < 2e-7
     np.testing.assert_array_equal(res.thresholds_rad, thresholds)
     # streamed: never more than 4 rows read at once
     assert max(r1 - r0 for r0, r1 in cube.reads) == 4
@@ -278,10 +280,13 @@ def test_classify_gamsberg_file_matches_spectral_python(gamsberg, shared_data):
     assert np.abs(best - 0.0224).min() > 1e-4
     np.testing.assert_array_equal(res.labels, want)
     err = np.abs(res.best_angle_rad - best)
-    assert (err <= 1e-6 / np.maximum(best, 0.0141) + 2e-7).all()
-    assert best.min() < 0.0141 and err[best < 0.0141].max() < 2e-7  # chord formula there
+    assert (err <= 1e-6 / np.maximum(best, 0.005) + 2e-7).all() and err.max() < 2e-4
     assert res.counts.tolist() == np.bincount(want.ravel(), minlength=4)[1:].tolist()
     assert res.counts.sum() == 210
+    # a pixel as its own reference reads ~0 (chord formula), not the ~5e-4 of float32 arccos
+    own = reference_from_pixels(cube, 12, 6, 0, bands)
+    res = classify(cube, own[None, :], 0.05, bands=bands)
+    assert res.best_angle_rad[12, 6] < 2e-7 and res.labels[12, 6] == 1
 
 
 @pytest.mark.parametrize("thresholds, message", [

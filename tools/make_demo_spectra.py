@@ -76,6 +76,28 @@ def build(data_dir: Path) -> dict[str, Spectrum]:
     return out
 
 
+def display_colors(spectra: dict[str, Spectrum]) -> str:
+    """CSV text ``spectrum,red,green,blue``: sRGB 0-1 of each spectrum under D65 (CIE 1931 2
+    degree observer, colour-science), the spectrum extended below 440 nm with its first value.
+    Shipped so that the generator does not import colour-science (seconds) at every run."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # colour warns that matplotlib is absent
+        import colour
+
+        rows = ["spectrum,red,green,blue"]
+        for stem, s in spectra.items():
+            sd = colour.SpectralDistribution(dict(zip(s.wavelengths_nm.tolist(),
+                                                      s.reflectance.tolist())))
+            sd = sd.copy().align(colour.SpectralShape(380, 780, 5),
+                                 extrapolator_kwargs={"method": "Constant"})
+            xyz = colour.sd_to_XYZ(sd, illuminant=colour.SDS_ILLUMINANTS["D65"]) / 100.0
+            rgb = np.clip(colour.XYZ_to_sRGB(xyz), 0.0, 1.0)
+            rows.append(f"{stem}," + ",".join(f"{c:.4f}" for c in rgb))
+    return "\n".join(rows) + "\n"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
@@ -96,6 +118,15 @@ def main(argv=None) -> int:
         else:
             write_csv_spectrum(target, s)
             print(f"wrote {target.relative_to(ROOT)}  <- {s.name}")
+    colours = display_colors(spectra)
+    target = args.out / "display_colors.csv"
+    if args.check:
+        same = target.read_text(encoding="utf-8") == colours
+        print(f"{'ok  ' if same else 'DIFF'} {target.name}")
+        bad += not same
+    else:
+        target.write_text(colours, encoding="utf-8")
+        print(f"wrote {target.relative_to(ROOT)}")
     return 1 if bad else 0
 
 

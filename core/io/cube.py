@@ -5,6 +5,14 @@ Every cube is presented as (lines, samples, bands) = (rows, cols, bands) whateve
 interleave on disk. ``read_rows``/``iter_row_chunks``/``read_pixels`` return float32 in
 physical units: ``raw / scale + offset``, with ``ignore_value`` (compared on the raw value)
 and non-finite raw values kept as NaN. Only the rows and bands asked for are read.
+
+Row reads of file-backed cubes (ENVI, uncompressed GeoTIFF) use positioned reads
+(``os.preadv``) on a file handle the cube keeps open, into a buffer that ``iter_row_chunks``
+reuses from chunk to chunk, instead of slicing the memory map: pages of a memory map that
+have been touched stay in the process's resident set until the kernel reclaims them, so a
+pass over a multi-gigabyte swath through the map makes peak RSS grow with the swath, while
+pages read with ``pread`` live in the page cache only. ``read_pixels`` (few pixels) and
+``raw`` still use the memory map.
 """
 
 from __future__ import annotations
@@ -19,7 +27,8 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["SpectralCube", "ArrayCube", "open_cube", "atomic_output", "GEOTIFF_SUFFIXES"]
+__all__ = ["SpectralCube", "ArrayCube", "open_cube", "atomic_output", "GEOTIFF_SUFFIXES",
+           "ReadBuffer", "pread_rows"]
 
 GEOTIFF_SUFFIXES = (".tif", ".tiff", ".gtif")
 
@@ -54,6 +63,8 @@ class SpectralCube:
     raw : numpy.memmap or None
         The data in disk layout (bsq (B, L, S), bil (L, B, S), bip (L, S, B)); None when the
         file cannot be memory-mapped (compressed or scattered GeoTIFF segments).
+
+    A file-backed subclass calls :meth:`_open_positioned` so that row reads bypass ``raw``.
     """
 
     path: Path
@@ -71,9 +82,33 @@ class SpectralCube:
     transform = None
     band_names: list[str] | None = None
     raw: np.ndarray | None = None
+    # positioned-read source (see _open_positioned); None: rows are sliced from ``raw``
+    _fh = None
+    _data_file: Path | None = None
+    _data_offset: int = 0
+    _disk_dtype: np.dtype | None = None
 
     def __init__(self):
         self.metadata: dict = {}
+
+    def _open_positioned(self, data_file, offset: int, disk_dtype) -> None:
+        """Read rows with ``os.preadv`` from ``data_file``, whose image data starts at byte
+        ``offset`` in the layout ``self.interleave`` with elements ``disk_dtype`` (with its
+        byte order). The file stays open until :meth:`close`.
+
+        Raises
+        ------
+        InputError
+            If the file cannot be opened.
+        """
+        data_file = Path(data_file)
+        try:
+            self._fh = open(data_file, "rb", buffering=0)
+        except OSError as exc:
+            raise InputError(data_file, f"cannot read: {exc.strerror or exc}") from None
+        self._data_file = data_file
+        self._data_offset = int(offset)
+        self._disk_dtype = np.dtype(disk_dtype)
 
     # -- shape -------------------------------------------------------------------------
     @property
@@ -128,12 +163,26 @@ class SpectralCube:
             raise IndexError(f"rows [{row0}, {row1}) outside [0, {self.lines})")
         return row0, row1
 
-    def _raw_rows(self, row0: int, row1: int, sel, idx) -> np.ndarray:
-        """Raw values (rows, samples, nb) in disk dtype. Subclasses override."""
+    def _raw_rows(self, row0: int, row1: int, sel, idx, buffer: "ReadBuffer | None" = None
+                  ) -> np.ndarray:
+        """Raw values (rows, samples, nb) in disk dtype. Subclasses override.
+
+        With a positioned-read source the values are read with ``os.preadv`` into
+        ``buffer`` (reused by the caller across calls; a fresh one when None), else sliced
+        from ``raw``. The result may be a view of ``buffer``: convert it before the next call.
+        """
+        if self._fh is not None:
+            return pread_rows(self._fh.fileno(), self._data_offset, self._disk_dtype,
+                              self.interleave, self.shape, row0, row1, sel, idx,
+                              buffer=buffer, path=self._data_file)
+        if self.raw is None:
+            raise ValueError(f"{self.path}: the cube is closed")
         return _layout_rows(self.raw, self.interleave, row0, row1, sel)
 
     def _raw_pixels(self, rows: np.ndarray, cols: np.ndarray, sel, idx) -> np.ndarray:
         """Raw values (N, nb). Subclasses without a memmap override."""
+        if self.raw is None:
+            raise ValueError(f"{self.path}: the cube is closed")
         return _layout_pixels(self.raw, self.interleave, rows, cols, idx)
 
     def _physical(self, raw: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -167,7 +216,9 @@ class SpectralCube:
         """Yield ``(row0, block)`` for consecutive row blocks of ``rows_per_chunk`` rows.
 
         ``row0``/``row1`` (extension) restrict the rows iterated over. Memory per step is
-        one block, whatever the number of lines.
+        one block, whatever the number of lines: file-backed cubes read each block with
+        positioned reads into one raw buffer reused for every block (each yielded float32
+        block is a new array the caller may keep).
         """
         n = int(rows_per_chunk)
         if n < 1:
@@ -175,9 +226,14 @@ class SpectralCube:
         stop = self.lines if row1 is None else int(row1)
         self._check_rows(row0, stop)
         sel, idx = self._band_sel(bands)
+        buffer = ReadBuffer() if self._fh is not None else None
         for r in range(int(row0), stop, n):
             r1 = min(r + n, stop)
-            yield r, self._physical(self._raw_rows(r, r1, sel, idx), idx)
+            if buffer is None:
+                raw = self._raw_rows(r, r1, sel, idx)
+            else:
+                raw = self._raw_rows(r, r1, sel, idx, buffer=buffer)
+            yield r, self._physical(raw, idx)
 
     def read_pixels(self, rows, cols, bands=None) -> np.ndarray:
         """Spectra of pixels ``(rows[i], cols[i])`` as float32 (N, nb) in physical units."""
@@ -200,6 +256,9 @@ class SpectralCube:
     # -- resources ---------------------------------------------------------------------
     def close(self) -> None:
         """Release the memory map / file handle (the cube is unusable afterwards)."""
+        fh, self._fh = self._fh, None
+        if fh is not None:
+            fh.close()
         raw = self.raw
         self.raw = None
         mm = getattr(raw, "_mmap", None)
@@ -223,6 +282,159 @@ def _layout_rows(raw: np.ndarray, interleave: str, row0: int, row1: int, sel) ->
     if interleave == "bil":  # (L, B, S)
         return raw[row0:row1, sel, :].transpose(0, 2, 1)
     return raw[row0:row1, :, sel]  # bip (L, S, B)
+
+
+class ReadBuffer:
+    """A byte buffer that grows to the largest read asked of it and is then reused, so a
+    stream of equal chunks allocates (and faults in) its raw buffer once."""
+
+    def __init__(self):
+        self._bytes = np.empty(0, np.uint8)
+
+    def take(self, nbytes: int) -> np.ndarray:
+        """A uint8 array of ``nbytes`` (a view of the buffer; its content is undefined)."""
+        if self._bytes.size < nbytes:
+            self._bytes = np.empty(nbytes, np.uint8)
+        return self._bytes[:nbytes]
+
+
+# A positioned read costs about as much as copying this many bytes from the page cache
+# (a syscall of a few microseconds): BIL band subsets are read band run by band run only
+# when that saves more than the extra calls cost.
+_READ_CALL_BYTES = 16 << 10
+# Linux accepts at most this many buffers in one preadv call (IOV_MAX).
+_IOV_MAX = 1024
+
+
+def _runs(idx: np.ndarray, contiguous: bool = True,
+          max_len: int | None = None) -> list[tuple[int, int, int]]:
+    """Split a band index list into runs of consecutive bands, as (k0, k1, band0) with
+    ``idx[k0:k1] == band0 + arange(k1 - k0)``; ``contiguous=False`` gives one run per band,
+    ``max_len`` splits longer runs."""
+    if idx.size == 0:
+        return []
+    if contiguous:
+        breaks = np.flatnonzero(np.diff(idx) != 1) + 1
+    else:
+        breaks = np.arange(1, idx.size)
+    starts = np.concatenate(([0], breaks))
+    stops = np.concatenate((breaks, [idx.size]))
+    runs = []
+    for k0, k1 in zip(starts.tolist(), stops.tolist()):
+        step = (k1 - k0) if max_len is None else max_len
+        for j in range(k0, k1, step):
+            runs.append((j, min(j + step, k1), int(idx[k0]) + (j - k0)))
+    return runs
+
+
+def _pread_segments(fd: int, buf: np.ndarray, segments, path) -> None:
+    """Fill parts of ``buf`` (uint8) from the file with ``os.preadv``.
+
+    ``segments`` yields ``(file_offset, pieces)``: the contiguous file range starting at
+    ``file_offset`` is scattered, in order, into the ``(buf_offset, length)`` pieces of the
+    buffer (at most ``_IOV_MAX``). Short reads are continued.
+    """
+    mv = memoryview(buf)
+    for off, pieces in segments:
+        views = [mv[at:at + n] for at, n in pieces]
+        total = sum(n for _, n in pieces)
+        done = 0
+        while True:
+            got = os.preadv(fd, views, off + done)
+            done += got
+            if done >= total:
+                break
+            if got == 0:
+                raise InputError(path, f"data file ends at byte {off + done}, before the "
+                                       f"end of the {total}-byte block at {off} "
+                                       "(was it truncated?)")
+            while got >= len(views[0]):  # drop the buffers filled, trim the partial one
+                got -= len(views.pop(0))
+            views[0] = views[0][got:]
+
+
+def pread_rows(fd: int, offset: int, dtype, interleave: str, shape, row0: int, row1: int,
+               sel, idx: np.ndarray, buffer: ReadBuffer | None = None,
+               path=None) -> np.ndarray:
+    """Rows ``[row0, row1)`` of a raw cube file as (rows, samples, nb), with positioned reads.
+
+    Parameters
+    ----------
+    fd : int
+        An open file descriptor of the data file.
+    offset : int
+        Byte offset of the image data in the file (ENVI ``header offset``).
+    dtype : numpy.dtype
+        Element type on disk, with its byte order.
+    interleave : {"bsq", "bil", "bip"}
+        Layout on disk: bsq (B, L, S), bil (L, B, S), bip (L, S, B).
+    shape : (lines, samples, bands)
+    row0, row1 : int
+        Half-open row range (checked by the caller).
+    sel, idx
+        The band selection as ``SpectralCube._band_sel`` returns it: ``idx`` the band
+        indices (any order, repeats allowed), ``sel`` the same as a slice, or ``idx``.
+    buffer : ReadBuffer, optional
+        Where the bytes go (reused across calls); a fresh buffer when None.
+    path : optional
+        The file named in the error if the file turns out shorter than its header says.
+
+    Returns
+    -------
+    ndarray
+        Disk dtype, a view of the buffer with the same shape **and memory order** as the
+        memory-map slice ``raw[...sel...]`` it replaces (numpy puts a fancy-indexed band axis
+        first in memory; consumers such as ``sam`` pick their BLAS layout from it).
+
+    Notes
+    -----
+    BIL and BIP: the row range is one contiguous byte range (one read); the bands are then
+    taken out of it, except that a BIL subset of few bands is read run of consecutive bands
+    by run, row by row, when that moves fewer bytes (see ``_READ_CALL_BYTES``). BSQ: one read
+    per selected band (its rows are contiguous); runs of consecutive bands become one read
+    when every row is asked for.
+    """
+    dtype = np.dtype(dtype)
+    lines, samples, bands = (int(v) for v in shape)
+    isz = dtype.itemsize
+    n = int(row1) - int(row0)
+    nb = int(idx.size)
+    buffer = buffer if buffer is not None else ReadBuffer()
+    line_bytes = samples * isz  # one band of one row
+    row_bytes = bands * line_bytes
+    if interleave == "bsq":
+        plane = n * line_bytes  # one band's rows in the buffer
+        buf = buffer.take(nb * plane)
+        _pread_segments(fd, buf, [
+            (offset + (b0 * lines + row0) * line_bytes, [(k0 * plane, (k1 - k0) * plane)])
+            for k0, k1, b0 in _runs(idx, contiguous=(n == lines))], path)
+        return buf.view(dtype).reshape(nb, n, samples).transpose(1, 2, 0)
+    if interleave not in ("bil", "bip"):
+        raise ValueError(f"unknown interleave {interleave!r}")
+    runs = _runs(idx, max_len=_IOV_MAX)
+    by_runs = (interleave == "bil" and n > 0
+               and nb * line_bytes + len(runs) * _READ_CALL_BYTES < row_bytes)
+    if not by_runs:
+        buf = buffer.take(n * row_bytes)
+        _pread_segments(fd, buf, [(offset + row0 * row_bytes, [(0, buf.size)])], path)
+        if interleave == "bip":
+            return buf.view(dtype).reshape(n, samples, bands)[:, :, sel]
+        return buf.view(dtype).reshape(n, bands, samples)[:, sel, :].transpose(0, 2, 1)
+    buf = buffer.take(n * nb * line_bytes)
+    band_first = not isinstance(sel, slice)  # the memory order raw[rows, idx, :] has
+    segments = []
+    for i in range(n):
+        file_row = offset + (row0 + i) * row_bytes
+        for k0, k1, b0 in runs:
+            if band_first:  # (nb, rows, samples): one buffer per band of the run
+                pieces = [((k * n + i) * line_bytes, line_bytes) for k in range(k0, k1)]
+            else:  # (rows, nb, samples): the run is contiguous in the buffer too
+                pieces = [((i * nb + k0) * line_bytes, (k1 - k0) * line_bytes)]
+            segments.append((file_row + b0 * line_bytes, pieces))
+    _pread_segments(fd, buf, segments, path)
+    if band_first:
+        return buf.view(dtype).reshape(nb, n, samples).transpose(1, 2, 0)
+    return buf.view(dtype).reshape(n, nb, samples).transpose(0, 2, 1)
 
 
 def _layout_pixels(raw: np.ndarray, interleave: str, rows, cols, idx) -> np.ndarray:

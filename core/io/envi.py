@@ -11,6 +11,7 @@ here so that only the rows and bands asked for are ever read.
 
 from __future__ import annotations
 
+import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +21,7 @@ import numpy as np
 
 from ..errors import InputError
 from . import georef
-from .cube import SpectralCube, atomic_output
+from .cube import ReadBuffer, SpectralCube, atomic_output, pread_rows
 
 __all__ = [
     "EnviHeader",
@@ -370,8 +371,13 @@ def memmap_data(header: EnviHeader, data_path: Path) -> np.memmap:
 
 
 class EnviCube(SpectralCube):
-    """A memory-mapped ENVI cube (see :class:`cube.SpectralCube`). ``header`` is the
-    :class:`EnviHeader`, ``data_path`` the binary file."""
+    """A lazily read ENVI cube (see :class:`cube.SpectralCube`). ``header`` is the
+    :class:`EnviHeader`, ``data_path`` the binary file.
+
+    Rows (``read_rows``, ``iter_row_chunks``) are read with positioned reads on a file
+    handle the cube keeps open, so streaming a swath does not grow the resident set;
+    ``read_pixels`` and ``raw`` use the memory map.
+    """
 
     def __init__(self, header: EnviHeader, data_path: Path, path: Path | None = None):
         super().__init__()
@@ -406,6 +412,7 @@ class EnviCube(SpectralCube):
             "fields": header.fields,
         }
         self.raw = memmap_data(header, data_path)
+        self._open_positioned(data_path, header.header_offset, header.dtype)
 
 
 def open_envi(path) -> EnviCube:
@@ -616,9 +623,30 @@ def _per_band(values, nb: int, name: str, kind=float) -> list:
     return [kind(x) for x in v]
 
 
+def _pwrite_all(fd: int, data: np.ndarray, offset: int) -> None:
+    """Write a C-contiguous array's bytes at ``offset`` (continuing short writes)."""
+    mv = memoryview(data.reshape(-1).view(np.uint8))
+    done = 0
+    while done < mv.nbytes:
+        done += os.pwrite(fd, mv[done:], offset + done)
+
+
+def _write_bsq_rows(fd: int, band_first: np.ndarray, row0: int, lines: int) -> None:
+    """Write a (bands, rows, samples) block of a BSQ file with ``lines`` lines at ``row0``:
+    one positioned write per band (its rows are contiguous in the band's plane)."""
+    nb, n, samples = band_first.shape
+    line_bytes = samples * band_first.dtype.itemsize
+    for b in range(nb):
+        _pwrite_all(fd, band_first[b], (b * lines + row0) * line_bytes)
+
+
 def _write_data(tmp: Path, chunks: Iterable[np.ndarray], disk: np.dtype, interleave: str,
                 lines: int | None, physical: bool, rsf, ignore) -> tuple[int, int, int]:
-    """Stream chunks to ``tmp`` in the requested interleave; return (lines, samples, bands)."""
+    """Stream chunks to ``tmp`` in the requested interleave; return (lines, samples, bands).
+
+    Everything is written with file writes (BSQ: positioned writes per band), never through a
+    writable memory map, whose dirty pages would stay in the resident set.
+    """
     it = iter(chunks)
     first = next(it, None)
     if first is None:
@@ -633,16 +661,17 @@ def _write_data(tmp: Path, chunks: Iterable[np.ndarray], disk: np.dtype, interle
             yield b
 
     if interleave == "bsq" and lines is not None:
-        # band-sequential needs the total lines up front: fill a pre-sized memory map
-        mm = np.memmap(tmp, dtype=disk, mode="w+", shape=(B, lines, S))
-        r = 0
-        for b in blocks():
-            if r + b.shape[0] > lines:
-                raise ValueError(f"more than lines={lines} rows in the chunks")
-            mm[:, r:r + b.shape[0], :] = _encode(b, disk, physical, rsf, ignore).transpose(2, 0, 1)
-            r += b.shape[0]
-        mm.flush()
-        del mm
+        # band-sequential needs the total lines up front: size the file, write band by band
+        with open(tmp, "wb") as fh:
+            fd = fh.fileno()
+            os.ftruncate(fd, B * lines * S * disk.itemsize)
+            r = 0
+            for b in blocks():
+                if r + b.shape[0] > lines:
+                    raise ValueError(f"more than lines={lines} rows in the chunks")
+                enc = _encode(b, disk, physical, rsf, ignore)
+                _write_bsq_rows(fd, np.ascontiguousarray(enc.transpose(2, 0, 1)), r, lines)
+                r += b.shape[0]
         if r != lines:
             raise ValueError(f"chunks have {r} rows, lines={lines}")
         return lines, S, B
@@ -654,20 +683,25 @@ def _write_data(tmp: Path, chunks: Iterable[np.ndarray], disk: np.dtype, interle
             for b in blocks():
                 enc = _encode(b, disk, physical, rsf, ignore)
                 if interleave == "bip":
-                    fh.write(np.ascontiguousarray(enc).tobytes())
+                    fh.write(memoryview(np.ascontiguousarray(enc).reshape(-1).view(np.uint8)))
                 else:  # bil, also the scratch layout for bsq of unknown length
-                    fh.write(np.ascontiguousarray(enc.transpose(0, 2, 1)).tobytes())
+                    fh.write(memoryview(np.ascontiguousarray(enc.transpose(0, 2, 1))
+                                        .reshape(-1).view(np.uint8)))
                 n += b.shape[0]
         if lines is not None and n != lines:
             raise ValueError(f"chunks have {n} rows, lines={lines}")
         if interleave == "bsq":
-            src = np.memmap(target, dtype=disk, mode="r", shape=(n, B, S))
-            dst = np.memmap(tmp, dtype=disk, mode="w+", shape=(B, n, S))
             step = max(1, (16 << 20) // max(1, B * S * disk.itemsize))
-            for r in range(0, n, step):
-                dst[:, r:r + step, :] = src[r:r + step].transpose(1, 0, 2)
-            dst.flush()
-            del src, dst
+            buffer = ReadBuffer()
+            every = np.arange(B)
+            with open(target, "rb", buffering=0) as src, open(tmp, "wb") as dst:
+                fd = dst.fileno()
+                os.ftruncate(fd, B * n * S * disk.itemsize)
+                for r in range(0, n, step):
+                    r1 = min(r + step, n)
+                    rows = pread_rows(src.fileno(), 0, disk, "bil", (n, S, B), r, r1,
+                                      slice(None), every, buffer=buffer, path=target)
+                    _write_bsq_rows(fd, np.ascontiguousarray(rows.transpose(2, 0, 1)), r, n)
     finally:
         if target != tmp:
             target.unlink(missing_ok=True)

@@ -11,7 +11,9 @@
   PixelIsPoint rasters are shifted by half a pixel to the corner convention, as GDAL does.
 * Nodata from GDAL_NODATA (tag 42113).
 * Reading: when the image is uncompressed and its strips are contiguous, tifffile's
-  memory map is used (``raw`` is set). Otherwise (compressed, tiled, or strips out of order)
+  memory map is kept as ``raw`` (and used by ``read_pixels``) while rows are read with
+  positioned reads from the file at the offset of that map (see ``cube.pread_rows``), so a
+  row stream does not grow the resident set. Otherwise (compressed, tiled, or strips out of order)
   only the strips/tiles that cover the requested rows (and, for planar-separate files, only
   the requested band planes) are read and decoded with tifffile; ``raw`` is None.
 """
@@ -144,12 +146,18 @@ class GeoTiffCube(SpectralCube):
 
         if page.is_memmappable:
             mm = tifffile.memmap(str(self.path), page=0, mode="r")
+            data_offset, disk_dtype = int(mm.offset), mm.dtype  # dtype with the file's byte order
             if mm.ndim == 2:
                 mm = mm.reshape(mm.shape[0], mm.shape[1], 1)
             self.raw = mm
             self.storage = "memmap"
             tif.close()
             self._tif = None
+            L, S, B = self.shape
+            layout = {"bip": (L, S, B), "bsq": (B, L, S)}[self.interleave]
+            if mm.shape == layout:
+                # one contiguous block in disk layout: rows are read with positioned reads
+                self._open_positioned(self.path, data_offset, disk_dtype)
         else:
             self.raw = None
             kind = "tiles" if page.is_tiled else "strips"
@@ -239,9 +247,9 @@ class GeoTiffCube(SpectralCube):
         return t
 
     # -- reading ---------------------------------------------------------------------------
-    def _raw_rows(self, row0, row1, sel, idx):
-        if self.raw is not None:
-            return super()._raw_rows(row0, row1, sel, idx)
+    def _raw_rows(self, row0, row1, sel, idx, buffer=None):
+        if self.raw is not None or self._fh is not None:
+            return super()._raw_rows(row0, row1, sel, idx, buffer=buffer)
         if row1 == row0:
             return np.empty((0, self.samples, idx.size), self.dtype)
         return self._read_segments(row0, row1, idx)

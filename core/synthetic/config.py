@@ -17,7 +17,7 @@ SIZES = ("tiny", "demo", "paper")
 # Along-track length of the repeated layout block and number of blocks per size. The paper's
 # swaths are 640 x ~10,000 px (Table 1: 5,000-136,000 samples per material).
 _SIZE_FIELDS = {
-    "tiny": dict(block_length_m=16.0, blocks=1, point_spacing_m=0.1),
+    "tiny": dict(block_length_m=20.0, blocks=1, point_spacing_m=0.1),
     "demo": dict(block_length_m=48.0, blocks=1, point_spacing_m=0.1),
     "paper": dict(block_length_m=50.0, blocks=20, point_spacing_m=0.15),
 }
@@ -134,7 +134,7 @@ class SurveyConfig:
     @property
     def wavelengths_nm(self) -> np.ndarray:
         lo, hi = self.band_range_nm
-        return np.linspace(lo, hi, self.bands)
+        return np.round(np.linspace(lo, hi, self.bands), 4)
 
     @property
     def fwhm_array_nm(self) -> np.ndarray:

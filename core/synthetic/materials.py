@@ -45,24 +45,24 @@ class MaterialSpec:
 
 MATERIALS: tuple[MaterialSpec, ...] = (
     MaterialSpec(RED_TILE, "red roof tile", "red_roof_tile.csv", "red clay tile 1",
-                 "Berlin urban gradient library", 0.07, "RPV",
+                 "Berlin urban gradient library", 0.06, "RPV",
                  dict(k=0.88, theta_hg=-0.08, rho_c=0.75)),
     MaterialSpec(CERAMIC, "ceramic tile", "ceramic_tile.csv", "white roof material (unknown) 3",
-                 "Berlin urban gradient library", 0.09, "DiffuseGGX",
+                 "Berlin urban gradient library", 0.07, "DiffuseGGX",
                  dict(roughness=0.55, specular_f0=0.04, metallic=0.0)),
     MaterialSpec(PAVEMENT, "grey pavement", "grey_pavement.csv", "asphalt 4",
-                 "Berlin urban gradient library", 0.07, "Lambertian", {}),
+                 "Berlin urban gradient library", 0.08, "Lambertian", {}),
     MaterialSpec(TURF, "artificial grass", "artificial_grass.csv", "artificial turf 1",
-                 "Berlin urban gradient library", 0.10, "RPV",
+                 "Berlin urban gradient library", 0.08, "RPV",
                  dict(k=0.80, theta_hg=0.08, rho_c=0.9)),
     MaterialSpec(METAL, "metal roof", "metal_roof.csv", "zinc",
-                 "Berlin urban gradient library", 0.08, "DiffuseGGX",
-                 dict(roughness=0.45, specular_f0=0.04, metallic=1.0)),
+                 "Berlin urban gradient library", 0.10, "DiffuseGGX",
+                 dict(roughness=0.6, specular_f0=0.04, metallic=1.0)),
     MaterialSpec(VEGETATION, "vegetation", "vegetation.csv", "deciduous tree 1",
                  "Berlin urban gradient library", 0.10, "RPV",
                  dict(k=0.70, theta_hg=-0.18, rho_c=0.45)),
     MaterialSpec(GRANITE, "granite", "granite.csv", "12_03_12_1_N7_swartberg_quartzite",
-                 "Gamsberg field library", 0.07, "RPV",
+                 "Gamsberg field library", 0.06, "RPV",
                  dict(k=0.95, theta_hg=-0.04, rho_c=0.9)),
     MaterialSpec(GRASS, "grass", "grass.csv", "grass (extensively manicured)",
                  "Berlin urban gradient library", 0.08, "RPV",
@@ -77,6 +77,7 @@ class Material:
     spec: MaterialSpec
     albedo: np.ndarray            # (B,) at the sensor bands
     model: BrdfModel
+    probe: BrdfModel              # the same model with albedo (0, 1): f = f0 + (f1 - f0) albedo
     reference_nm: np.ndarray      # the shipped 1 nm spectrum (for speclib.sli)
     reference: np.ndarray
     display_color: tuple[float, float, float]   # sRGB 0-1
@@ -96,6 +97,18 @@ class Material:
     @property
     def asprs_class(self) -> int:
         return _ASPRS[self.spec.label]
+
+    def brdf(self, w_i, w_o, n, scale=None) -> np.ndarray:
+        """``scale * f(w_i, w_o, n)`` (N, B) float32, from the albedo-0 and albedo-1 probe
+        (every model is affine in its albedo), costing one scalar evaluation per sample."""
+        f = self.probe.evaluate(w_i, w_o, n)
+        c0, c1 = f[:, 0], f[:, 1] - f[:, 0]
+        if scale is not None:
+            c0, c1 = c0 * scale, c1 * scale
+        out = np.multiply(c1.astype(np.float32)[:, None], self.albedo.astype(np.float32)[None, :])
+        if np.any(c0):
+            out += c0.astype(np.float32)[:, None]
+        return out
 
     def sky_reflectance(self, theta_o_deg: np.ndarray) -> np.ndarray:
         """Hemispherical-directional reflectance (N, B) under a uniform sky, seen from
@@ -118,24 +131,15 @@ def gaussian_resample(src_nm: np.ndarray, src: np.ndarray, centres_nm: np.ndarra
     return w @ np.asarray(src, dtype=np.float64)
 
 
-def srgb_of(wavelengths_nm: np.ndarray, reflectance: np.ndarray) -> tuple[float, float, float]:
-    """Rough true colour: CIE 1931 2-degree XYZ under D65 (colour-science), to sRGB.
+def display_colors() -> dict[str, tuple[float, float, float]]:
+    """sRGB 0-1 of each shipped spectrum (``display_colors.csv``: CIE 1931 2-degree XYZ under
+    D65 by colour-science, computed by tools/make_demo_spectra.py), keyed by CSV file name."""
+    import csv
 
-    The spectrum is extended below 440 nm with its first value (constant extrapolation).
-    """
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # colour warns about matplotlib being absent
-        import colour
-
-        sd = colour.SpectralDistribution(dict(zip(np.asarray(wavelengths_nm).tolist(),
-                                                  np.asarray(reflectance).tolist())))
-        sd = sd.copy().align(colour.SpectralShape(380, 780, 5),
-                             extrapolator_kwargs={"method": "Constant"})
-        xyz = colour.sd_to_XYZ(sd, illuminant=colour.SDS_ILLUMINANTS["D65"]) / 100.0
-        rgb = np.clip(colour.XYZ_to_sRGB(xyz), 0.0, 1.0)
-    return tuple(round(float(c), 4) for c in rgb)
+    with open(SPECTRA_DIR / "display_colors.csv", newline="", encoding="utf-8") as fh:
+        return {row["spectrum"] + ".csv": (float(row["red"]), float(row["green"]),
+                                           float(row["blue"]))
+                for row in csv.DictReader(fh)}
 
 
 def _make_model(spec: MaterialSpec, albedo) -> BrdfModel:
@@ -146,21 +150,22 @@ def _make_model(spec: MaterialSpec, albedo) -> BrdfModel:
 def load_materials(wavelengths_nm: np.ndarray, fwhm_nm: np.ndarray) -> tuple[Material, ...]:
     """The eight materials resampled to a sensor's bands."""
     out = []
-    theta = np.arange(0.0, 90.0, 1.0)
+    colours = display_colors()
+    theta = np.arange(0.0, 90.0, 2.0)
     for spec in MATERIALS:
         s = read_csv_spectrum(SPECTRA_DIR / spec.csv, name=spec.library_name)
         albedo = gaussian_resample(s.wavelengths_nm, s.reflectance, np.asarray(wavelengths_nm),
                                    np.asarray(fwhm_nm))
         # every model is affine in its albedo: evaluate once for albedo 0 and 1
         probe = _make_model(spec, [0.0, 1.0])
-        rho = np.array([_dhr(probe, t, n_mu=96, n_phi=96) for t in theta])
-        out.append(Material(spec=spec, albedo=albedo, model=_make_model(spec, albedo),
+        rho = _dhr(probe, theta, n_mu=64, n_phi=96)
+        out.append(Material(spec=spec, albedo=albedo, model=_make_model(spec, albedo), probe=probe,
                             reference_nm=s.wavelengths_nm, reference=s.reflectance,
-                            display_color=srgb_of(s.wavelengths_nm, s.reflectance),
+                            display_color=colours[spec.csv],
                             sky_theta_deg=theta, sky_c0=rho[:, 0], sky_c1=rho[:, 1] - rho[:, 0]))
     return tuple(out)
 
 
 __all__ = ["MATERIALS", "MaterialSpec", "Material", "load_materials", "gaussian_resample",
-           "srgb_of", "RED_TILE", "CERAMIC", "PAVEMENT", "TURF", "METAL", "VEGETATION",
+           "display_colors", "RED_TILE", "CERAMIC", "PAVEMENT", "TURF", "METAL", "VEGETATION",
            "GRANITE", "GRASS"]

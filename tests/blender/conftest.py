@@ -7,8 +7,15 @@ extension from the source tree (the editable ``spectral_brdf`` package) and unre
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import bpy
 import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+PLATFORMS = ("linux-x64", "windows-x64", "macos-x64", "macos-arm64")
 
 
 @pytest.fixture(autouse=True)
@@ -72,3 +79,18 @@ def cli_id_is_registered():
         return f'duplicate command "{command_id}"' in err
 
     return probe
+
+
+@pytest.fixture(scope="session")
+def extension_zips() -> dict[str, Path]:
+    """The per-platform zips, freshly built from the working tree by tools/build_extension.py.
+
+    The build reuses the wheels already in wheels/ (tools/run_tests.sh downloads them first), so
+    it takes about two seconds; it always rebuilds so the zips match the sources under test.
+    """
+    proc = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "build_extension.py")],
+                          capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    zips = {p: REPO_ROOT / "dist" / f"spectral_brdf-0.1.0-{p.replace('-', '_')}.zip" for p in PLATFORMS}
+    assert all(path.is_file() for path in zips.values())
+    return zips

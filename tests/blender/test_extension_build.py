@@ -32,11 +32,8 @@ SYSCONFIG_PLATFORM = {"linux-x64": "linux-x86_64", "windows-x64": "win-amd64",
 
 
 @pytest.fixture(scope="module")
-def zips() -> dict[str, Path]:
-    proc = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "build_extension.py")],
-                          capture_output=True, text=True, timeout=1800)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    return {p: REPO_ROOT / "dist" / f"spectral_brdf-0.1.0-{p.replace('-', '_')}.zip" for p in PLATFORMS}
+def zips(extension_zips) -> dict[str, Path]:
+    return extension_zips
 
 
 def _zip_manifest(path: Path) -> dict:

@@ -107,6 +107,12 @@ INSTALL_SCRIPT = textwrap.dedent(
     out["srgb_white"] = [float(v) for v in colour.XYZ_to_sRGB(colour.xy_to_XYZ(colour.CCS_ILLUMINANTS[
         "CIE 1931 2 Degree Standard Observer"]["D65"]))]
 
+    # The whole synthetic generator, run by the installed operator on the bundled wheels.
+    demo_dir = os.path.join(work, "demo")
+    out["demo"] = sorted(bpy.ops.spectral_brdf.generate_demo(directory=demo_dir, size="tiny"))
+    out["demo_survey"] = os.path.isfile(os.path.join(demo_dir, "survey.toml"))
+    out["core_from_extension"] = sys.modules[module + ".core.synthetic.generate"].__file__.startswith(user_dir)
+
     bpy.ops.preferences.addon_disable(module=module)
     out["after_disable_operator"] = hasattr(bpy.types, "SPECTRAL_BRDF_OT_generate_demo")
     out["after_disable_cli_registered"] = cli_registered()
@@ -116,14 +122,8 @@ INSTALL_SCRIPT = textwrap.dedent(
 
 
 @pytest.fixture(scope="module")
-def linux_zip() -> Path:
-    """The freshly built linux-x64 package (the build reuses downloaded wheels, ~2 s)."""
-    proc = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "build_extension.py")],
-                          capture_output=True, text=True, timeout=1800)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    path = REPO_ROOT / "dist" / "spectral_brdf-0.1.0-linux_x64.zip"
-    assert path.is_file()
-    return path
+def linux_zip(extension_zips) -> Path:
+    return extension_zips["linux-x64"]
 
 
 # (interpreter, expected Blender series, CPython tag, numpy major.minor prefix)
@@ -191,3 +191,9 @@ def test_bundled_wheels_work_with_blenders_numpy(installed):
     assert installed["tiff_roundtrip_equal"]
     # D65 white is sRGB (1, 1, 1) within the 4-decimal rounding of the primaries.
     assert installed["srgb_white"] == pytest.approx([1.0, 1.0, 1.0], abs=2e-3)
+
+
+def test_installed_operator_generates_the_demo_survey(installed):
+    assert installed["demo"] == ["FINISHED"]
+    assert installed["demo_survey"]
+    assert installed["core_from_extension"]

@@ -10,11 +10,16 @@ from __future__ import annotations
 
 import bpy
 
+from . import blender_properties
 from .operators import demo
 from .panels import main as main_panel
 
 CLASSES: tuple[type, ...] = (
+    # property groups (blender_properties.py)
+    *blender_properties.CLASSES,
+    # operators
     demo.SPECTRAL_BRDF_OT_generate_demo,
+    # panels
     main_panel.SPECTRAL_BRDF_PT_main,
 )
 
@@ -48,6 +53,7 @@ def cli_command(argv: list[str]) -> int:
 def register() -> None:
     global _cli_handle
     _register_classes()
+    blender_properties.register_pointers()
     # bpy.utils.register_cli_command exists since Blender 4.2, the oldest the manifest allows.
     _cli_handle = bpy.utils.register_cli_command(CLI_COMMAND, cli_command)
 
@@ -57,4 +63,5 @@ def unregister() -> None:
     if _cli_handle is not None:
         bpy.utils.unregister_cli_command(_cli_handle)
         _cli_handle = None
+    blender_properties.unregister_pointers()
     _unregister_classes()

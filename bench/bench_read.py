@@ -10,9 +10,13 @@ child process (so that its peak RSS is its own) and prints the time and the peak
                 the disk, nothing else);
 (b) memmap:     the previous ``iter_row_chunks``: memory-map slices converted to float32;
 (c) madvise:    (b), then ``madvise(MADV_DONTNEED)`` on the pages of each chunk once converted;
-(d) pread:      the current ``iter_row_chunks`` (positioned reads into a reused buffer,
-                converted to float32);
-(e) pread-raw:  (d) without the float32 conversion (the I/O part of (d)).
+(d) pread:      the current ``iter_row_chunks`` (positioned reads of 512 KiB pieces into a
+                reused buffer, each converted to float32 while it is in the CPU cache);
+(e) pread-raw:  positioned reads of whole chunks into a reused buffer, not converted (the
+                I/O part of (d)).
+
+The header is the usual sensor one: reflectance scale factor 10000 and a data ignore value
+(one sample per line), so (b)-(d) cast, mask and scale every value.
 
 Passes are interleaved over ``--repeat`` rounds after the write (which leaves the file in the
 page cache when memory allows: the figures are page-cache bandwidth, not disk bandwidth); the
@@ -28,7 +32,6 @@ import argparse
 import json
 import mmap
 import os
-import resource
 import statistics
 import subprocess
 import sys
@@ -39,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 SAMPLES, BANDS = 640, 200
+IGNORE = 65535
 MODES = ("raw", "memmap", "madvise", "pread", "pread-raw")
 
 
@@ -51,22 +55,41 @@ def _hwm_kb() -> int:
 
 
 def swath(lines: int, rows: int = 64):
-    """uint16 (rows, 640, 200) blocks of a smooth pattern (cheap to make, not constant)."""
+    """uint16 (rows, 640, 200) blocks of a smooth pattern (cheap to make, not constant);
+    the first sample of every line is the no-data value."""
     base = ((np.arange(SAMPLES)[:, None] * 3 + np.arange(BANDS)[None, :] * 11) % 4096
             ).astype(np.uint16)
     for r0 in range(0, lines, rows):
         shift = ((np.arange(r0, min(r0 + rows, lines)) * 7) % 4096).astype(np.uint16)
-        yield (base[None] + shift[:, None, None]) & np.uint16(4095)
+        block = (base[None] + shift[:, None, None]) & np.uint16(4095)
+        block[:, 0, :] = IGNORE
+        yield block
 
 
 def child(mode: str, hdr: str, rows: int) -> dict:
-    """One pass over the cube in this process; returns seconds and RSS figures."""
-    from spectral_brdf.core.io.cube import ReadBuffer, _layout_rows, open_cube
+    """One pass over the cube in this process; returns seconds and peak-RSS figures (VmHWM:
+    ``ru_maxrss`` would also count the parent's resident set copied at fork)."""
+    from spectral_brdf.core.io.cube import ReadBuffer, _layout_rows, open_cube, pread_rows
 
     cube = open_cube(hdr)
     nbytes = cube.data_path.stat().st_size
+    lines = cube.lines
     sel, idx = cube._band_sel(None)
     row_bytes = cube.samples * cube.bands * cube.dtype.itemsize
+
+    def memmap_chunks(release: bool):
+        """The previous iter_row_chunks: memory-map slices, converted; optionally the
+        chunk's pages are dropped from the resident set once converted."""
+        mm = cube.raw._mmap  # the mmap object under the np.memmap (header offset 0 here)
+        page = mmap.PAGESIZE
+        for r in range(0, lines, rows):
+            r1 = min(r + rows, lines)
+            block = cube._physical(_layout_rows(cube.raw, cube.interleave, r, r1, sel), idx)
+            if release:
+                first = (r * row_bytes) // page * page
+                mm.madvise(mmap.MADV_DONTNEED, first, r1 * row_bytes - first)
+            yield r, block
+
     start_kb = _hwm_kb()
     t0 = time.perf_counter()
     if mode == "raw":
@@ -77,28 +100,22 @@ def child(mode: str, hdr: str, rows: int) -> dict:
         finally:
             os.close(fd)
     elif mode in ("memmap", "madvise"):
-        mm = cube.raw._mmap  # the mmap object under the np.memmap (header offset 0 here)
-        page = mmap.PAGESIZE
-        for r in range(0, cube.lines, rows):
-            r1 = min(r + rows, cube.lines)
-            cube._physical(_layout_rows(cube.raw, cube.interleave, r, r1, sel), idx)
-            if mode == "madvise":
-                first = (r * row_bytes) // page * page
-                mm.madvise(mmap.MADV_DONTNEED, first, r1 * row_bytes - first)
+        for _ in memmap_chunks(mode == "madvise"):  # a consumer holds the previous block
+            pass
     elif mode == "pread":
         for _ in cube.iter_row_chunks(rows):
             pass
     elif mode == "pread-raw":
         buf = ReadBuffer()
-        for r in range(0, cube.lines, rows):
-            cube._raw_rows(r, min(r + rows, cube.lines), sel, idx, buffer=buf)
+        for r in range(0, lines, rows):
+            pread_rows(cube._fh.fileno(), 0, cube.dtype, cube.interleave, cube.shape, r,
+                       min(r + rows, lines), sel, idx, buffer=buf)
     else:
         raise ValueError(mode)
     seconds = time.perf_counter() - t0
+    peak_kb = _hwm_kb()
     cube.close()
-    maxrss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return dict(mode=mode, seconds=seconds, bytes=nbytes, start_kb=start_kb,
-                maxrss_kb=maxrss_kb)
+    return dict(mode=mode, seconds=seconds, bytes=nbytes, start_kb=start_kb, peak_kb=peak_kb)
 
 
 def run_child(mode: str, hdr: Path, rows: int) -> dict:
@@ -127,7 +144,8 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory(prefix="bench_read_", dir=args.dir) as tmp:
         hdr = Path(tmp) / "swath.hdr"
         t0 = time.perf_counter()
-        write_envi(hdr, swath(args.lines), interleave="bil", dtype=np.uint16, lines=args.lines)
+        write_envi(hdr, swath(args.lines), interleave="bil", dtype=np.uint16, lines=args.lines,
+                   reflectance_scale_factor=10000.0, data_ignore_value=IGNORE)
         size = hdr.with_suffix(".img").stat().st_size
         print(f"cube 640 x {args.lines} x 200 uint16 BIL, {size / 1e6:.0f} MB, written in "
               f"{time.perf_counter() - t0:.1f} s; {args.rows} rows per chunk "
@@ -142,8 +160,8 @@ def main(argv=None) -> None:
     print(f"{'pass':<10} {'MB/s':>8} {'x raw':>7} {'peak RSS MiB':>13} {'growth MiB':>11}")
     for m in MODES:
         t = statistics.median(r["seconds"] for r in results[m])
-        peak = max(r["maxrss_kb"] for r in results[m]) / 1024
-        growth = max(r["maxrss_kb"] - r["start_kb"] for r in results[m]) / 1024
+        peak = max(r["peak_kb"] for r in results[m]) / 1024
+        growth = max(r["peak_kb"] - r["start_kb"] for r in results[m]) / 1024
         print(f"{m:<10} {size / 1e6 / t:8.0f} {t / base:7.2f} {peak:13.0f} {growth:11.0f}")
 
 

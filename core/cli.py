@@ -34,7 +34,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     from .pipeline import run_survey_cli
 
-    return run_survey_cli(args.survey, args.out, overwrite=args.overwrite)
+    save_blend = (args.hooks or {}).get("save_blend")
+    if args.blend and save_blend is None:
+        raise InputError(args.blend, "--blend needs Blender: run it as 'blender --background "
+                         "--command spectral_brdf run SURVEY --out DIR --blend FILE'")
+    status = run_survey_cli(args.survey, args.out, overwrite=args.overwrite)
+    if status == EXIT_OK and args.blend:
+        save_blend(args.survey, args.out, args.blend)
+        print(f"scene saved to {args.blend}")
+    return status
 
 
 def build_parser(prog: str = "spectral-brdf") -> argparse.ArgumentParser:
@@ -61,17 +69,31 @@ def build_parser(prog: str = "spectral-brdf") -> argparse.ArgumentParser:
     p.add_argument("survey", help="survey description (survey.toml)")
     p.add_argument("--out", required=True, help="results folder (written atomically)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing results folder")
+    p.add_argument("--blend", metavar="FILE",
+                   help="also save a .blend with the imported survey and results (Blender only)")
     p.set_defaults(handler=_cmd_run)
     return parser
 
 
-def main(argv: list[str] | None = None, prog: str = "spectral-brdf") -> int:
-    """Run the command line; return the exit status (never raises for a user's mistake)."""
+def main(argv: list[str] | None = None, prog: str = "spectral-brdf", hooks: dict | None = None) -> int:
+    """Run the command line; return the exit status (never raises for a user's mistake).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments (default: ``sys.argv[1:]``).
+    prog : str
+        Program name in messages.
+    hooks : dict, optional
+        Host-specific callbacks; inside Blender ``{"save_blend": fn(survey, out, blend)}``
+        implements ``run --blend``. The console script has none.
+    """
     parser = build_parser(prog)
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse already printed its one-line usage error
         return int(exc.code or 0)
+    args.hooks = hooks
     try:
         return int(args.handler(args) or EXIT_OK)
     except InputError as err:

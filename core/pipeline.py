@@ -241,10 +241,72 @@ def _check_cube(swath, cube) -> None:
     if cube.transform is None:
         raise InputError(cube.path, "has no 'map info': the swath must be orthorectified and "
                          "georeferenced (north-up)")
-    if not cube.transform.is_north_up():
+    if not cube.transform.is_north_up:
         raise InputError(cube.path, "map info is rotated; only north-up swaths are supported")
     if cube.wavelengths_nm is None:
         raise InputError(cube.path, "has no 'wavelength' list; the pipeline needs band wavelengths")
+
+
+def swath_bands(survey: Survey, swath, cube) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Stage 1: the band indices a swath contributes (band range, bad bands), their
+    wavelengths and FWHM (nm)."""
+    where = f"{survey.path}: swath '{swath.name}'"
+    band_idx = bands_mod.band_subset(cube.wavelengths_nm, survey.brdf.band_range_nm,
+                                     _bad_bands(cube, survey.brdf.bad_bands),
+                                     source=f"{where}: brdf.band_range_nm")
+    wl = np.asarray(cube.wavelengths_nm, float)[band_idx]
+    fwhm = None if cube.fwhm_nm is None else np.asarray(cube.fwhm_nm, float)[band_idx]
+    return band_idx, wl, fwhm
+
+
+def segment_swath(survey: Survey, swath, cube, sources=None, *, rows_per_chunk: int = 64,
+                  progress=None):
+    """Stage 2 for one swath: SAM labels against the survey's materials.
+
+    Returns ``(SamResult, band_idx, wavelengths_nm)``; ``sources`` are the reference spectra
+    (computed from the survey when None).
+    """
+    if sources is None:
+        sources = _reference_sources(survey, {s.name: open_cube(s.path) for s in survey.swaths})
+    band_idx, wl, fwhm = swath_bands(survey, swath, cube)
+    refs = _references_on_bands(survey, sources, wl, fwhm)
+    seg = sam.classify(cube, refs, [m.threshold_rad for m in survey.materials], bands=band_idx,
+                       rows_per_chunk=rows_per_chunk, source=f"{survey.path}: swath '{swath.name}'",
+                       material_names=[m.name for m in survey.materials], progress=progress)
+    return seg, band_idx, wl
+
+
+def segment_survey(survey: Survey | str | Path, *, progress: ProgressFn | None = None,
+                   cancel: Callable[[], bool] | None = None, rows_per_chunk: int = 64) -> dict:
+    """Stage 2 for every swath (what the Blender *segment* operator shows): writes nothing.
+
+    Returns
+    -------
+    dict
+        swath name -> :class:`.sam.SamResult`.
+    """
+    if not isinstance(survey, Survey):
+        survey = load_survey(survey)
+    cubes = {s.name: open_cube(s.path) for s in survey.swaths}
+    for s in survey.swaths:
+        _check_cube(s, cubes[s.name])
+    sources = _reference_sources(survey, cubes)
+    total = sum(c.lines for c in cubes.values())
+    done = 0
+    out = {}
+    for swath in survey.swaths:
+        cube = cubes[swath.name]
+
+        def step(rows, lines, _done=done, _name=swath.name):
+            if cancel is not None and cancel():
+                raise Cancelled("cancelled")
+            if progress is not None:
+                progress((_done + rows) / total, f"{_name}: segmenting")
+
+        out[swath.name] = segment_swath(survey, swath, cube, sources,
+                                        rows_per_chunk=rows_per_chunk, progress=step)[0]
+        done += cube.lines
+    return out
 
 
 def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
@@ -342,11 +404,13 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         for swath in flight.swaths:
             cube = cubes[swath.name]
             where = f"{survey.path}: swath '{swath.name}'"
-            band_idx = bands_mod.band_subset(
-                cube.wavelengths_nm, brdf.band_range_nm,
-                _bad_bands(cube, brdf.bad_bands), source=f"{where}: brdf.band_range_nm")
-            wl = np.asarray(cube.wavelengths_nm, float)[band_idx]
-            fwhm = None if cube.fwhm_nm is None else np.asarray(cube.fwhm_nm, float)[band_idx]
+            base = rows_done / n_total_rows
+            share = cube.lines / n_total_rows
+            report(0.05 + 0.8 * base, f"{swath.name}: segmenting")
+            seg, band_idx, wl = segment_swath(
+                survey, swath, cube, sources, rows_per_chunk=opt.rows_per_chunk,
+                progress=lambda r, n: report(0.05 + 0.8 * (base + 0.3 * share * r / n),
+                                             f"{swath.name}: segmenting"))
             if wavelengths_used is None:
                 wavelengths_used = wl
                 states = _new_states(survey, grid, wl.size, scratch, truth is not None)
@@ -359,16 +423,6 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                                         (cloud_lo[0] + origin[0], cloud_lo[1] + origin[1],
                                          cloud_hi[0] + origin[0], cloud_hi[1] + origin[1]),
                                         min_fraction=0.05)
-            refs = _references_on_bands(survey, sources, wl, fwhm)
-
-            base = rows_done / n_total_rows
-            share = cube.lines / n_total_rows
-            report(0.05 + 0.8 * base, f"{swath.name}: segmenting")
-            seg = sam.classify(cube, refs, [m.threshold_rad for m in survey.materials],
-                               bands=band_idx, rows_per_chunk=opt.rows_per_chunk,
-                               source=where, material_names=[m.name for m in survey.materials],
-                               progress=lambda r, n: report(0.05 + 0.8 * (base + 0.3 * share * r / n),
-                                                            f"{swath.name}: segmenting"))
             writer.write_label_raster(swath.name, seg.labels, transform=cube.transform,
                                       class_names=[m.name for m in survey.materials],
                                       class_colors=[m.display_color for m in survey.materials]

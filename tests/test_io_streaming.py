@@ -77,7 +77,7 @@ def _same(got, want):
 
 @pytest.mark.parametrize("interleave", ["bsq", "bil", "bip"])
 @pytest.mark.parametrize("byte_order", [0, 1])
-def test_rows_equal_memmap_and_truth_every_dtype(tmp_path, interleave, byte_order):
+def test_rows_equal_memmap_and_truth_every_dtype(tmp_path, interleave, byte_order, monkeypatch):
     rng = np.random.default_rng(11)
     for dt in DTYPES:
         a = _cube_values(dt, rng)
@@ -101,9 +101,11 @@ def test_rows_equal_memmap_and_truth_every_dtype(tmp_path, interleave, byte_orde
                 for r0, block in got:
                     _same(block, _memmap_read(cube, r0, min(r0 + rows, L), bands))
                 assert np.array_equal(np.concatenate([b for _, b in got]), want, equal_nan=True)
-            _same(cube.read_rows(4, 17, bands), _memmap_read(cube, 4, 17, bands))
-            _same(cube.read_rows(0, L, bands), _memmap_read(cube, 0, L, bands))
-            assert cube.read_rows(6, 6, bands).shape == (0, S, idx.size)
+            for piece_bytes in (1, 100, 1 << 19):  # one row (BSQ: band) a piece, a few, all
+                monkeypatch.setattr(cube_mod, "_PIECE_BYTES", piece_bytes)
+                _same(cube.read_rows(4, 17, bands), _memmap_read(cube, 4, 17, bands))
+                _same(cube.read_rows(0, L, bands), _memmap_read(cube, 0, L, bands))
+                assert cube.read_rows(6, 6, bands).shape == (0, S, idx.size)
         cube.close()
 
 
@@ -133,6 +135,28 @@ def test_rows_equal_spectral_python_with_gain_offset(tmp_path, interleave):
         assert np.allclose(got, ref * gain[idx] + (np.arange(B)[idx] - 5), rtol=1e-6, atol=1e-3)
 
 
+def test_ignore_mask_in_raw_dtype_equals_numpy_comparison():
+    """The ignore-value mask compared in the disk dtype equals numpy's own ``raw == value``
+    (which casts the integers to float first) for values in and out of the dtype's range."""
+    for dt in (np.uint8, np.int16, ">u2", np.int32, ">u4", np.float32, ">f8", np.int64,
+               np.complex64):
+        dt = np.dtype(dt)
+        if dt.kind in "ui":
+            info = np.iinfo(dt)
+            raw = np.array([info.min, info.min + 1, 0, 1, 255, 9999, info.max - 1, info.max]
+                           ).astype(dt)
+        else:
+            raw = np.array([-9999.1, -9999.0, 0.0, 1.5, 1e20, 65535.0, np.inf, np.nan],
+                           np.float64).astype(dt)
+        for ign in (-9999.1, -9999.0, -1.0, 0.0, 1.0, 1.5, 255.0, 9999.0, 65535.0, 1e20,
+                    float(2 ** 31), float(2 ** 31 - 1), float(2 ** 32 - 1), -float(2 ** 31),
+                    float("inf"), -float("inf")):
+            mask = cube_mod._ignore_mask(raw, ign)
+            want = raw == ign
+            assert np.array_equal(np.zeros(raw.shape, bool) if mask is None else mask, want), \
+                (dt, ign)
+
+
 class _CountingPreadv:
     def __init__(self):
         self.calls = 0
@@ -153,6 +177,7 @@ def test_read_plan_counts_positioned_reads(tmp_path, monkeypatch):
              for il in ("bsq", "bil", "bip")}
     counter = _CountingPreadv()
     monkeypatch.setattr(os, "preadv", counter)
+    monkeypatch.setattr(cube_mod, "_PIECE_BYTES", 1 << 40)  # the plan of one whole chunk
 
     def reads(il, bands, row0=2, row1=10, rows=None):
         counter.calls = 0
@@ -176,6 +201,12 @@ def test_read_plan_counts_positioned_reads(tmp_path, monkeypatch):
     assert reads("bsq", thin, row0=0, row1=12) == 2  # full planes: runs are contiguous
     assert reads("bsq", None, row0=0, row1=12) == 1
     assert reads("bip", None, rows=3) == 3  # 8 rows in chunks of 3
+    # pieces of about _PIECE_BYTES (512 KiB) are read and converted at a time
+    monkeypatch.setattr(cube_mod, "_PIECE_BYTES", 512 << 10)
+    assert reads("bip", None) == 4 and reads("bil", None) == 4  # 2 rows of 256 kB a piece
+    assert reads("bil", thin) == 8 * 2  # 10 bands: 25.6 kB a row, all 8 rows in one piece
+    assert reads("bsq", None) == 200  # 51 bands of 8 rows a piece, a read per band
+    assert reads("bsq", None, row0=0, row1=12) == 6  # full planes: 34 bands a piece
     # the two BIL plans agree value for value and in memory order
     for bands in (thin, slice(3, 6), [7, 1, 1, 150], slice(10, 190, 45)):
         for cost in (0, 1 << 40):  # every subset by runs / every subset as whole rows

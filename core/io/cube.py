@@ -187,14 +187,63 @@ class SpectralCube:
 
     def _physical(self, raw: np.ndarray, idx: np.ndarray) -> np.ndarray:
         out = raw.astype(self.out_dtype)  # always a copy, native byte order
+        self._to_physical(raw, idx, out)
+        return out
+
+    def _to_physical(self, raw: np.ndarray, idx: np.ndarray, out: np.ndarray) -> None:
+        """Turn ``out`` (raw values already cast to ``out_dtype``) into physical units in
+        place: ignore value (compared on ``raw``) -> NaN, ``/ scale``, ``+ offset``."""
         if self.ignore_value is not None and not np.isnan(self.ignore_value):
-            out[raw == self.ignore_value] = np.nan
+            mask = _ignore_mask(raw, self.ignore_value)
+            if mask is not None:
+                np.copyto(out, np.nan, where=mask)
         scale = self.scale[idx] if np.ndim(self.scale) else self.scale
         offset = self.offset[idx] if np.ndim(self.offset) else self.offset
         if np.any(np.asarray(scale) != 1.0):
             out /= np.asarray(scale, dtype=np.float32)
         if np.any(np.asarray(offset) != 0.0):
             out += np.asarray(offset, dtype=np.float32)
+
+    def _read_physical(self, row0: int, row1: int, sel, idx, buffer: "ReadBuffer") -> np.ndarray:
+        """Positioned reads converted to physical units piece by piece.
+
+        The result has the shape and memory order of ``_physical(_raw_rows(...))`` (and the
+        same values), but the rows (BIL, BIP) or bands (BSQ) are read and converted in
+        pieces of about ``_PIECE_BYTES`` of raw data: the raw bytes and their float32
+        values then stay in the CPU cache through the cast, the ignore-value mask and the
+        scaling, instead of making one pass through memory each, and the raw buffer is one
+        piece, not one chunk.
+        """
+        n, nb = row1 - row0, idx.size
+        ns, il = self.samples, self.interleave
+        # memory order of the memory-map slice it replaces (a fancy-indexed band axis first)
+        if il == "bsq" or (il in ("bil", "bip") and not isinstance(sel, slice)):
+            out = np.empty((nb, n, ns), self.out_dtype).transpose(1, 2, 0)
+        elif il == "bil":
+            out = np.empty((n, nb, ns), self.out_dtype).transpose(0, 2, 1)
+        else:
+            out = np.empty((n, ns, nb), self.out_dtype)
+        if out.size == 0:
+            return out
+        isz = self._disk_dtype.itemsize
+        if il == "bsq":  # pieces of bands, every row of the chunk
+            step = max(1, _PIECE_BYTES // (n * ns * isz))
+            for k in range(0, nb, step):
+                part = idx[k:k + step]
+                raw = self._raw_rows(row0, row1, part, part, buffer=buffer)
+                o = out[:, :, k:k + step]
+                np.copyto(o, raw, casting="unsafe")
+                self._to_physical(raw, part, o)
+            return out
+        per_row = ns * isz * (nb if il == "bil" and _bil_by_runs(idx, ns * isz, self.bands)
+                              else self.bands)  # bytes read per row
+        step = max(1, _PIECE_BYTES // per_row)  # pieces of rows
+        for r in range(row0, row1, step):
+            r1 = min(r + step, row1)
+            raw = self._raw_rows(r, r1, sel, idx, buffer=buffer)
+            o = out[r - row0:r1 - row0]
+            np.copyto(o, raw, casting="unsafe")
+            self._to_physical(raw, idx, o)
         return out
 
     def read_rows(self, row0: int, row1: int, bands=None) -> np.ndarray:
@@ -209,6 +258,8 @@ class SpectralCube:
         """
         row0, row1 = self._check_rows(row0, row1)
         sel, idx = self._band_sel(bands)
+        if self._fh is not None:
+            return self._read_physical(row0, row1, sel, idx, ReadBuffer())
         return self._physical(self._raw_rows(row0, row1, sel, idx), idx)
 
     def iter_row_chunks(self, rows_per_chunk: int, bands=None, row0: int = 0,
@@ -217,8 +268,8 @@ class SpectralCube:
 
         ``row0``/``row1`` (extension) restrict the rows iterated over. Memory per step is
         one block, whatever the number of lines: file-backed cubes read each block with
-        positioned reads into one raw buffer reused for every block (each yielded float32
-        block is a new array the caller may keep).
+        positioned reads, piece by piece, into one small raw buffer reused for every block
+        (each yielded float32 block is a new array the caller may keep).
         """
         n = int(rows_per_chunk)
         if n < 1:
@@ -230,10 +281,9 @@ class SpectralCube:
         for r in range(int(row0), stop, n):
             r1 = min(r + n, stop)
             if buffer is None:
-                raw = self._raw_rows(r, r1, sel, idx)
+                yield r, self._physical(self._raw_rows(r, r1, sel, idx), idx)
             else:
-                raw = self._raw_rows(r, r1, sel, idx, buffer=buffer)
-            yield r, self._physical(raw, idx)
+                yield r, self._read_physical(r, r1, sel, idx, buffer)
 
     def read_pixels(self, rows, cols, bands=None) -> np.ndarray:
         """Spectra of pixels ``(rows[i], cols[i])`` as float32 (N, nb) in physical units."""
@@ -275,6 +325,21 @@ class SpectralCube:
         self.close()
 
 
+def _ignore_mask(raw: np.ndarray, ignore: float) -> np.ndarray | None:
+    """``raw == ignore`` (None when no value can match), compared in the raw dtype when that
+    gives the same answer: numpy would otherwise cast every integer to float first."""
+    dt = raw.dtype
+    if dt.kind in "ui" and dt.itemsize <= 4:
+        # exact in the float numpy compares in; equal only to an integer in the dtype's range
+        info = np.iinfo(dt)
+        if not (np.isfinite(ignore) and ignore == int(ignore) and info.min <= ignore <= info.max):
+            return None
+        return raw == dt.type(int(ignore))
+    if dt.kind == "f":  # numpy compares a float array with a Python float in the array's type
+        return raw == dt.type(ignore)
+    return raw == ignore
+
+
 def _layout_rows(raw: np.ndarray, interleave: str, row0: int, row1: int, sel) -> np.ndarray:
     """Rows of a disk-layout array as (rows, samples, nb); only those rows/bands are touched."""
     if interleave == "bsq":  # (B, L, S): one band plane slice per band
@@ -298,6 +363,9 @@ class ReadBuffer:
         return self._bytes[:nbytes]
 
 
+# Raw bytes read and converted at a time by the streaming path: with their float32 values
+# they fit in a core's L2 cache (typically 1-2 MB).
+_PIECE_BYTES = 512 << 10
 # A positioned read costs about as much as copying this many bytes from the page cache
 # (a syscall of a few microseconds): BIL band subsets are read band run by band run only
 # when that saves more than the extra calls cost.
@@ -325,6 +393,13 @@ def _runs(idx: np.ndarray, contiguous: bool = True,
         for j in range(k0, k1, step):
             runs.append((j, min(j + step, k1), int(idx[k0]) + (j - k0)))
     return runs
+
+
+def _bil_by_runs(idx: np.ndarray, line_bytes: int, bands: int, runs=None) -> bool:
+    """Whether a BIL band subset is cheaper read run of bands by run, row by row, than as
+    whole rows: each read costs ``_READ_CALL_BYTES`` on top of the bytes it moves."""
+    runs = _runs(idx, max_len=_IOV_MAX) if runs is None else runs
+    return idx.size * line_bytes + len(runs) * _READ_CALL_BYTES < bands * line_bytes
 
 
 def _pread_segments(fd: int, buf: np.ndarray, segments, path) -> None:
@@ -412,8 +487,7 @@ def pread_rows(fd: int, offset: int, dtype, interleave: str, shape, row0: int, r
     if interleave not in ("bil", "bip"):
         raise ValueError(f"unknown interleave {interleave!r}")
     runs = _runs(idx, max_len=_IOV_MAX)
-    by_runs = (interleave == "bil" and n > 0
-               and nb * line_bytes + len(runs) * _READ_CALL_BYTES < row_bytes)
+    by_runs = interleave == "bil" and n > 0 and _bil_by_runs(idx, line_bytes, bands, runs)
     if not by_runs:
         buf = buffer.take(n * row_bytes)
         _pread_segments(fd, buf, [(offset + row0 * row_bytes, [(0, buf.size)])], path)

@@ -1,0 +1,140 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The add-on's data in a .blend: scene settings, the material list, per-object tags.
+
+Everything is a ``bpy.props`` property group, so it is saved with the file and takes part in
+undo. Nothing here holds cube data: a swath object keeps its file path and a JSON summary of
+its header; the cube stays on disk.
+
+Large projected coordinates: Blender float properties are 32-bit, so the scene's local origin
+is stored as *integer metres* (``origin_m``); world = local + origin everywhere (the core reads
+point clouds with ``origin="auto"``, the floor of the minimum to 1 m, which is an integer).
+"""
+
+from __future__ import annotations
+
+import json
+
+import bpy
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty,
+                       FloatVectorProperty, IntProperty, IntVectorProperty, PointerProperty,
+                       StringProperty)
+
+REFERENCE_KINDS = (
+    ("LIBRARY", "Library", "A named spectrum of an ENVI spectral library (.sli)"),
+    ("CSV", "CSV", "A two-column CSV spectrum (wavelength_nm, reflectance)"),
+    ("SWATH", "Swath pixel", "The mean of swath pixels around a row and column"),
+)
+
+OBJECT_KINDS = (
+    ("NONE", "None", "Not an object of the add-on"),
+    ("POINT_CLOUD", "Point cloud", "The survey's photogrammetric point cloud"),
+    ("SWATH", "Swath", "An orthorectified hyperspectral swath (the cube stays on disk)"),
+    ("SUN", "Sun", "The sun of a flight"),
+    ("FLIGHT_LINE", "Flight line", "A sensor flight line at flight altitude"),
+    ("PREVIEW", "Preview", "A material preview object"),
+)
+
+
+class SPECTRAL_BRDF_PG_material(bpy.types.PropertyGroup):
+    """One material to segment and measure (a ``[[material]]`` of the survey)."""
+
+    # ``name`` (the material's name) is the PropertyGroup's built-in name property.
+    display_color: FloatVectorProperty(
+        name="Colour", subtype="COLOR", size=3, min=0.0, max=1.0, default=(0.8, 0.8, 0.8),
+        description="Colour of this material in label maps and point displays")
+    threshold_rad: FloatProperty(
+        name="Threshold", subtype="ANGLE", unit="ROTATION", min=1e-4, max=1.5707963267948966,
+        default=0.1, description="Largest spectral angle of a match (Spectral Angle Mapper)")
+    reference_kind: EnumProperty(name="Reference", items=REFERENCE_KINDS, default="LIBRARY")
+    library_path: StringProperty(name="Library", subtype="FILE_PATH")
+    spectrum: StringProperty(name="Spectrum", description="Spectrum name in the library")
+    csv_path: StringProperty(name="CSV", subtype="FILE_PATH")
+    swath: StringProperty(name="Swath", description="Swath name of a pixel reference")
+    row: IntProperty(name="Row", min=0, description="0-based raster row of a pixel reference")
+    col: IntProperty(name="Column", min=0, description="0-based raster column")
+    radius_px: IntProperty(name="Radius", min=0, default=1, description="Pixels around it")
+    samples_segmented: IntProperty(name="Segmented", min=0, description="Pixels SAM labelled")
+    samples_used: IntProperty(name="Used", min=0, description="Samples in the BRDF grid")
+
+
+class SPECTRAL_BRDF_PG_scene(bpy.types.PropertyGroup):
+    """``scene.spectral_brdf``: the survey, the pipeline settings and the last results."""
+
+    survey_path: StringProperty(name="Survey", subtype="FILE_PATH",
+                                description="The survey.toml this scene was imported from")
+    origin_m: IntVectorProperty(
+        name="Local origin", size=3, default=(0, 0, 0),
+        description="World (map) coordinates of the scene origin, whole metres")
+    origin_set: BoolProperty(name="Origin set", default=False,
+                             description="The local origin has been fixed by a first import")
+
+    materials: CollectionProperty(type=SPECTRAL_BRDF_PG_material)
+    active_material_index: IntProperty(name="Active material", default=0)
+
+    # Segmentation
+    band_min_nm: FloatProperty(name="From", default=440.0, min=0.0, subtype="NONE",
+                               description="Shortest wavelength used, nm")
+    band_max_nm: FloatProperty(name="To", default=900.0, min=0.0,
+                               description="Longest wavelength used, nm")
+    auto_candidates: IntProperty(name="Candidates", default=6, min=1, max=32,
+                                 description="Automatic mode: most materials to propose")
+
+    # Geometry
+    knn: IntProperty(name="Neighbours (k)", default=30, min=3, max=500,
+                     description="Neighbours per normal (kNN PCA on the point cloud)")
+    show_normals_colour: BoolProperty(name="Colour by normal", default=False)
+
+    # BRDF grid
+    theta_i_edges_deg: StringProperty(name="Incident zenith edges", default="0, 20, 40, 60, 80",
+                                      description="Edges of the theta_i ranges, degrees")
+    theta_o_bins: IntProperty(name="Theta_o bins", default=16, min=1, max=90)
+    phi_o_bins: IntProperty(name="Phi_o bins", default=16, min=1, max=360)
+    report_band_nm: FloatProperty(name="Report band", default=661.0, min=0.0,
+                                  description="Band of the BRDF band maps (Figure 10), nm")
+
+    # Results
+    results_dir: StringProperty(name="Results", subtype="DIR_PATH",
+                                description="Folder of the last pipeline run")
+    summary_json: StringProperty(name="Summary", description="summary.json of the last run")
+
+    def origin(self) -> tuple[float, float, float]:
+        """The local origin as floats (world = local + origin)."""
+        return tuple(float(v) for v in self.origin_m)
+
+    def summary(self) -> dict:
+        """The last run's summary.json as a dict ({} when there is none)."""
+        try:
+            return json.loads(self.summary_json) if self.summary_json else {}
+        except ValueError:
+            return {}
+
+
+class SPECTRAL_BRDF_PG_object(bpy.types.PropertyGroup):
+    """``object.spectral_brdf``: what the object stands for and where its data lives."""
+
+    kind: EnumProperty(name="Kind", items=OBJECT_KINDS, default="NONE")
+    source_path: StringProperty(name="Source", subtype="FILE_PATH",
+                                description="The file this object was imported from")
+    name_in_survey: StringProperty(name="Survey name", description="Swath or flight name")
+    metadata_json: StringProperty(name="Metadata",
+                                  description="JSON: dimensions, bands, map transform, ...")
+
+    def metadata(self) -> dict:
+        try:
+            return json.loads(self.metadata_json) if self.metadata_json else {}
+        except ValueError:
+            return {}
+
+
+CLASSES = (SPECTRAL_BRDF_PG_material, SPECTRAL_BRDF_PG_scene, SPECTRAL_BRDF_PG_object)
+
+
+def register_pointers() -> None:
+    """Attach the groups to Scene and Object (after the classes are registered)."""
+    bpy.types.Scene.spectral_brdf = PointerProperty(type=SPECTRAL_BRDF_PG_scene)
+    bpy.types.Object.spectral_brdf = PointerProperty(type=SPECTRAL_BRDF_PG_object)
+
+
+def unregister_pointers() -> None:
+    del bpy.types.Object.spectral_brdf
+    del bpy.types.Scene.spectral_brdf

@@ -242,24 +242,49 @@ def test_map_transform_puts_each_roof_where_the_cloud_has_it(noisy):
 
 
 def test_shadows_fall_on_the_side_away_from_the_sun(noisy):
+    """Walk from each pixel over the truth height raster: a cast-shadow pixel has something
+    above the ray toward the sun (and nothing toward the opposite side, usually); a sunlit
+    pixel has nothing above it toward the sun."""
     truth = _truth(noisy)
-    d = np.array(truth["sun"]["vector"][:2])
-    d /= np.linalg.norm(d)
-    tan_e = np.tan(np.radians(truth["sun"]["elevation_deg"]))
+    sun = np.array(truth["sun"]["vector"])
+    d = sun[:2] / np.linalg.norm(sun[:2])
+    tan_e = sun[2] / np.linalg.norm(sun[:2])
+    s = np.arange(0.05, 12.0, 0.05)
+    rng = np.random.default_rng(1)
+
+    def blocked(cube, height, rows, cols, direction, tol):
+        x, y = cube.transform.pixel_to_map(cols + 0.5, rows + 0.5)
+        px = x[:, None] + s[None, :] * direction[0]
+        py = y[:, None] + s[None, :] * direction[1]
+        c, r = cube.transform.map_to_pixel(px, py)
+        c, r = np.floor(c).astype(int), np.floor(r).astype(int)
+        inside = (c >= 0) & (c < cube.samples) & (r >= 0) & (r < cube.lines)
+        h = np.where(inside, height[np.clip(r, 0, cube.lines - 1), np.clip(c, 0, cube.samples - 1)],
+                     -np.inf)
+        ray = height[rows, cols][:, None] + s[None, :] * tan_e
+        needed = ray < height.max()  # beyond that the ray is above everything
+        return np.any(h > ray + tol, axis=1), np.all(inside | ~needed, axis=1)
+
     for name in SWATHS:
         cube, geo = _read(noisy / "truth" / f"{name}_geometry.hdr")
-        x, y = _pixel_centres(cube)
-        cast = (geo[..., 5] == 0.0) & (geo[..., 1] > 0.0)   # facing the sun, yet unlit
-        assert cast.sum() > 500
-        for b in truth["scene"]["buildings"]:
-            c = np.array(b["centre_en_m"])
-            reach = 0.5 * np.hypot(b["length_m"], b["width_m"]) + (b["ridge_z_m"] - 449.0) / tan_e
-            near = cast & (np.hypot(x - c[0], y - c[1]) < reach)
-            if near.sum() < 100:
-                continue
-            along = (x[near] - c[0]) * d[0] + (y[near] - c[1]) * d[1]
-            assert np.mean(along) < -1.0          # shadows lie away from the sun
-            assert np.percentile(along, 95) < 1.0  # and hardly any on the sun's side
+        height = geo[..., 0].astype(np.float64)
+        cast = (geo[..., 5] == 0.0) & (geo[..., 1] > 0.0)  # facing the sun, yet unlit
+        lit = geo[..., 5] == 1.0
+        assert cast.sum() > 2000
+        # raster heights are cell samples: a lit pixel on a sloping facet may see the next
+        # cell up to slope x 10 cm higher, hence a 5 cm tolerance for lit pixels only
+        for mask, want_toward, tol in ((cast, True, 0.0), (lit, False, 0.05)):
+            rr, cc = np.nonzero(mask)
+            k = rng.choice(rr.size, size=min(3000, rr.size), replace=False)
+            toward, ok1 = blocked(cube, height, rr[k], cc[k], d, tol)
+            away, ok2 = blocked(cube, height, rr[k], cc[k], -d, tol)
+            ok = ok1 & ok2
+            assert ok.sum() > 500
+            if want_toward:
+                assert toward[ok].mean() > 0.97        # the occluder is on the sun's side
+                assert away[ok].mean() < 0.5 * toward[ok].mean()
+            else:
+                assert toward[ok].mean() < 0.01        # nothing between a lit pixel and sun
 
 
 def test_segmentable_with_spectral_python_sam(noisy):

@@ -12,6 +12,8 @@ import bpy
 
 from . import blender_properties
 from .operators import demo
+from .operators import pick, pipeline_ops
+from .operators import importers
 from .panels import main as main_panel
 
 CLASSES: tuple[type, ...] = (
@@ -19,8 +21,33 @@ CLASSES: tuple[type, ...] = (
     *blender_properties.CLASSES,
     # operators
     demo.SPECTRAL_BRDF_OT_generate_demo,
+    demo.SPECTRAL_BRDF_OT_load_demo,
+    pipeline_ops.SPECTRAL_BRDF_OT_material_add,
+    pipeline_ops.SPECTRAL_BRDF_OT_material_remove,
+    pipeline_ops.SPECTRAL_BRDF_OT_segment,
+    pipeline_ops.SPECTRAL_BRDF_OT_compute_normals,
+    pipeline_ops.SPECTRAL_BRDF_OT_show_normal_colours,
+    pipeline_ops.SPECTRAL_BRDF_OT_compute_brdf,
+    pipeline_ops.SPECTRAL_BRDF_OT_propose_materials,
+    pipeline_ops.SPECTRAL_BRDF_OT_open_report,
+    pick.SPECTRAL_BRDF_OT_pick_reference,
+    importers.SPECTRAL_BRDF_OT_import_point_cloud,
+    importers.SPECTRAL_BRDF_OT_import_swath,
+    importers.SPECTRAL_BRDF_OT_import_survey,
+    importers.SPECTRAL_BRDF_FH_point_cloud,
+    importers.SPECTRAL_BRDF_FH_swath,
+    importers.SPECTRAL_BRDF_FH_survey,
+    importers.SPECTRAL_BRDF_MT_import,
     # panels
+    main_panel.SPECTRAL_BRDF_UL_materials,
     main_panel.SPECTRAL_BRDF_PT_main,
+    main_panel.SPECTRAL_BRDF_PT_survey,
+    main_panel.SPECTRAL_BRDF_PT_materials,
+    main_panel.SPECTRAL_BRDF_PT_segmentation,
+    main_panel.SPECTRAL_BRDF_PT_geometry,
+    main_panel.SPECTRAL_BRDF_PT_brdf,
+    main_panel.SPECTRAL_BRDF_PT_shading,
+    main_panel.SPECTRAL_BRDF_PT_export,
 )
 
 CLI_COMMAND = "spectral_brdf"
@@ -46,8 +73,9 @@ def cli_command(argv: list[str]) -> int:
         The exit status: 0 on success, 2 for a user's mistake (one line on stderr).
     """
     from .core.cli import main
+    from .operators.batch import save_blend
 
-    return main(list(argv), prog=CLI_PROG)
+    return main(list(argv), prog=CLI_PROG, hooks={"save_blend": save_blend})
 
 
 def register() -> None:

@@ -7,6 +7,8 @@ import os
 
 import bpy
 
+from .pipeline_ops import Job, JobOperator, import_survey
+
 
 class SPECTRAL_BRDF_OT_generate_demo(bpy.types.Operator):
     """Write the synthetic ground-truth survey (point cloud, hyperspectral swaths, survey.toml)"""
@@ -53,3 +55,157 @@ class SPECTRAL_BRDF_OT_generate_demo(bpy.types.Operator):
             return {"CANCELLED"}
         self.report({"INFO"}, f"Demo survey ({self.size}) written to {outdir}")
         return {"FINISHED"}
+
+
+def demo_folder(size: str, seed: int, noise: bool, directory: str = "") -> str:
+    """Where *load_demo* writes a demo survey.
+
+    ``directory`` if given; else the extension's user folder (``demo/<size>-seed<seed>``) when
+    running as an installed extension, else the temporary folder.
+    """
+    leaf = f"{size}-seed{seed}" + ("" if noise else "-nonoise")
+    if directory:
+        return os.path.join(bpy.path.abspath(directory), leaf)
+    package = __package__.rpartition(".")[0]  # the extension package (bl_ext.<repo>.spectral_brdf)
+    if package.startswith("bl_ext."):
+        return bpy.utils.extension_path_user(package, path=os.path.join("demo", leaf), create=True)
+    import tempfile
+
+    return os.path.join(tempfile.gettempdir(), "spectral_brdf_demo", leaf)
+
+
+def demo_is_current(folder: str, config) -> bool:
+    """True if ``folder`` already holds the demo survey of exactly this configuration."""
+    import dataclasses
+    import json
+
+    from ..core.synthetic.generate import GENERATOR_VERSION
+
+    try:
+        with open(os.path.join(folder, "truth", "truth.json"), encoding="utf-8") as fh:
+            generator = json.load(fh)["generator"]
+    except (OSError, ValueError, KeyError):
+        return False
+    wanted = {k: (list(v) if isinstance(v, tuple) else v)
+              for k, v in dataclasses.asdict(config).items()}
+    return (os.path.isfile(os.path.join(folder, "survey.toml"))
+            and generator.get("version") == GENERATOR_VERSION
+            and generator.get("config") == wanted)
+
+
+def frame_survey(context) -> bool:
+    """Frame everything in each 3D Viewport of the screen; False when there is none."""
+    screen = getattr(context, "screen", None)
+    framed = False
+    for area in (screen.areas if screen is not None else ()):
+        if area.type != "VIEW_3D":
+            continue
+        region = next((r for r in area.regions if r.type == "WINDOW"), None)
+        if region is None:
+            continue
+        with context.temp_override(area=area, region=region):
+            bpy.ops.view3d.view_all(center=False)
+        framed = True
+    return framed
+
+
+def generate_atomically(folder: str, config, progress, cancel) -> str:
+    """Write the demo survey into a hidden sibling folder and rename it to ``folder`` at the
+    end, so a cancel (or a failure) leaves no half-written survey. Returns survey.toml's path.
+    """
+    import shutil
+    import tempfile
+
+    from ..core.errors import InputError
+    from ..core.pipeline import Cancelled
+    from ..core.synthetic.generate import generate_survey
+
+    if os.path.exists(folder):
+        if not os.path.isdir(folder):
+            raise InputError(folder, "is a file, not a folder for the demo survey")
+        if os.listdir(folder) and not os.path.isfile(os.path.join(folder, "survey.toml")):
+            raise InputError(folder, "exists and is not a demo survey folder; refusing to "
+                             "replace it, choose another folder")
+    parent = os.path.dirname(os.path.abspath(folder))
+    try:
+        os.makedirs(parent, exist_ok=True)
+        tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(folder)}.partial-", dir=parent)
+    except OSError as exc:
+        raise InputError(folder, f"cannot create the folder: {exc.strerror or exc}") from None
+    steps = [0]
+
+    def say(message):
+        if cancel():
+            raise Cancelled("cancelled")
+        steps[0] += 1
+        progress(min(0.95, 0.15 * steps[0]), message)
+
+    try:
+        generate_survey(tmp, config, progress=say)
+        if os.path.isdir(folder):
+            shutil.rmtree(folder)
+        os.replace(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return os.path.join(folder, "survey.toml")
+
+
+
+
+class SPECTRAL_BRDF_OT_load_demo(JobOperator, bpy.types.Operator):
+    """Generate the synthetic ground-truth survey (or reuse it) and import it into the scene.
+
+    Writes it into the extension's user folder (or a temporary folder), imports it with
+    Import Survey and frames it in the viewport. Esc cancels the generation
+    """
+
+    bl_idname = "spectral_brdf.load_demo"
+    bl_label = "Load Demo Survey"
+    bl_options = {"REGISTER", "UNDO"}
+    job_kind = "demo"
+
+    size: bpy.props.EnumProperty(
+        name="Size",
+        items=(("tiny", "Tiny", "A few seconds; the size the tests use"),
+               ("demo", "Demo", "The default demo survey")),
+        default="tiny")
+    seed: bpy.props.IntProperty(name="Seed", default=0, min=0, description="Random seed")
+    noise: bpy.props.BoolProperty(name="Noise", default=True,
+                                  description="Simulate sensor and point-cloud noise")
+    directory: bpy.props.StringProperty(
+        name="Folder", subtype="DIR_PATH", default="",
+        description="Parent folder of the demo survey; empty: the extension's user folder")
+    regenerate: bpy.props.BoolProperty(
+        name="Regenerate", default=False,
+        description="Write the survey again even if the folder already holds it")
+
+    @classmethod
+    def poll(cls, context):
+        if getattr(context.scene, "spectral_brdf", None) is None:
+            return False
+        if not hasattr(bpy.types, "SPECTRAL_BRDF_OT_import_survey"):
+            cls.poll_message_set("The survey importer is not available")
+            return False
+        return True
+
+    def make_job(self, context):
+        from ..core.synthetic.config import SurveyConfig
+
+        config = SurveyConfig.preset(self.size, seed=self.seed, noise=self.noise)
+        folder = demo_folder(self.size, self.seed, self.noise, self.directory)
+        reuse = not self.regenerate and demo_is_current(folder, config)
+        size = self.size
+
+        def work(progress, cancel):
+            if reuse:
+                return os.path.join(folder, "survey.toml")
+            return generate_atomically(folder, config, progress, cancel)
+
+        def finish(ctx, survey_path):
+            import_survey(survey_path)
+            frame_survey(ctx)
+            self.report({"INFO"}, f"Demo survey ({size}) loaded from {survey_path}")
+            return {"FINISHED"}
+
+        return Job(work, "Demo survey"), finish

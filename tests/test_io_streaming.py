@@ -86,7 +86,7 @@ def test_rows_equal_memmap_and_truth_every_dtype(tmp_path, interleave, byte_orde
                               byte_order=byte_order, reflectance_scale_factor=100.0,
                               data_ignore_value=ign)
         cube = open_cube(hdr)
-        assert cube._fh is not None
+        assert cube._fd is not None
         assert cube.dtype.itemsize == 1 or cube.dtype.isnative == (byte_order == 0)
         for bands in BAND_SELECTIONS:
             idx = cube.band_indices(bands)
@@ -214,6 +214,79 @@ def test_read_plan_counts_positioned_reads(tmp_path, monkeypatch):
             _same(cubes["bil"].read_rows(1, 11, bands), _memmap_read(cubes["bil"], 1, 11, bands))
 
 
+@pytest.mark.parametrize("fallback", ["pread", "seek"])
+def test_platforms_without_preadv(tmp_path, monkeypatch, fallback):
+    """Windows has neither os.preadv nor os.pread: seek + read under a lock; old macOS
+    builds have os.pread only. Both give the same blocks as the memory map."""
+    rng = np.random.default_rng(4)
+    a = rng.integers(0, 60000, size=(30, 11, 7)).astype(np.uint16)
+    monkeypatch.setattr(cube_mod, "_HAS_PREADV", False)
+    if fallback == "seek":
+        monkeypatch.delattr(os, "pread")
+    for il in ("bsq", "bil", "bip"):
+        cube = open_cube(envi.write_envi(tmp_path / f"w_{il}.hdr", a, interleave=il,
+                                         data_ignore_value=7))
+        for bands in (None, [6, 0, 1, 2], slice(1, 5)):
+            for piece_bytes, call_bytes in ((1, 1 << 14), (1 << 19, 1 << 14), (1 << 19, 0)):
+                monkeypatch.setattr(cube_mod, "_PIECE_BYTES", piece_bytes)
+                monkeypatch.setattr(cube_mod, "_READ_CALL_BYTES", call_bytes)  # 0: BIL by runs
+                for r0, block in cube.iter_row_chunks(8, bands):
+                    _same(block, _memmap_read(cube, r0, min(r0 + 8, 30), bands))
+        os.truncate(cube.data_path, 100)
+        with pytest.raises(InputError, match="truncated"):
+            cube.read_rows(0, 30)
+        cube.close()
+
+
+def test_next_chunk_is_prefetched(tmp_path, monkeypatch):
+    """Before chunk k is converted, WILLNEED advice covers every byte chunk k+1 reads."""
+    rng = np.random.default_rng(6)
+    a = rng.integers(0, 10000, size=(20, 640, 40)).astype(np.uint16)
+    advised, reads, current = {}, {}, [None]  # by chunk row0: byte ranges
+    real_preadv, real_read_physical = os.preadv, cube_mod.SpectralCube._read_physical
+
+    def advise(fd, off, n, advice):
+        assert advice == os.POSIX_FADV_WILLNEED
+        advised.setdefault(current[0], []).append((off, off + n))
+
+    def preadv(fd, buffers, off):
+        got = real_preadv(fd, buffers, off)
+        reads.setdefault(current[0], []).append((off, off + got))
+        return got
+
+    def read_physical(self, row0, *args):
+        current[0] = row0
+        return real_read_physical(self, row0, *args)
+
+    def covered(lo, hi, ranges):
+        for a0, a1 in sorted(ranges):
+            if a0 <= lo < a1:
+                lo = a1
+        return lo >= hi
+
+    monkeypatch.setattr(os, "posix_fadvise", advise)
+    monkeypatch.setattr(os, "preadv", preadv)
+    monkeypatch.setattr(cube_mod.SpectralCube, "_read_physical", read_physical)
+    for il in ("bsq", "bil", "bip"):
+        cube = open_cube(envi.write_envi(tmp_path / f"f_{il}.hdr", a, interleave=il))
+        for bands in (None, [3, 4, 30], slice(0, 40, 2)):
+            for cost in (1 << 14, 0):  # 0: BIL subsets are read run by run
+                monkeypatch.setattr(cube_mod, "_READ_CALL_BYTES", cost)
+                advised.clear()
+                reads.clear()
+                current[0] = None
+                blocks = list(cube.iter_row_chunks(6, bands))
+                assert np.array_equal(np.concatenate([b for _, b in blocks]),
+                                      a[:, :, cube.band_indices(bands)])
+                # advice given before chunk 0 ran (key None) is for chunk 6, and so on
+                assert sorted(reads) == [0, 6, 12, 18]
+                assert set(advised) == {None, 0, 6}  # nothing after the last chunk
+                for before, chunk in ((None, 6), (0, 12), (6, 18)):
+                    for lo, hi in reads[chunk]:
+                        assert covered(lo, hi, advised[before]), (il, bands, chunk, lo, hi)
+        cube.close()
+
+
 def test_buffer_is_reused_across_chunks(tmp_path, monkeypatch):
     a = np.arange(40 * 6 * 5, dtype=np.float32).reshape(40, 6, 5)
     cube = open_cube(envi.write_envi(tmp_path / "r.hdr", a, interleave="bil"))
@@ -243,7 +316,7 @@ def test_geotiff_memmappable_rows_use_positioned_reads(tmp_path, planar, byteord
                      byteorder=byteorder, extratags=[(42113, "s", 0, "9999", True)])
     peer = tifffile.imread(path)
     cube = open_cube(path)
-    assert cube.storage == "memmap" and cube._fh is not None
+    assert cube.storage == "memmap" and cube._fd is not None
     counter = _CountingPreadv()
     monkeypatch.setattr(os, "preadv", counter)
     for bands in (None, [5, 0, 2], slice(1, 4)):
@@ -258,7 +331,7 @@ def test_geotiff_memmappable_rows_use_positioned_reads(tmp_path, planar, byteord
             _same(block, _memmap_read(cube, r0, min(r0 + 10, 37), bands))
         assert np.array_equal(np.concatenate([b for _, b in blocks]), want, equal_nan=True)
     cube.close()
-    assert cube._fh is None
+    assert cube._fd is None
     with pytest.raises(ValueError):
         cube.read_rows(0, 2)
 
@@ -275,7 +348,7 @@ def test_truncated_file_and_closed_cube(tmp_path):
     assert "\n" not in str(err.value)
     assert cube.read_rows(0, 10).shape == (10, 8, 4)  # the rows still there read fine
     cube.close()
-    assert cube._fh is None and cube.raw is None
+    assert cube._fd is None and cube.raw is None
     with pytest.raises(ValueError, match="closed"):
         cube.read_rows(0, 1)
     with pytest.raises(ValueError, match="closed"):
@@ -337,5 +410,5 @@ def test_streaming_a_400mb_swath_keeps_peak_rss_flat(tmp_path):
     stream_growth_mb = (out["streamed_kb"] - out["start_kb"]) / 1024  # MiB
     mapped_growth_mb = (out["mapped_kb"] - out["streamed_kb"]) / 1024
     print(f"peak RSS growth: streamed {stream_growth_mb:.1f} MiB, memory map {mapped_growth_mb:.1f} MiB")
-    assert stream_growth_mb < 150  # one 32-row chunk: 8 MB raw + 16 MB float32 + a mask
+    assert stream_growth_mb < 150  # two 16 MB float32 chunks (one held by the loop) + a piece
     assert mapped_growth_mb > 250  # the memory-map pass keeps the touched file pages resident

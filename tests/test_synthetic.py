@@ -138,13 +138,13 @@ def test_noise_in_the_swath_matches_the_model(noisy, clean):
     from spectral_brdf.core.synthetic.noise import NoiseModel
 
     for k, name in enumerate(SWATHS):
-        _, r_noisy = _read(noisy / f"{name}.hdr")
-        _, r_clean = _read(clean / f"{name}.hdr")
         _, lab = _read(noisy / "truth" / f"{name}_labels.hdr")
         model = NoiseModel.for_swath(cfg, k)
-        grass = lab[..., 0] == mats.TURF
-        rows, cols = np.nonzero(grass)
-        x, x0 = r_noisy[grass].astype(np.float64), r_clean[grass].astype(np.float64)
+        rows, cols = np.nonzero(lab[..., 0] == mats.TURF)
+        pick = np.sort(np.random.default_rng(k).choice(rows.size, size=20000, replace=False))
+        rows, cols = rows[pick], cols[pick]
+        x = open_cube(noisy / f"{name}.hdr").read_pixels(rows, cols).astype(np.float64)
+        x0 = open_cube(clean / f"{name}.hdr").read_pixels(rows, cols).astype(np.float64)
         g = model.gain[cols]
         sd = np.sqrt(model.sigma(x0, cols=cols) ** 2 + 2 * (0.5e-4) ** 2 / 3)  # + quantisation
         z = (x - g * x0) / sd
@@ -327,3 +327,44 @@ def test_demo_into_a_file_is_an_input_error(tmp_path, capsys):
         generate_survey(target, SurveyConfig.preset("tiny"))
     assert cli.main(["demo", str(target), "--size", "tiny", "--generate-only"]) == 2
     assert "is a file" in capsys.readouterr().err
+
+
+def test_generator_keeps_its_own_geometry():
+    """The truth must not come from the pipeline's geometry modules (no import of them)."""
+    import ast
+    from pathlib import Path
+
+    folder = Path(mats.__file__).parent
+    forbidden = {"solar", "frames", "sensor", "normals", "shadows", "dsm", "bands", "sam"}
+    for path in folder.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.level >= 2:
+                mod = (node.module or "").split(".")[0]
+                names = {a.name for a in node.names} if not node.module else {mod}
+                assert not (names & forbidden), (path.name, ast.dump(node))
+
+
+def test_truth_geometry_agrees_with_the_pipeline_conventions(clean):
+    """Peer check: the pipeline's sun, view and local-frame functions (written separately to
+    the DESIGN.md conventions) reproduce the generator's truth angles."""
+    from spectral_brdf.core import frames, sensor, solar
+
+    survey = load_survey(clean / "survey.toml")
+    w_i = solar.sun_vector(54.62, 137.51)
+    for swath in survey.flights[0].swaths:
+        cube = open_cube(swath.path)
+        geo = open_cube(clean / "truth" / f"{swath.name}_geometry.hdr").read_rows(40, 60)
+        nrm = open_cube(clean / "truth" / f"{swath.name}_normals.hdr").read_rows(40, 60)
+        cc, rr = np.meshgrid(np.arange(cube.samples) + 0.5, np.arange(40, 60) + 0.5)
+        x, y = cube.transform.pixel_to_map(cc, rr)
+        p = np.stack([x.ravel(), y.ravel(), geo[..., 0].ravel().astype(np.float64)], -1)
+        w_o = sensor.view_vectors_flight_line(p, swath.sensor.line_start_xy,
+                                              swath.sensor.line_end_xy, swath.sensor.altitude_m)
+        n = nrm.reshape(-1, 3).astype(np.float64)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        theta_i, theta_o, phi_o = frames.local_angles(np.broadcast_to(w_i, n.shape), w_o, n)
+        g = geo.reshape(-1, 6)
+        np.testing.assert_allclose(theta_i, g[:, 2], atol=1e-4)
+        np.testing.assert_allclose(theta_o, g[:, 3], atol=1e-4)
+        dphi = (phi_o - g[:, 4] + 180.0) % 360.0 - 180.0
+        assert np.nanmax(np.abs(dphi)) < 0.01

@@ -142,6 +142,10 @@ def test_noise_statistics_match_the_model():
     mid = int(np.argmin(np.abs(cfg.wavelengths_nm - 640.0)))
     assert snr[mid] > 1.5 * snr[0] and snr[mid] > 1.5 * snr[-1]
     assert 200 < snr[mid] < 300
+    # the renderer's fused path gives the same digital numbers (up to a rounding tie)
+    dn = model.apply_dn(r[:50], np.random.default_rng(9))
+    ref = quantise(model.apply(r[:50], np.random.default_rng(9)))
+    assert np.max(np.abs(dn.astype(np.int64) - ref)) <= 1 and np.mean(dn != ref) < 1e-3
     # noise off: exact, only the uint16 quantisation
     off = NoiseModel.for_swath(cfg.replace(noise=False), 0)
     assert np.array_equal(off.apply(r, np.random.default_rng(5)), r)
@@ -184,18 +188,19 @@ def test_display_colours_are_colour_science_srgb():
     assert importlib.util.find_spec("colour") is not None
     import warnings
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        import colour
     shipped = mats.display_colors()
-    for spec in mats.MATERIALS:
-        s = read_csv_spectrum(mats.SPECTRA_DIR / spec.csv)
-        sd = colour.SpectralDistribution(dict(zip(s.wavelengths_nm, s.reflectance)))
-        sd = sd.copy().align(colour.SpectralShape(380, 780, 5),
-                             extrapolator_kwargs={"method": "Constant"})
-        xyz = colour.sd_to_XYZ(sd, illuminant=colour.SDS_ILLUMINANTS["D65"]) / 100.0
-        np.testing.assert_allclose(shipped[spec.csv], np.clip(colour.XYZ_to_sRGB(xyz), 0, 1),
-                                   atol=6e-5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # colour-science: no matplotlib, aligning shapes
+        import colour
+
+        for spec in mats.MATERIALS:
+            s = read_csv_spectrum(mats.SPECTRA_DIR / spec.csv)
+            sd = colour.SpectralDistribution(dict(zip(s.wavelengths_nm, s.reflectance)))
+            sd = sd.copy().align(colour.SpectralShape(380, 780, 5),
+                                 extrapolator_kwargs={"method": "Constant"})
+            xyz = colour.sd_to_XYZ(sd, illuminant=colour.SDS_ILLUMINANTS["D65"]) / 100.0
+            np.testing.assert_allclose(shipped[spec.csv],
+                                       np.clip(colour.XYZ_to_sRGB(xyz), 0, 1), atol=6e-5)
     # and they look like their materials: red tile red, vegetation green-dominant over blue
     red = shipped["red_roof_tile.csv"]
     veg = shipped["vegetation.csv"]

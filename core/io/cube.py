@@ -7,18 +7,21 @@ physical units: ``raw / scale + offset``, with ``ignore_value`` (compared on the
 and non-finite raw values kept as NaN. Only the rows and bands asked for are read.
 
 Row reads of file-backed cubes (ENVI, uncompressed GeoTIFF) use positioned reads
-(``os.preadv``) on a file handle the cube keeps open, into a buffer that ``iter_row_chunks``
-reuses from chunk to chunk, instead of slicing the memory map: pages of a memory map that
-have been touched stay in the process's resident set until the kernel reclaims them, so a
-pass over a multi-gigabyte swath through the map makes peak RSS grow with the swath, while
-pages read with ``pread`` live in the page cache only. ``read_pixels`` (few pixels) and
-``raw`` still use the memory map.
+(``os.preadv``; ``os.pread`` or seek + read where the platform lacks it, as Windows does) on
+a file descriptor the cube keeps open, into a small buffer reused from piece to piece and
+chunk to chunk, instead of slicing the memory map: pages of a memory map that have been
+touched stay in the process's resident set until the kernel reclaims them, so a pass over a
+multi-gigabyte swath through the map makes peak RSS grow with the swath, while pages read
+with ``pread`` stay in the page cache only. ``read_pixels`` (few pixels) and ``raw`` still
+use the memory map. Figures: ``bench/bench_read.py`` and docs/FORMATS.md, "Streaming".
 """
 
 from __future__ import annotations
 
 import os
+import threading
 import uuid
+import weakref
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -28,7 +31,7 @@ import numpy as np
 from ..errors import InputError
 
 __all__ = ["SpectralCube", "ArrayCube", "open_cube", "atomic_output", "GEOTIFF_SUFFIXES",
-           "ReadBuffer", "pread_rows"]
+           "ReadBuffer", "pread_rows", "prefetch_rows"]
 
 GEOTIFF_SUFFIXES = (".tif", ".tiff", ".gtif")
 
@@ -83,7 +86,8 @@ class SpectralCube:
     band_names: list[str] | None = None
     raw: np.ndarray | None = None
     # positioned-read source (see _open_positioned); None: rows are sliced from ``raw``
-    _fh = None
+    _fd: int | None = None
+    _fd_close = None  # weakref.finalize closing _fd (also when the cube is garbage collected)
     _data_file: Path | None = None
     _data_offset: int = 0
     _disk_dtype: np.dtype | None = None
@@ -103,9 +107,11 @@ class SpectralCube:
         """
         data_file = Path(data_file)
         try:
-            self._fh = open(data_file, "rb", buffering=0)
+            fd = os.open(data_file, os.O_RDONLY | getattr(os, "O_BINARY", 0))
         except OSError as exc:
             raise InputError(data_file, f"cannot read: {exc.strerror or exc}") from None
+        # a plain descriptor closed by a finalizer: an unclosed cube is not a ResourceWarning
+        self._fd, self._fd_close = fd, weakref.finalize(self, os.close, fd)
         self._data_file = data_file
         self._data_offset = int(offset)
         self._disk_dtype = np.dtype(disk_dtype)
@@ -171,8 +177,8 @@ class SpectralCube:
         ``buffer`` (reused by the caller across calls; a fresh one when None), else sliced
         from ``raw``. The result may be a view of ``buffer``: convert it before the next call.
         """
-        if self._fh is not None:
-            return pread_rows(self._fh.fileno(), self._data_offset, self._disk_dtype,
+        if self._fd is not None:
+            return pread_rows(self._fd, self._data_offset, self._disk_dtype,
                               self.interleave, self.shape, row0, row1, sel, idx,
                               buffer=buffer, path=self._data_file)
         if self.raw is None:
@@ -208,11 +214,9 @@ class SpectralCube:
         """Positioned reads converted to physical units piece by piece.
 
         The result has the shape and memory order of ``_physical(_raw_rows(...))`` (and the
-        same values), but the rows (BIL, BIP) or bands (BSQ) are read and converted in
-        pieces of about ``_PIECE_BYTES`` of raw data: the raw bytes and their float32
-        values then stay in the CPU cache through the cast, the ignore-value mask and the
-        scaling, instead of making one pass through memory each, and the raw buffer is one
-        piece, not one chunk.
+        same values), but the rows (BIL, BIP) or bands (BSQ) are read into ``buffer`` and
+        converted into the result in pieces of about ``_PIECE_BYTES`` of raw data, so the
+        raw buffer is one piece, not one chunk.
         """
         n, nb = row1 - row0, idx.size
         ns, il = self.samples, self.interleave
@@ -258,7 +262,7 @@ class SpectralCube:
         """
         row0, row1 = self._check_rows(row0, row1)
         sel, idx = self._band_sel(bands)
-        if self._fh is not None:
+        if self._fd is not None:
             return self._read_physical(row0, row1, sel, idx, ReadBuffer())
         return self._physical(self._raw_rows(row0, row1, sel, idx), idx)
 
@@ -277,13 +281,16 @@ class SpectralCube:
         stop = self.lines if row1 is None else int(row1)
         self._check_rows(row0, stop)
         sel, idx = self._band_sel(bands)
-        buffer = ReadBuffer() if self._fh is not None else None
+        buffer = ReadBuffer() if self._fd is not None else None
         for r in range(int(row0), stop, n):
             r1 = min(r + n, stop)
             if buffer is None:
                 yield r, self._physical(self._raw_rows(r, r1, sel, idx), idx)
-            else:
-                yield r, self._read_physical(r, r1, sel, idx, buffer)
+                continue
+            if r1 < stop:  # the disk reads the next chunk while this one is converted
+                prefetch_rows(self._fd, self._data_offset, self._disk_dtype, self.interleave,
+                              self.shape, r1, min(r1 + n, stop), idx)
+            yield r, self._read_physical(r, r1, sel, idx, buffer)
 
     def read_pixels(self, rows, cols, bands=None) -> np.ndarray:
         """Spectra of pixels ``(rows[i], cols[i])`` as float32 (N, nb) in physical units."""
@@ -306,9 +313,9 @@ class SpectralCube:
     # -- resources ---------------------------------------------------------------------
     def close(self) -> None:
         """Release the memory map / file handle (the cube is unusable afterwards)."""
-        fh, self._fh = self._fh, None
-        if fh is not None:
-            fh.close()
+        if self._fd_close is not None:
+            close, self._fd, self._fd_close = self._fd_close, None, None
+            close()
         raw = self.raw
         self.raw = None
         mm = getattr(raw, "_mmap", None)
@@ -363,9 +370,10 @@ class ReadBuffer:
         return self._bytes[:nbytes]
 
 
-# Raw bytes read and converted at a time by the streaming path: with their float32 values
-# they fit in a core's L2 cache (typically 1-2 MB).
-_PIECE_BYTES = 512 << 10
+# Raw bytes read and converted at a time by the streaming path: the raw buffer is one piece,
+# not one chunk (bench/bench_read.py: 4 MiB pieces cost no more CPU than whole 16 MB chunks;
+# 512 KiB pieces, small enough for a core's L2 cache, cost about 10 % more).
+_PIECE_BYTES = 4 << 20
 # A positioned read costs about as much as copying this many bytes from the page cache
 # (a syscall of a few microseconds): BIL band subsets are read band run by band run only
 # when that saves more than the extra calls cost.
@@ -402,8 +410,37 @@ def _bil_by_runs(idx: np.ndarray, line_bytes: int, bands: int, runs=None) -> boo
     return idx.size * line_bytes + len(runs) * _READ_CALL_BYTES < bands * line_bytes
 
 
+_HAS_PREADV = hasattr(os, "preadv")  # Linux, BSD, recent macOS; not Windows
+_SEEK_LOCK = threading.Lock()
+
+
+def _read_at(fd: int, views: list, offset: int) -> int:
+    """Read the file range at ``offset`` into ``views`` (byte memoryviews); bytes read.
+
+    ``os.preadv`` where the platform has it; else ``os.pread`` (one bytes object, copied
+    into the views) or, on Windows, ``lseek`` + ``read`` under a lock (no positioned read).
+    """
+    if _HAS_PREADV:
+        return os.preadv(fd, views, offset)
+    total = sum(len(v) for v in views)
+    if hasattr(os, "pread"):
+        data = os.pread(fd, total, offset)
+    else:
+        with _SEEK_LOCK:  # the file position is shared by every user of the descriptor
+            os.lseek(fd, offset, os.SEEK_SET)
+            data = os.read(fd, total)
+    pos = 0
+    for v in views:
+        k = min(len(v), len(data) - pos)
+        if k <= 0:
+            break
+        v[:k] = data[pos:pos + k]
+        pos += k
+    return len(data)
+
+
 def _pread_segments(fd: int, buf: np.ndarray, segments, path) -> None:
-    """Fill parts of ``buf`` (uint8) from the file with ``os.preadv``.
+    """Fill parts of ``buf`` (uint8) from the file with positioned reads.
 
     ``segments`` yields ``(file_offset, pieces)``: the contiguous file range starting at
     ``file_offset`` is scattered, in order, into the ``(buf_offset, length)`` pieces of the
@@ -415,7 +452,7 @@ def _pread_segments(fd: int, buf: np.ndarray, segments, path) -> None:
         total = sum(n for _, n in pieces)
         done = 0
         while True:
-            got = os.preadv(fd, views, off + done)
+            got = _read_at(fd, views, off + done)
             done += got
             if done >= total:
                 break
@@ -426,6 +463,39 @@ def _pread_segments(fd: int, buf: np.ndarray, segments, path) -> None:
             while got >= len(views[0]):  # drop the buffers filled, trim the partial one
                 got -= len(views.pop(0))
             views[0] = views[0][got:]
+
+
+def prefetch_rows(fd: int, offset: int, dtype, interleave: str, shape, row0: int, row1: int,
+                  idx: np.ndarray) -> None:
+    """Ask the kernel to start reading what :func:`pread_rows` will read for rows
+    ``[row0, row1)`` (``posix_fadvise(WILLNEED)``: asynchronous, into the page cache, so it
+    does not count in the resident set). A no-op where the platform has no
+    ``posix_fadvise`` (macOS, Windows); errors are ignored (it is advice).
+
+    Without it a stream alternates between waiting for the disk and converting: the
+    kernel's own read-ahead window (128 KiB by default) is far smaller than a chunk.
+    """
+    if not hasattr(os, "posix_fadvise") or row1 <= row0 or idx.size == 0:
+        return
+    lines, samples, bands = (int(v) for v in shape)
+    line_bytes = samples * np.dtype(dtype).itemsize
+    n = row1 - row0
+    if interleave == "bsq":
+        ranges = [(offset + (b * lines + row0) * line_bytes, n * line_bytes)
+                  for b in np.unique(idx).tolist()]
+    elif interleave == "bil" and _bil_by_runs(idx, line_bytes, bands):
+        runs = _runs(np.unique(idx))
+        if n * len(runs) > 4096:
+            return
+        ranges = [(offset + ((row0 + i) * bands + b0) * line_bytes, (k1 - k0) * line_bytes)
+                  for i in range(n) for k0, k1, b0 in runs]
+    else:
+        ranges = [(offset + row0 * bands * line_bytes, n * bands * line_bytes)]
+    try:
+        for off, length in ranges:
+            os.posix_fadvise(fd, off, length, os.POSIX_FADV_WILLNEED)
+    except OSError:
+        pass
 
 
 def pread_rows(fd: int, offset: int, dtype, interleave: str, shape, row0: int, row1: int,

@@ -248,7 +248,7 @@ class GeoTiffCube(SpectralCube):
 
     # -- reading ---------------------------------------------------------------------------
     def _raw_rows(self, row0, row1, sel, idx, buffer=None):
-        if self.raw is not None or self._fh is not None:
+        if self.raw is not None or self._fd is not None:
             return super()._raw_rows(row0, row1, sel, idx, buffer=buffer)
         if row1 == row0:
             return np.empty((0, self.samples, idx.size), self.dtype)

@@ -20,6 +20,7 @@ swath length); every file is written atomically and survey.toml last.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import queue
 import threading
@@ -27,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import tomli_w
 
 from ..errors import InputError
 from ..io.cube import atomic_output
@@ -225,8 +227,6 @@ def survey_document(renderer: Renderer, swath_paths: dict) -> dict:
 
 def truth_document(renderer: Renderer, swath_paths: dict, counts: dict) -> dict:
     """The truth.json content (docs/SURVEY.md, plus the keys 'Written by the generator')."""
-    import dataclasses
-
     cfg = renderer.config
     config = {k: (list(v) if isinstance(v, tuple) else v)
               for k, v in dataclasses.asdict(cfg).items()}
@@ -326,8 +326,6 @@ def generate_survey(outdir, config: SurveyConfig | None = None, progress=None) -
     truth = truth_document(renderer, swath_paths, counts)
     paths["truth"] = truth_dir / "truth.json"
     _write_text(paths["truth"], json.dumps(truth, indent=1) + "\n")
-
-    import tomli_w
 
     survey = survey_document(renderer, swath_paths)
     paths["survey"] = outdir / "survey.toml"

@@ -59,6 +59,33 @@ class NoiseModel:
         s = float(reflectance) * self.electrons
         return s / np.sqrt(s + self.read_e ** 2)
 
+    def apply_dn(self, reflectance: np.ndarray, rng: np.random.Generator,
+                 buffers: dict | None = None) -> np.ndarray:
+        """Noisy uint16 DN ``round(R' * 10000)`` of a non-negative (rows, samples, B) block,
+        the same numbers as ``quantise(apply(...))`` with fewer passes over memory.
+        ``buffers`` (a dict kept by the caller) lets consecutive chunks reuse scratch arrays.
+        """
+        r = np.asarray(reflectance, dtype=np.float32)
+        if not self.enabled:
+            return quantise(r)
+        k = REFLECTANCE_SCALE
+        g = self.gain
+        gain_dn = (g * k).astype(np.float32)
+        var_a = (g * g / self.electrons[None, :] * k * k).astype(np.float32)
+        var_b = ((self.read_e / self.electrons) ** 2 * k * k).astype(np.float32)
+        z = _scratch(buffers, "z", r.shape)
+        rng.standard_normal(dtype=np.float32, out=z)
+        t = _scratch(buffers, "t", r.shape)
+        np.multiply(r, var_a, out=t)
+        t += var_b
+        np.sqrt(t, out=t)
+        t *= z
+        np.multiply(r, gain_dn, out=z)
+        t += z
+        t += np.float32(0.5)
+        np.clip(t, 0.0, DN_MAX, out=t)
+        return t.astype(np.uint16)
+
     def apply(self, reflectance: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Noisy reflectance of a (rows, samples, B) block (float32). Identity when disabled."""
         r = np.asarray(reflectance, dtype=np.float32)
@@ -75,6 +102,15 @@ class NoiseModel:
         out = r * g
         out += var
         return out
+
+
+def _scratch(buffers: dict | None, key: str, shape) -> np.ndarray:
+    if buffers is None:
+        return np.empty(shape, dtype=np.float32)
+    buf = buffers.get(key)
+    if buf is None or buf.shape != tuple(shape):
+        buf = buffers[key] = np.empty(shape, dtype=np.float32)
+    return buf
 
 
 def quantise(reflectance: np.ndarray) -> np.ndarray:

@@ -31,7 +31,7 @@ import numpy as np
 from ..io.georef import Affine
 from .config import SurveyConfig
 from .materials import load_materials
-from .noise import NoiseModel, quantise
+from .noise import NoiseModel
 from .scene import build_scene
 
 GEOMETRY_BANDS = ("height_m", "cos_theta_i", "theta_i_deg", "theta_o_deg", "phi_o_deg", "sunlit")
@@ -118,6 +118,7 @@ class Renderer:
         self.cos_sun_zenith = float(self.sun[2])
         self.sky = config.sky_fraction()
         self.noise = tuple(NoiseModel.for_swath(config, s.index) for s in self.swaths)
+        self._buffers: dict = {}
 
     def pixel_centres(self, swath: SwathSpec, row0: int, row1: int):
         cols = np.arange(swath.cols) + 0.5
@@ -164,10 +165,10 @@ class Renderer:
         clean = self.reflectance(surf, w_o, sunlit, cos_i, theta_o).reshape(rows, cols, -1)
         rng = np.random.Generator(np.random.SFC64([int(self.config.seed), 0x7E5, swath.index,
                                                    chunk_index]))
-        noisy = self.noise[swath.index].apply(clean, rng)
+        dn = self.noise[swath.index].apply_dn(clean, rng, self._buffers)
         geometry = np.stack([surf.z, cos_i, theta_i, theta_o, phi_o, sunlit.astype(np.float64)],
                             axis=-1).astype(np.float32).reshape(rows, cols, len(GEOMETRY_BANDS))
-        return Chunk(row0=row0, dn=quantise(noisy), clean=clean,
+        return Chunk(row0=row0, dn=dn, clean=clean,
                      labels=surf.label.reshape(rows, cols, 1),
                      normals=n.astype(np.float32).reshape(rows, cols, 3), geometry=geometry)
 

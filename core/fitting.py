@@ -1,0 +1,608 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Fit parametric BRDF models to the measured BRDF tables of a results folder.
+
+The measured table of a material (``materials/<slug>/brdf.npz``, docs/RESULTS.md) holds the
+mean BRDF (1/sr) of every cell of the ``theta_i x theta_o x phi_o`` grid. :func:`fit_material`
+fits one of the analytic models of :mod:`.brdf_models` to it: a spectral albedo (B,) and shape
+parameters shared by every band (``DiffuseGGX``: roughness, specular_f0, metallic, the family
+Blender's Principled BSDF renders; ``RPV``: k, theta_hg, rho_c; ``Lambertian``: none).
+
+Method (docs/FITTING.md has the details and the measured accuracy):
+
+* **Geometry of a cell.** A cell is represented by one direction pair: the centre of its
+  theta_i range and of its theta_o and phi_o bins in the local frame of docs/DESIGN.md
+  (``n = z``, ``w_i`` in the x-z plane, ``phi_o = 0`` backscatter). When the table carries
+  per-cell mean sample angles (optional keys ``theta_i_mean_deg``, ``theta_o_mean_deg``,
+  ``phi_o_mean_deg``, (I, T, P), NaN where unknown) those are used instead.
+* **Separable structure (variable projection).** Every model is affine in its albedo:
+  ``f_b(cell) = c0(cell; shape) + albedo_b c1(cell; shape)`` (``c0`` is the grey specular part
+  of a dielectric GGX, zero for RPV and Lambert). For fixed shape parameters the best albedo
+  of each band is a one-parameter weighted (robust) regression, solved in closed form; the
+  shape parameters are searched on a coarse grid and then refined with
+  :func:`scipy.optimize.least_squares` over the projected residual.
+* **Weights.** ``weights="sem"`` (default): a cell's residual is divided by the standard
+  error of its mean, ``std / sqrt(count)`` (std floored at ``std_floor`` times the mean), the
+  textbook weighting of averaged samples. ``weights="count"``: residuals relative to the
+  band's count-weighted mean BRDF, times ``sqrt(count)`` (every sample weighs the same).
+  ``weights="uniform"``: relative residuals, one weight per cell.
+* **Robustness.** The outer search uses ``least_squares``' robust ``loss`` (``soft_l1`` by
+  default); the inner albedo solve uses the same loss through iteratively reweighted least
+  squares, so a few outlying cells move neither the shape nor the albedo.
+* **Fallback.** With fewer than ``min_cells`` cells holding ``min_cell_samples`` samples, the
+  result is a Lambertian of the count-weighted mean albedo (``fallback=True`` and a reason).
+
+Everything is deterministic (no random starts).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .brdf_models import RPV, BrdfModel, DiffuseGGX, Lambertian, model_from_dict
+from .errors import InputError
+
+__all__ = [
+    "MODEL_NAMES",
+    "DEFAULT_MIN_CELLS",
+    "FitResult",
+    "cell_geometry",
+    "fit_material",
+    "fit_results_dir",
+    "write_fits",
+    "read_fit",
+    "read_fits",
+    "FIT_JSON",
+    "FIT_VERSION",
+]
+
+FIT_JSON = "fit.json"
+FIT_VERSION = 1
+DEFAULT_MIN_CELLS = 12
+MODEL_NAMES = ("diffuse_ggx", "rpv", "lambertian")
+_MODEL_CLASSES = {"diffuse_ggx": DiffuseGGX, "rpv": RPV, "lambertian": Lambertian}
+_CLASS_TO_NAME = {"DiffuseGGX": "diffuse_ggx", "RPV": "rpv", "Lambertian": "lambertian"}
+_LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
+_WEIGHTS = ("sem", "count", "uniform")
+
+# Shape parameters of each model: (name, lower bound, upper bound, coarse grid for the search).
+# Bounds keep the models valid (roughness > 0, |theta_hg| < 1) and physically sensible
+# (a dielectric's f0 <= 0.5 is an IOR up to about 5.8; RPV's hotspot factor stays >= 0).
+_SHAPE_PARAMS: dict[str, tuple[tuple[str, float, float, tuple[float, ...]], ...]] = {
+    "diffuse_ggx": (
+        ("roughness", 0.05, 1.0, (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)),
+        ("specular_f0", 0.0, 0.5, (0.0, 0.04, 0.1, 0.25)),
+        ("metallic", 0.0, 1.0, (0.0, 0.5, 1.0)),
+    ),
+    "rpv": (
+        ("k", 0.1, 2.5, (0.4, 0.6, 0.8, 1.0, 1.2, 1.6)),
+        ("theta_hg", -0.95, 0.95, (-0.6, -0.3, -0.1, 0.0, 0.1, 0.3, 0.6)),
+        ("rho_c", 0.0, 2.0, (0.2, 0.6, 1.0, 1.4)),
+    ),
+    "lambertian": (),
+}
+# Upper bound of the albedo: a Principled base colour (and a metal's f0) is at most 1; RPV's
+# rho_0 and a measured Lambert albedo are left unbounded above.
+_ALBEDO_MAX = {"diffuse_ggx": 1.0, "rpv": np.inf, "lambertian": np.inf}
+
+
+@dataclass(frozen=True, eq=False)
+class FitResult:
+    """One parametric fit of one material's measured BRDF table.
+
+    Attributes
+    ----------
+    model_name : str
+        The model actually fitted: ``"diffuse_ggx"``, ``"rpv"`` or ``"lambertian"``
+        (``"lambertian"`` after a fallback).
+    requested_model : str
+        The model asked for.
+    model : BrdfModel
+        The fitted model (spectral albedo (B,), shared shape parameters).
+    wavelengths_nm : numpy.ndarray (B,)
+    rmse : numpy.ndarray (B,)
+        Count-weighted root-mean-square residual per band over the cells used, 1/sr.
+    r2 : numpy.ndarray (B,)
+        Count-weighted coefficient of determination per band (1 - SS_res / SS_tot; NaN when
+        the band has no variance across cells, e.g. a perfectly Lambertian table).
+    rmse_overall, r2_overall : float
+        The same pooled over every band (SS_tot about each band's own mean).
+    median_relative_error : float
+        Median over the cells used of ``||f_fit - f_meas||_2 / ||f_meas||_2`` over the bands.
+    cells_used, samples_used : int
+        Cells entering the fit (``count >= min_cell_samples``, finite mean) and their samples.
+    fallback : bool
+        True when the requested model could not be fitted and a Lambertian was returned.
+    reason : str
+        Why it fell back ("" when it did not).
+    weights, loss : str
+        The weighting and robust loss used.
+    f_scale : float
+        Soft margin between inlier and outlier residuals (in units of the weighted residual).
+    angles : str
+        ``"cell_centre"`` or ``"cell_mean"`` (the table carried mean sample angles).
+    n_evaluations : int
+        Model evaluations spent (grid search plus refinement).
+    """
+
+    model_name: str
+    requested_model: str
+    model: BrdfModel
+    wavelengths_nm: np.ndarray
+    rmse: np.ndarray
+    r2: np.ndarray
+    rmse_overall: float
+    r2_overall: float
+    median_relative_error: float
+    cells_used: int
+    samples_used: int
+    fallback: bool = False
+    reason: str = ""
+    weights: str = "sem"
+    loss: str = "soft_l1"
+    f_scale: float = 1.0
+    angles: str = "cell_centre"
+    n_evaluations: int = 0
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def shape_parameters(self) -> dict[str, float]:
+        """The fitted scalar parameters (roughness ..., k ...), without the albedo."""
+        d = self.model.to_dict()
+        return {k: v for k, v in d.items() if k not in ("type", "albedo")}
+
+    def quality(self) -> dict:
+        """The JSON-ready quality summary (the ``fits`` entry of summary.json)."""
+        return {
+            "model": self.model_name,
+            "requested_model": self.requested_model,
+            "rmse": _finite_or_none(self.rmse_overall),
+            "r2": _finite_or_none(self.r2_overall),
+            "median_relative_error": _finite_or_none(self.median_relative_error),
+            "cells": int(self.cells_used),
+            "samples": int(self.samples_used),
+            "fallback": bool(self.fallback),
+            "reason": self.reason,
+            **{k: float(v) for k, v in self.shape_parameters.items()},
+        }
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict of everything (the per-model entry of fit.json)."""
+        return {
+            "model_name": self.model_name,
+            "requested_model": self.requested_model,
+            "model": self.model.to_dict(),
+            "wavelengths_nm": [float(x) for x in self.wavelengths_nm],
+            "rmse": [_finite_or_none(x) for x in self.rmse],
+            "r2": [_finite_or_none(x) for x in self.r2],
+            "rmse_overall": _finite_or_none(self.rmse_overall),
+            "r2_overall": _finite_or_none(self.r2_overall),
+            "median_relative_error": _finite_or_none(self.median_relative_error),
+            "cells_used": int(self.cells_used),
+            "samples_used": int(self.samples_used),
+            "fallback": bool(self.fallback),
+            "reason": self.reason,
+            "weights": self.weights,
+            "loss": self.loss,
+            "f_scale": float(self.f_scale),
+            "angles": self.angles,
+            "n_evaluations": int(self.n_evaluations),
+            "units": {"rmse": "1/sr", "brdf": "1/sr"},
+        }
+
+
+def _finite_or_none(x) -> float | None:
+    v = float(x)
+    return v if math.isfinite(v) else None
+
+
+def _nan_if_none(x) -> float:
+    return float("nan") if x is None else float(x)
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry
+
+
+def _local_direction(theta_deg: np.ndarray, phi_deg: np.ndarray) -> np.ndarray:
+    t = np.radians(theta_deg)
+    p = np.radians(phi_deg)
+    return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], axis=-1)
+
+
+def cell_geometry(table: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """Local-frame angles of every cell of a BRDF table.
+
+    Parameters
+    ----------
+    table : mapping
+        As returned by :func:`core.results.read_material_brdf`.
+
+    Returns
+    -------
+    theta_i_deg, theta_o_deg, phi_o_deg : numpy.ndarray (I, T, P)
+        The centre of the cell's theta_i range and of its theta_o and phi_o bins, replaced by
+        the table's mean sample angles (``theta_i_mean_deg`` ...) where it has finite ones.
+    angles : str
+        ``"cell_mean"`` if any mean angle was used, else ``"cell_centre"``.
+    """
+    edges = [np.asarray(table[k], dtype=np.float64)
+             for k in ("theta_i_edges_deg", "theta_o_edges_deg", "phi_o_edges_deg")]
+    centres = [0.5 * (e[:-1] + e[1:]) for e in edges]
+    grids = list(np.meshgrid(*centres, indexing="ij"))
+    angles = "cell_centre"
+    for k, key in enumerate(("theta_i_mean_deg", "theta_o_mean_deg", "phi_o_mean_deg")):
+        if key in table and table[key] is not None:
+            mean = np.asarray(table[key], dtype=np.float64)
+            if mean.shape != grids[k].shape:
+                raise ValueError(f"{key} has shape {mean.shape}, the grid is {grids[k].shape}")
+            ok = np.isfinite(mean)
+            if ok.any():
+                grids[k] = np.where(ok, mean, grids[k])
+                angles = "cell_mean"
+    return grids[0], grids[1], grids[2], angles
+
+
+# --------------------------------------------------------------------------------------------
+# Robust loss functions (scipy.optimize.least_squares' definitions, rho of z = r**2)
+
+
+def _rho(loss: str, z: np.ndarray) -> np.ndarray:
+    if loss == "linear":
+        return z
+    if loss == "soft_l1":
+        return 2.0 * (np.sqrt(1.0 + z) - 1.0)
+    if loss == "huber":
+        return np.where(z <= 1.0, z, 2.0 * np.sqrt(z) - 1.0)
+    if loss == "cauchy":
+        return np.log1p(z)
+    return np.arctan(z)  # arctan
+
+
+def _rho_prime(loss: str, z: np.ndarray) -> np.ndarray:
+    """d rho / d z: the weight of a residual in iteratively reweighted least squares."""
+    if loss == "linear":
+        return np.ones_like(z)
+    if loss == "soft_l1":
+        return 1.0 / np.sqrt(1.0 + z)
+    if loss == "huber":
+        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + z)
+    return 1.0 / (1.0 + z * z)  # arctan
+
+
+# --------------------------------------------------------------------------------------------
+# The separable least-squares problem
+
+
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """The cells of one fit: directions, data, residual weights, loss."""
+
+    model_name: str
+    w_i: np.ndarray      # (N, 3) local frame
+    w_o: np.ndarray      # (N, 3)
+    n: np.ndarray        # (3,)
+    y: np.ndarray        # (N, B) measured mean BRDF, 1/sr
+    w: np.ndarray        # (N, B) residual weights (residual = w * (model - y))
+    loss: str
+    f_scale: float
+    albedo_max: float
+    irls_iterations: int
+
+    def basis(self, shape: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
+        """``c0, c1`` (N,) such that the model is ``c0 + albedo_b c1`` in every band.
+
+        Evaluated through :mod:`.brdf_models` with a two-band albedo (0, 1), so the fit uses
+        exactly the physics the renderer and the truth use.
+        """
+        cls = _MODEL_CLASSES[self.model_name]
+        model = cls(albedo=np.array([0.0, 1.0]), **shape)
+        f = model.evaluate(self.w_i, self.w_o, self.n)
+        return f[:, 0], f[:, 1] - f[:, 0]
+
+    def albedo(self, c0: np.ndarray, c1: np.ndarray) -> np.ndarray:
+        """Robust best albedo per band for a fixed basis (closed form, reweighted).
+
+        Per band, ``min_a sum_c rho((w (c0 + a c1 - y) / f_scale)**2)`` by iteratively
+        reweighted least squares (the weight of a residual is ``rho'``), each step the
+        closed-form weighted regression through the origin of ``y - c0`` on ``c1``, clipped to
+        the albedo bounds (the exact constrained minimum of a one-parameter quadratic).
+        """
+        target = self.y - c0[:, None]
+        w2 = self.w * self.w
+        w2t = w2 * target
+        c1sq = c1 * c1
+        with np.errstate(invalid="ignore", divide="ignore"):
+            den = w2.T @ c1sq
+            a = np.clip(np.where(den > 0, (w2t.T @ c1) / den, 0.0), 0.0, self.albedo_max)
+            if self.loss == "linear":
+                return a
+            inv_f = 1.0 / self.f_scale
+            for _ in range(self.irls_iterations):
+                r = self.w * (c1[:, None] * a[None, :] - target)
+                r *= inv_f
+                omega = _rho_prime(self.loss, r * r)
+                den = (omega * w2).T @ c1sq
+                a_new = np.clip(np.where(den > 0, ((omega * w2t).T @ c1) / den, 0.0),
+                                0.0, self.albedo_max)
+                step = float(np.max(np.abs(a_new - a)))
+                a = a_new
+                if step <= 1e-9 * max(float(np.max(a)), 1e-12):
+                    break
+        return a
+
+    def residuals(self, shape: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
+        """Weighted residuals (N, B) at the shape's best albedo, and that albedo (B,)."""
+        c0, c1 = self.basis(shape)
+        a = self.albedo(c0, c1)
+        pred = c0[:, None] + c1[:, None] * a[None, :]
+        return self.w * (pred - self.y), a
+
+    def cost(self, r: np.ndarray) -> float:
+        """``least_squares``' cost: ``0.5 sum f_scale**2 rho((r / f_scale)**2)``."""
+        z = (r / self.f_scale) ** 2
+        return float(0.5 * self.f_scale ** 2 * np.sum(_rho(self.loss, z)))
+
+
+def _fit_shape(problem: _Problem, free: Sequence[tuple[str, float, float, tuple[float, ...]]],
+               fixed: Mapping[str, float], n_starts: int,
+               extra_starts: Sequence[Mapping[str, float]] = ()) -> tuple[dict, np.ndarray, int]:
+    """Grid search then ``least_squares`` refinement of the free shape parameters, from the
+    ``n_starts`` best grid points and from ``extra_starts``; the lowest cost wins."""
+    names = [p[0] for p in free]
+    evaluations = 0
+
+    def shape_of(x) -> dict:
+        return {**fixed, **{k: float(v) for k, v in zip(names, x)}}
+
+    if not free:
+        r, a = problem.residuals(dict(fixed))
+        return dict(fixed), a, 1
+
+    grids = np.meshgrid(*[np.asarray(p[3], dtype=np.float64) for p in free], indexing="ij")
+    candidates = np.stack([g.ravel() for g in grids], axis=-1)
+    costs = np.empty(len(candidates))
+    for j, x in enumerate(candidates):
+        r, _ = problem.residuals(shape_of(x))
+        costs[j] = problem.cost(r)
+        evaluations += 1
+    order = np.argsort(costs, kind="stable")[:max(1, n_starts)]
+    starts = [candidates[j] for j in order] + [np.array([st[k] for k in names])
+                                               for st in extra_starts]
+
+    lo = np.array([p[1] for p in free])
+    hi = np.array([p[2] for p in free])
+
+    def fun(x):
+        r, _ = problem.residuals(shape_of(x))
+        return r.ravel()
+
+    best_x, best_cost = candidates[order[0]], costs[order[0]]
+    for start in starts:
+        x0 = np.clip(start, lo + 1e-9, hi - 1e-9)
+        sol = least_squares(fun, x0, bounds=(lo, hi), loss=problem.loss, f_scale=problem.f_scale,
+                            method="trf", x_scale=hi - lo, diff_step=1e-4, xtol=1e-10,
+                            ftol=1e-12, gtol=1e-10, max_nfev=200)
+        evaluations += int(sol.nfev) * (1 + len(names))  # finite-difference Jacobians
+        c = problem.cost(fun(sol.x).reshape(problem.y.shape))
+        evaluations += 1
+        if c < best_cost:
+            best_x, best_cost = sol.x, c
+    shape = shape_of(best_x)
+    _, a = problem.residuals(shape)
+    return shape, a, evaluations
+
+
+# --------------------------------------------------------------------------------------------
+# Quality measures
+
+
+def _quality(pred: np.ndarray, y: np.ndarray, count: np.ndarray) -> dict:
+    wts = count.astype(np.float64)[:, None]
+    total = float(wts.sum())
+    res = pred - y
+    ss_res = np.sum(wts * res * res, axis=0)
+    band_mean = np.sum(wts * y, axis=0) / total
+    ss_tot = np.sum(wts * (y - band_mean) ** 2, axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r2 = np.where(ss_tot > 0, 1.0 - ss_res / ss_tot, np.nan)
+        r2_all = 1.0 - ss_res.sum() / ss_tot.sum() if ss_tot.sum() > 0 else float("nan")
+        rel = np.linalg.norm(res, axis=1) / np.linalg.norm(y, axis=1)
+    rel = rel[np.isfinite(rel)]
+    return {
+        "rmse": np.sqrt(ss_res / total),
+        "r2": r2,
+        "rmse_overall": float(np.sqrt(ss_res.sum() / (total * y.shape[1]))),
+        "r2_overall": float(r2_all),
+        "median_relative_error": float(np.median(rel)) if rel.size else float("nan"),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Public API
+
+
+def _check_table(table: Mapping[str, Any], source) -> None:
+    missing = [k for k in ("wavelengths_nm", "theta_i_edges_deg", "theta_o_edges_deg",
+                           "phi_o_edges_deg", "count", "mean") if k not in table]
+    if missing:
+        raise InputError(source, f"is not a BRDF table: missing {', '.join(missing)}")
+    shape = tuple(len(table[k]) - 1 for k in ("theta_i_edges_deg", "theta_o_edges_deg",
+                                              "phi_o_edges_deg"))
+    count = np.asarray(table["count"])
+    mean = np.asarray(table["mean"])
+    bands = len(np.asarray(table["wavelengths_nm"]).reshape(-1))
+    if count.shape != shape or mean.shape != shape + (bands,):
+        raise InputError(source, f"BRDF table arrays do not match its grid {shape} x {bands} "
+                                 f"bands (count {count.shape}, mean {mean.shape})")
+
+
+def _fallback(table, name, wl, count, mean, reason, min_cell_samples, weights, loss, f_scale,
+              angles) -> FitResult:
+    have = (count > 0) & np.all(np.isfinite(mean), axis=-1)
+    c = count[have].astype(np.float64)
+    y = mean[have].astype(np.float64)
+    albedo = np.pi * (c[:, None] * y).sum(axis=0) / c.sum()
+    model = Lambertian(albedo)
+    pred = np.broadcast_to(albedo / np.pi, y.shape)
+    q = _quality(pred, y, c)
+    return FitResult(model_name="lambertian", requested_model=name, model=model,
+                     wavelengths_nm=wl, rmse=q["rmse"], r2=q["r2"],
+                     rmse_overall=q["rmse_overall"], r2_overall=q["r2_overall"],
+                     median_relative_error=q["median_relative_error"],
+                     cells_used=int(have.sum()), samples_used=int(c.sum()), fallback=True,
+                     reason=reason, weights="count", loss="linear", f_scale=float(f_scale),
+                     angles=angles, n_evaluations=0,
+                     extra={"min_cell_samples": int(min_cell_samples)})
+
+
+def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str = "diffuse_ggx",
+                 *, min_cell_samples: int = 3, loss: str = "soft_l1", f_scale: float | None = None,
+                 outlier_threshold: float = 2.0,
+                 weights: str = "sem", std_floor: float = 0.02, min_cells: int = DEFAULT_MIN_CELLS,
+                 layer: str = "mean", fixed: Mapping[str, float] | None = None,
+                 n_starts: int = 3, irls_iterations: int = 30,
+                 source: str | os.PathLike | None = None) -> FitResult:
+    """Fit an analytic BRDF model to one material's measured table.
+
+    Parameters
+    ----------
+    brdf_table : mapping or path
+        The table as read by :func:`core.results.read_material_brdf` (or a path it reads).
+    model : {"diffuse_ggx", "rpv", "lambertian"}
+        The model family.
+    min_cell_samples : int
+        Cells with fewer samples are left out of the fit.
+    loss : {"soft_l1", "linear", "huber", "cauchy", "arctan"}
+        Robust loss of :func:`scipy.optimize.least_squares`, used by the shape search and the
+        inner albedo solve alike.
+    f_scale : float
+        Residual size (in weighted units: standard errors for ``weights="sem"``, relative
+        error times sqrt(count) for ``"count"``, relative error for ``"uniform"``) beyond which
+        the robust loss treats a residual as an outlier.
+    weights : {"sem", "count", "uniform"}
+        Residual weighting (module docstring).
+    std_floor : float
+        For ``"sem"``: a cell's std is taken as at least ``std_floor`` times its mean BRDF (a
+        cell of 3 near-identical samples would otherwise weigh without bound).
+    min_cells : int
+        Fewer usable cells than this gives the Lambertian fallback (12 by default: four times
+        the three shape parameters).
+    layer : {"mean", "trimmed_mean"}
+        Which cell mean to fit (``trimmed_mean`` with ``trimmed_std`` and ``trimmed_count``).
+    fixed : mapping, optional
+        Shape parameters held at a given value, e.g. ``{"metallic": 0.0}``.
+    n_starts : int
+        Best grid points refined with ``least_squares``.
+    irls_iterations : int
+        Reweighting iterations of the robust albedo solve.
+    source : path, optional
+        Named in error messages.
+
+    Returns
+    -------
+    FitResult
+
+    Raises
+    ------
+    InputError
+        Not a BRDF table, unknown model, loss or weights, or a table without any sample.
+    """
+    if isinstance(brdf_table, (str, os.PathLike)):
+        from .results import read_material_brdf
+
+        source = brdf_table if source is None else source
+        brdf_table = read_material_brdf(brdf_table)
+    if model not in _MODEL_CLASSES:
+        raise InputError(source, f"unknown BRDF model {model!r} (expected one of "
+                                 f"{', '.join(MODEL_NAMES)})")
+    if loss not in _LOSSES:
+        raise InputError(source, f"unknown loss {loss!r} (expected one of {', '.join(_LOSSES)})")
+    if weights not in _WEIGHTS:
+        raise InputError(source, f"unknown weights {weights!r} (expected one of "
+                                 f"{', '.join(_WEIGHTS)})")
+    if layer not in ("mean", "trimmed_mean"):
+        raise InputError(source, f"unknown layer {layer!r} (expected mean or trimmed_mean)")
+    _check_table(brdf_table, source)
+    if layer == "trimmed_mean" and "trimmed_mean" not in brdf_table:
+        raise InputError(source, "has no trimmed_mean layer")
+    params = _SHAPE_PARAMS[model]
+    fixed = dict(fixed or {})
+    unknown = sorted(set(fixed) - {p[0] for p in params})
+    if unknown:
+        raise InputError(source, f"{model} has no parameter {', '.join(unknown)} to fix")
+
+    prefix = "" if layer == "mean" else "trimmed_"
+    wl = np.asarray(brdf_table["wavelengths_nm"], dtype=np.float64).reshape(-1)
+    count = np.asarray(brdf_table[f"{prefix}count" if prefix else "count"], dtype=np.int64)
+    mean = np.asarray(brdf_table[layer], dtype=np.float64)
+    std_key = f"{prefix}std"
+    std = (np.asarray(brdf_table[std_key], dtype=np.float64) if std_key in brdf_table
+           else np.full(mean.shape, np.nan))
+    theta_i, theta_o, phi_o, angles = cell_geometry(brdf_table)
+
+    finite = np.all(np.isfinite(mean), axis=-1)
+    if not np.any((count > 0) & finite):
+        raise InputError(source, "the BRDF table has no samples; nothing to fit")
+    use = (count >= max(1, int(min_cell_samples))) & finite
+    n_use = int(use.sum())
+    if n_use < min_cells:
+        reason = (f"only {n_use} cells have >= {min_cell_samples} samples (a {model} fit needs "
+                  f"{min_cells}); fell back to a Lambertian of the count-weighted mean albedo")
+        return _fallback(brdf_table, model, wl, count, mean, reason, min_cell_samples, weights,
+                         loss, f_scale, angles)
+
+    c = count[use].astype(np.float64)
+    y = mean[use]
+    s = std[use]
+    if weights == "sem":
+        s_eff = np.maximum(np.nan_to_num(s, nan=0.0), std_floor * np.abs(y))
+        s_eff = np.where(s_eff > 0, s_eff, np.finfo(float).tiny)
+        w = np.sqrt(c)[:, None] / s_eff
+    else:
+        band_scale = np.sum(c[:, None] * np.abs(y), axis=0) / c.sum()
+        band_scale = np.where(band_scale > 0, band_scale, 1.0)
+        w = (np.sqrt(c)[:, None] if weights == "count" else np.ones((n_use, 1))) / band_scale[None, :]
+    w_i = _local_direction(theta_i[use], np.zeros(n_use))
+    w_o = _local_direction(theta_o[use], phi_o[use])
+    free = [p for p in params if p[0] not in fixed]
+    problem = _Problem(model_name=model, w_i=w_i, w_o=w_o, n=np.array([0.0, 0.0, 1.0]), y=y,
+                       w=w, loss="linear", f_scale=1.0, albedo_max=_ALBEDO_MAX[model],
+                       irls_iterations=int(irls_iterations))
+    evaluations = 0
+    starts: list[dict] = []
+    if loss != "linear" and f_scale is None:
+        # Robust scale: the median absolute weighted residual of a plain least-squares fit
+        # (1.4826 MAD estimates a Gaussian sigma); residuals beyond outlier_threshold sigma
+        # are treated as outliers. It adapts to the misfit every real table has (cell-centre
+        # geometry, normal errors), which a fixed scale in standard errors would call outliers.
+        shape0, _, evaluations = _fit_shape(problem, free, fixed, 1)
+        r0, _ = problem.residuals(shape0)
+        sigma = 1.4826 * float(np.median(np.abs(r0)))
+        f_scale = outlier_threshold * sigma if sigma > 0 else 1.0
+        starts.append(shape0)
+    f_scale = 1.0 if f_scale is None else float(f_scale)
+    if loss != "linear":
+        problem = replace(problem, loss=loss, f_scale=f_scale)
+    shape, albedo, n_eval = _fit_shape(problem, free, fixed, n_starts, starts)
+    evaluations += n_eval
+    fitted = _MODEL_CLASSES[model](albedo=albedo, **shape)
+    pred = fitted.evaluate(w_i, w_o, problem.n)
+    q = _quality(pred, y, c)
+    return FitResult(model_name=model, requested_model=model, model=fitted, wavelengths_nm=wl,
+                     rmse=q["rmse"], r2=q["r2"], rmse_overall=q["rmse_overall"],
+                     r2_overall=q["r2_overall"], median_relative_error=q["median_relative_error"],
+                     cells_used=n_use, samples_used=int(c.sum()), fallback=False, reason="",
+                     weights=weights, loss=loss, f_scale=float(f_scale), angles=angles,
+                     n_evaluations=evaluations,
+                     extra={"min_cell_samples": int(min_cell_samples), "layer": layer,
+                            "fixed": dict(fixed)})

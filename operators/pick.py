@@ -1,0 +1,246 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Pick a material's reference spectrum by clicking a swath pixel in the 3D Viewport.
+
+A click casts a ray from the view through the mouse onto the scene; the first swath plane hit
+(``object.spectral_brdf.kind == "SWATH"``; anything else in front, such as point-cloud
+instances, is looked through) gives a scene location, which plus the scene's local origin is a
+map coordinate, which the swath's map transform (read from its cube's header) turns into a
+0-based raster row and column. The active material then references that pixel
+(``reference_kind = "SWATH"``), and the report gives the row, column and the mean of the
+reference spectrum (the pixels within the material's radius).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import bpy
+import numpy as np
+from mathutils import Vector
+
+from ..core.errors import InputError
+
+# Rays through point-cloud instances or other objects in front of a swath: at most this many
+# hits are looked through.
+_MAX_HITS = 64
+
+
+@dataclass(frozen=True)
+class Pick:
+    """A picked swath pixel: the plane's object name, the survey swath name, row, column."""
+
+    object_name: str
+    swath: str
+    row: int
+    col: int
+
+
+def swath_transform(ob):
+    """``(Affine, lines, samples)`` of a swath object, from its cube's header on disk."""
+    from ..core.io.cube import open_cube
+
+    tag = ob.spectral_brdf
+    path = bpy.path.abspath(tag.source_path)
+    if not tag.source_path:
+        raise InputError(ob.name, "the swath object has no source file")
+    with open_cube(path) as cube:
+        if cube.transform is None:
+            raise InputError(path, "has no 'map info': cannot convert a click to a pixel")
+        return cube.transform, int(cube.lines), int(cube.samples)
+
+
+def location_to_pixel(context, ob, location, cache: dict | None = None) -> tuple[int, int] | None:
+    """0-based (row, col) of the swath pixel under a scene location, None outside the swath.
+
+    Scene coordinates are local: map = local + ``scene.spectral_brdf.origin_m``.
+    """
+    geo = None if cache is None else cache.get(ob.name)
+    if geo is None:
+        geo = swath_transform(ob)
+        if cache is not None:
+            cache[ob.name] = geo
+    transform, lines, samples = geo
+    origin = np.asarray(context.scene.spectral_brdf.origin_m, dtype=np.float64)
+    x = float(location[0]) + origin[0]
+    y = float(location[1]) + origin[1]
+    col, row = transform.map_to_pixel(x, y)
+    r, c = int(math.floor(float(row))), int(math.floor(float(col)))
+    if 0 <= r < lines and 0 <= c < samples:
+        return r, c
+    return None
+
+
+def pick_from_ray(context, origin, direction, cache: dict | None = None) -> Pick | None:
+    """The first swath pixel along a ray (scene coordinates), or None."""
+    scene = context.scene
+    depsgraph = context.evaluated_depsgraph_get()
+    start = Vector(origin)
+    ray = Vector(direction).normalized()
+    for _ in range(_MAX_HITS):
+        hit, location, _normal, _index, ob, _matrix = scene.ray_cast(depsgraph, start, ray)
+        if not hit:
+            return None
+        original = ob.original if ob is not None else None
+        if original is not None and original.spectral_brdf.kind == "SWATH":
+            rc = location_to_pixel(context, original, location, cache)
+            if rc is not None:
+                return Pick(original.name, original.spectral_brdf.name_in_survey or original.name,
+                            rc[0], rc[1])
+        start = location + ray * 1e-4
+    return None
+
+
+def pick_below(context, location, cache: dict | None = None) -> Pick | None:
+    """The swath pixel straight below (or above) a scene location: a vertical ray cast."""
+    x, y = float(location[0]), float(location[1])
+    top = max([float(location[2])] + [max((ob.matrix_world @ Vector(c)).z for c in ob.bound_box)
+                                      for ob in context.scene.objects if ob.type == "MESH"])
+    return pick_from_ray(context, (x, y, top + 1.0), (0.0, 0.0, -1.0), cache)
+
+
+def reference_mean(context, pick: Pick, radius_px: int) -> tuple[float, int]:
+    """Mean reflectance and band count of the reference spectrum at a picked pixel.
+
+    Raises InputError when every pixel within the radius is masked (a useless reference).
+    """
+    from ..core.io.cube import open_cube
+    from ..core.sam import reference_from_pixels
+
+    ob = bpy.data.objects[pick.object_name]
+    path = bpy.path.abspath(ob.spectral_brdf.source_path)
+    with open_cube(path) as cube:
+        spectrum = reference_from_pixels(cube, pick.row, pick.col, radius_px,
+                                         source=f"{path}: picked reference")
+    return float(np.nanmean(spectrum)), int(spectrum.size)
+
+
+def apply_pick(context, pick: Pick) -> str:
+    """Set the active material's reference to the picked pixel; returns the report line."""
+    props = context.scene.spectral_brdf
+    index = props.active_material_index
+    if not 0 <= index < len(props.materials):
+        raise InputError("Spectral BRDF settings", "no active material: add or select one first")
+    item = props.materials[index]
+    mean, bands = reference_mean(context, pick, int(item.radius_px))
+    item.reference_kind = "SWATH"
+    item.swath = pick.swath
+    item.row, item.col = pick.row, pick.col
+    return (f"{item.name}: reference {pick.swath} row {pick.row}, col {pick.col} "
+            f"(radius {item.radius_px} px), spectrum mean {mean:.4f} over {bands} bands")
+
+
+class PickSession:
+    """The modal part of *pick_reference*, free of the operator so it can be driven directly.
+
+    ``handle(context, event_type, event_value, region, region_3d, (x, y))`` returns the
+    operator result set; ``report`` receives the messages.
+    """
+
+    def __init__(self, report):
+        self.report = report
+        self.cache: dict = {}
+        self.last: Pick | None = None
+
+    def ray(self, region, region_3d, xy):
+        from bpy_extras import view3d_utils
+
+        origin = view3d_utils.region_2d_to_origin_3d(region, region_3d, xy)
+        direction = view3d_utils.region_2d_to_vector_3d(region, region_3d, xy)
+        return origin, direction
+
+    def handle(self, context, event_type, event_value, region, region_3d, xy) -> set:
+        if event_type in {"ESC", "RIGHTMOUSE"} and event_value == "PRESS":
+            self.report({"INFO"}, "Pick reference: cancelled")
+            return {"CANCELLED"}
+        if event_type == "MOUSEMOVE":
+            pick = pick_from_ray(context, *self.ray(region, region_3d, xy), self.cache)
+            area = context.area
+            if area is not None:
+                area.header_text_set(
+                    f"{pick.swath}: row {pick.row}, col {pick.col} (click to pick, Esc cancels)"
+                    if pick else "Click a swath pixel (Esc cancels)")
+            return {"RUNNING_MODAL"}
+        if event_type == "LEFTMOUSE" and event_value == "PRESS":
+            pick = pick_from_ray(context, *self.ray(region, region_3d, xy), self.cache)
+            if pick is None:
+                self.report({"WARNING"}, "No swath under the cursor: click on a swath plane")
+                return {"RUNNING_MODAL"}
+            try:
+                message = apply_pick(context, pick)
+            except InputError as err:
+                self.report({"ERROR"}, str(err))
+                return {"RUNNING_MODAL"}
+            self.last = pick
+            self.report({"INFO"}, message)
+            return {"FINISHED"}
+        return {"PASS_THROUGH"}  # navigation keeps working while picking
+
+
+class SPECTRAL_BRDF_OT_pick_reference(bpy.types.Operator):
+    """Click a swath pixel in the 3D Viewport to make it the active material's reference.
+
+    From a script, the pixel straight below ``location`` (scene coordinates) is picked. Esc or
+    right click cancels
+    """
+
+    bl_idname = "spectral_brdf.pick_reference"
+    bl_label = "Pick Reference Pixel"
+    bl_options = {"REGISTER", "UNDO"}
+
+    location: bpy.props.FloatVectorProperty(
+        name="Location", size=3, subtype="XYZ", unit="LENGTH",
+        description="Scripts: scene point above or on a swath plane (the ray goes straight down)")
+
+    @classmethod
+    def poll(cls, context):
+        props = getattr(context.scene, "spectral_brdf", None)
+        if props is None or not len(props.materials):
+            cls.poll_message_set("Import a survey (or add a material) first")
+            return False
+        if not any(ob.spectral_brdf.kind == "SWATH" for ob in context.scene.objects):
+            cls.poll_message_set("Import a swath first")
+            return False
+        return True
+
+    def execute(self, context):
+        try:
+            pick = pick_below(context, self.location)
+            if pick is None:
+                self.report({"ERROR"}, f"No swath plane below {tuple(round(v, 3) for v in self.location)}")
+                return {"CANCELLED"}
+            self.report({"INFO"}, apply_pick(context, pick))
+        except InputError as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        if context.area is None or context.area.type != "VIEW_3D":
+            self.report({"ERROR"}, "Pick Reference runs in a 3D Viewport")
+            return {"CANCELLED"}
+        self._session = PickSession(self.report)
+        context.window.cursor_modal_set("EYEDROPPER")
+        context.area.header_text_set("Click a swath pixel (Esc cancels)")
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        region, rv3d = context.region, context.region_data
+        try:
+            result = self._session.handle(context, event.type, event.value, region, rv3d,
+                                          (event.mouse_region_x, event.mouse_region_y))
+        except BaseException:
+            self._end(context)
+            raise
+        if "RUNNING_MODAL" not in result and "PASS_THROUGH" not in result:
+            self._end(context)
+        return result
+
+    def _end(self, context):
+        context.window.cursor_modal_restore()
+        if context.area is not None:
+            context.area.header_text_set(None)
+
+    def cancel(self, context):
+        self._end(context)

@@ -1,0 +1,1134 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Pipeline operators: segmentation, point-cloud normals, BRDF measurement, candidates, report.
+
+Every operator reads its inputs from the scene on the main thread (``scene_survey`` turns the
+imported survey plus the panel's edits into a core :class:`~..core.io.survey.Survey`), runs the
+Blender-free core, and builds Blender data only from the finished result, on the main thread.
+
+From the UI, long work is *modal*: the core runs in a worker thread (the core never touches bpy,
+so that is safe), a window-manager timer polls its progress into the progress bar and the status
+bar, and Esc sets the cancel flag the core polls between row chunks. A cancelled job returns
+before anything is built, so it leaves no partial object, image or results folder. ``execute()``
+(scripts, ``--background``) runs the same job synchronously. Across modal ticks only names and
+plain Python values are kept, never Blender data pointers, so an undo during a job is harmless.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import threading
+from dataclasses import replace
+from pathlib import Path
+from typing import Callable
+
+import bpy
+import numpy as np
+
+from ..core.errors import InputError
+from . import mesh_data
+
+
+def _cancelled():
+    """core.pipeline.Cancelled (imported late: the pipeline pulls in scipy)."""
+    from ..core.pipeline import Cancelled
+
+    return Cancelled
+
+# Names of the Blender data the operators create (reused by name on every run).
+NORMAL_ATTRIBUTE = mesh_data.NORMAL_ATTRIBUTE  # the same name as normals read from a file
+NORMAL_COLOUR_ATTRIBUTE = "sbrdf_normal_colour"
+LABEL_IMAGE_PREFIX = "SBRDF labels "
+LABEL_TEXTURE_NODE = "SBRDF Labels"
+LABEL_EMISSION_NODE = "SBRDF Label Colour"
+LABEL_MIX_NODE = "SBRDF Label Mix"
+REPORT_TEXT = "Spectral BRDF report"
+DEFAULT_RESULTS = "//spectral_brdf_results"
+# Label maps larger than this (long side, pixels) are shown decimated (nearest neighbour).
+LABEL_IMAGE_MAX_PX = 4096
+SETTINGS = "Spectral BRDF settings"  # the "file" named by InputErrors about panel values
+
+
+# --------------------------------------------------------------------------------------------
+# Jobs: core work in a worker thread, driven by a modal operator's timer
+
+
+class Job:
+    """Core work with a progress fraction, a message and a cancel flag (no bpy inside).
+
+    Parameters
+    ----------
+    work : callable(progress, cancel) -> result
+        ``progress(fraction, message)`` and ``cancel() -> bool`` are passed to the core.
+    label : str
+        Shown in the status bar and in reports.
+    """
+
+    def __init__(self, work: Callable, label: str):
+        self.work = work
+        self.label = label
+        self.fraction = 0.0
+        self.message = label
+        self.result = None
+        self.error: BaseException | None = None
+        self.done = threading.Event()
+        self._cancel = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def progress(self, fraction: float, message: str) -> None:
+        # Two plain attribute stores: atomic under the GIL, read by the timer.
+        self.fraction = float(fraction)
+        self.message = str(message)
+
+    def cancelled(self) -> bool:
+        return self._cancel.is_set()
+
+    def cancel(self) -> None:
+        self._cancel.set()
+
+    def _target(self) -> None:
+        try:
+            if self.cancelled():
+                raise _cancelled()("cancelled")
+            self.result = self.work(self.progress, self.cancelled)
+        except BaseException as exc:  # handed to the main thread by outcome()
+            self.error = exc
+        finally:
+            self.done.set()
+
+    def start(self) -> "Job":
+        """Run in a daemon worker thread."""
+        self._thread = threading.Thread(target=self._target, name=f"spectral_brdf: {self.label}",
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def run(self) -> "Job":
+        """Run synchronously in the calling thread."""
+        self._target()
+        return self
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self.done.wait(timeout)
+
+
+def conclude(context, job: Job, finish: Callable, report: Callable) -> set:
+    """The end of a job on the main thread: build its result, or report why there is none.
+
+    A cancel or an InputError is reported (nothing is built); any other exception is a bug and
+    propagates as a traceback.
+    """
+    if isinstance(job.error, _cancelled()):
+        report({"WARNING"}, f"{job.label}: cancelled, nothing was changed")
+        return {"CANCELLED"}
+    if isinstance(job.error, InputError):
+        report({"ERROR"}, str(job.error))
+        return {"CANCELLED"}
+    if job.error is not None:
+        raise job.error
+    try:
+        return finish(context, job.result)
+    except InputError as err:
+        report({"ERROR"}, str(err))
+        return {"CANCELLED"}
+
+
+class ModalDriver:
+    """What a modal operator does with a :class:`Job`: timer, progress bar, status text, Esc.
+
+    ``handle(context, event_type, event_value)`` is the whole ``modal()``; tests drive it with
+    plain strings.
+    """
+
+    def __init__(self, job: Job, finish: Callable, report: Callable, interval_s: float = 0.1):
+        self.job = job
+        self.finish = finish
+        self.report = report
+        self.interval_s = interval_s
+        self._timer = None
+        self._started = False
+
+    def start(self, context) -> None:
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(self.interval_s, window=context.window)
+        wm.progress_begin(0.0, 1.0)
+        self._started = True
+        _status(context, f"{self.job.label}: starting (Esc cancels)")
+        self.job.start()
+
+    def stop(self, context) -> None:
+        if not self._started:
+            return
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        _status(context, None)
+        self._started = False
+
+    def handle(self, context, event_type: str, event_value: str = "PRESS") -> set:
+        if event_type == "ESC" and event_value == "PRESS":
+            self.job.cancel()
+            _status(context, f"{self.job.label}: cancelling...")
+            return {"RUNNING_MODAL"}
+        if event_type != "TIMER":
+            return {"PASS_THROUGH"}
+        if not self.job.done.is_set():
+            context.window_manager.progress_update(self.job.fraction)
+            _status(context, f"{self.job.label}: {self.job.message} "
+                             f"({100.0 * self.job.fraction:.0f} %, Esc cancels)")
+            return {"RUNNING_MODAL"}
+        self.stop(context)
+        return conclude(context, self.job, self.finish, self.report)
+
+
+def _status(context, text) -> None:
+    workspace = getattr(context, "workspace", None)
+    if workspace is not None:
+        workspace.status_text_set(text)
+
+
+# Jobs currently running, by kind: a second start of the same kind is refused by poll().
+_RUNNING: dict[str, Job] = {}
+
+
+class JobOperator:
+    """Mixin: ``execute`` runs the job synchronously, ``invoke`` runs it modally.
+
+    Subclasses define ``job_kind`` and ``make_job(context) -> (Job, finish)``, where ``make_job``
+    reads everything it needs from the scene (main thread) and ``finish(context, result)``
+    builds the Blender data and returns the operator's result set.
+    """
+
+    job_kind = ""
+
+    def make_job(self, context):
+        raise NotImplementedError
+
+    def _prepare(self, context):
+        try:
+            return self.make_job(context)
+        except InputError as err:
+            self.report({"ERROR"}, str(err))
+            return None
+
+    def execute(self, context):
+        prepared = self._prepare(context)
+        if prepared is None:
+            return {"CANCELLED"}
+        job, finish = prepared
+        return conclude(context, job.run(), finish, self.report)
+
+    def invoke(self, context, event):
+        if context.window is None:
+            return self.execute(context)
+        prepared = self._prepare(context)
+        if prepared is None:
+            return {"CANCELLED"}
+        job, finish = prepared
+        self._driver = ModalDriver(job, finish, self.report)
+        _RUNNING[self.job_kind] = job
+        self._driver.start(context)
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        try:
+            result = self._driver.handle(context, event.type, event.value)
+        except BaseException:
+            self._driver.stop(context)
+            _RUNNING.pop(self.job_kind, None)
+            raise
+        if "RUNNING_MODAL" not in result and "PASS_THROUGH" not in result:
+            _RUNNING.pop(self.job_kind, None)
+        return result
+
+    def cancel(self, context):
+        # Blender ends the modal operator (file loaded, window closed): stop the worker.
+        driver = getattr(self, "_driver", None)
+        if driver is not None:
+            driver.job.cancel()
+            driver.stop(context)
+        _RUNNING.pop(self.job_kind, None)
+
+
+def job_running(kind: str) -> bool:
+    """True while a modal job of this kind is still working."""
+    job = _RUNNING.get(kind)
+    return job is not None and not job.done.is_set()
+
+
+# --------------------------------------------------------------------------------------------
+# The scene's survey: survey.toml plus the panel's edits
+
+
+def scene_settings(context):
+    return context.scene.spectral_brdf
+
+
+def _same_float32(ui_value: float, core_value) -> bool:
+    """True if a 32-bit Blender float property holds ``core_value`` (then keep the exact one)."""
+    return core_value is not None and np.float32(ui_value) == np.float32(core_value)
+
+
+def _ui_path(value: str, base: Path) -> Path:
+    path = Path(bpy.path.abspath(value)) if value else Path()
+    if value and not path.is_absolute():
+        path = base / path
+    return path
+
+
+def parse_edges_deg(text: str) -> tuple[float, ...]:
+    """The incident zenith edges of the panel ("0, 20, 40, 60, 80") as floats.
+
+    Raises
+    ------
+    InputError
+        Not numbers, fewer than two, not strictly increasing or outside 0-90 degrees.
+    """
+    parts = [p for p in text.replace(";", ",").replace(" ", ",").split(",") if p]
+    try:
+        edges = tuple(float(p) for p in parts)
+    except ValueError:
+        raise InputError(SETTINGS, f"incident zenith edges '{text}' are not numbers") from None
+    if len(edges) < 2:
+        raise InputError(SETTINGS, f"incident zenith edges '{text}': give at least two edges")
+    if any(b <= a for a, b in zip(edges, edges[1:])):
+        raise InputError(SETTINGS, f"incident zenith edges '{text}' must increase strictly")
+    if edges[0] < 0.0 or edges[-1] > 90.0:
+        raise InputError(SETTINGS, f"incident zenith edges '{text}' must lie within 0-90 degrees")
+    return edges
+
+
+def _material_from_ui(survey, item, label: int, original):
+    """A core Material from one row of the panel's material list."""
+    from ..core.io.survey import Material, Reference, slug
+
+    where = f"material '{item.name}'"
+    if not slug(item.name):
+        raise InputError(SETTINGS, f"{where}: the name needs at least one letter or digit")
+    base = survey.path.parent
+    kind = item.reference_kind
+    if kind == "LIBRARY":
+        lib = _ui_path(item.library_path, base)
+        if not item.library_path or not lib.is_file():
+            raise InputError(lib if item.library_path else SETTINGS,
+                             f"{where}: the spectral library file does not exist")
+        if not item.spectrum:
+            raise InputError(lib, f"{where}: no spectrum name given")
+        ref = Reference("library", library=lib, spectrum=item.spectrum)
+    elif kind == "CSV":
+        csv = _ui_path(item.csv_path, base)
+        if not item.csv_path or not csv.is_file():
+            raise InputError(csv if item.csv_path else SETTINGS,
+                             f"{where}: the reference CSV file does not exist")
+        ref = Reference("csv", csv=csv)
+    else:
+        names = [s.name for s in survey.swaths]
+        if item.swath not in names:
+            raise InputError(survey.path, f"{where}: reference swath '{item.swath}' is not a "
+                             f"swath of this survey (swaths: {', '.join(names)})")
+        ref = Reference("swath", swath=item.swath, row=int(item.row), col=int(item.col),
+                        radius_px=int(item.radius_px))
+    threshold = float(item.threshold_rad)
+    if original is not None and _same_float32(threshold, original.threshold_rad):
+        threshold = original.threshold_rad
+    colour = tuple(float(c) for c in item.display_color)
+    return Material(name=item.name, label=label, threshold_rad=threshold, reference=ref,
+                    display_color=colour)
+
+
+def scene_survey(context):
+    """The scene's survey as the core sees it: ``survey.toml`` with the panel's edits applied.
+
+    The panel's material list (names, thresholds, references, colours, in list order) replaces
+    the file's materials; band range, BRDF grid, k and report band replace ``[brdf]``. Values
+    a 32-bit Blender property holds exactly as the file's are taken from the file, so an
+    unedited scene runs exactly the survey on disk.
+
+    Raises
+    ------
+    InputError
+        No survey imported, the survey file is invalid, or a panel value is.
+    """
+    from ..core.io.survey import load_survey
+
+    props = scene_settings(context)
+    if not props.survey_path:
+        raise InputError(SETTINGS, "no survey: import a survey.toml (or load the demo) first")
+    survey = load_survey(bpy.path.abspath(props.survey_path))
+    by_name = {m.name: m for m in survey.materials}
+    if len(props.materials):
+        materials = tuple(_material_from_ui(survey, item, i + 1, by_name.get(item.name))
+                          for i, item in enumerate(props.materials))
+    else:
+        materials = survey.materials
+    seen: dict[str, str] = {}
+    for m in materials:
+        other = seen.setdefault(m.slug, m.name)
+        if other != m.name:
+            raise InputError(SETTINGS, f"materials '{other}' and '{m.name}' share the folder "
+                             f"name '{m.slug}'; rename one")
+    if len(materials) > 255:
+        raise InputError(SETTINGS, f"{len(materials)} materials: label rasters hold at most 255")
+    brdf = survey.brdf
+    lo, hi = float(props.band_min_nm), float(props.band_max_nm)
+    if brdf.band_range_nm is not None:
+        if _same_float32(lo, brdf.band_range_nm[0]):
+            lo = brdf.band_range_nm[0]
+        if _same_float32(hi, brdf.band_range_nm[1]):
+            hi = brdf.band_range_nm[1]
+    if not 0.0 < lo < hi:
+        raise InputError(SETTINGS, f"band range {lo:g}-{hi:g} nm must be two increasing "
+                         "positive wavelengths")
+    edges = parse_edges_deg(props.theta_i_edges_deg)
+    report_nm = float(props.report_band_nm)
+    if _same_float32(report_nm, brdf.report_band_nm):
+        report_nm = brdf.report_band_nm
+    brdf = replace(brdf, band_range_nm=(lo, hi), theta_i_edges_deg=edges,
+                   theta_o_bins=int(props.theta_o_bins), phi_o_bins=int(props.phi_o_bins),
+                   knn=int(props.knn), report_band_nm=report_nm)
+    return replace(survey, materials=materials, brdf=brdf)
+
+
+def import_survey(filepath) -> None:
+    """Run the importer (``spectral_brdf.import_survey``) on a survey file.
+
+    The importer reports a user's mistake as an error, which ``bpy.ops`` raises as a
+    RuntimeError; that becomes an InputError here. A Python traceback inside the importer is a
+    bug and propagates.
+    """
+    try:
+        bpy.ops.spectral_brdf.import_survey(filepath=str(filepath))
+    except RuntimeError as exc:
+        message = str(exc).strip()
+        if "Traceback" in message:
+            raise
+        if message.startswith("Error: "):
+            message = message[len("Error: "):]
+        raise InputError(None, message) from None
+
+
+def objects_of_kind(scene, kind: str) -> list:
+    return [ob for ob in scene.objects if ob.spectral_brdf.kind == kind]
+
+
+def swath_objects(scene, swath_name: str, swath_path=None) -> list:
+    """The scene's swath planes showing a survey swath (by survey name, else by file)."""
+    out = []
+    for ob in objects_of_kind(scene, "SWATH"):
+        tag = ob.spectral_brdf
+        if tag.name_in_survey == swath_name:
+            out.append(ob)
+        elif not tag.name_in_survey and swath_path is not None and tag.source_path and \
+                os.path.abspath(bpy.path.abspath(tag.source_path)) == os.path.abspath(swath_path):
+            out.append(ob)
+    return out
+
+
+def point_cloud_object(context):
+    """The point cloud to work on: the active object if it is one, else the scene's first."""
+    active = context.active_object
+    if active is not None and active.spectral_brdf.kind == "POINT_CLOUD" and active.type == "MESH":
+        return active
+    for ob in objects_of_kind(context.scene, "POINT_CLOUD"):
+        if ob.type == "MESH":
+            return ob
+    return None
+
+
+# --------------------------------------------------------------------------------------------
+# Numpy <-> Blender data
+
+
+def linear_to_srgb(linear) -> np.ndarray:
+    """IEC 61966-2-1 transfer function (the colour pickers are scene-linear)."""
+    c = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
+    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
+
+
+def label_palette(props) -> np.ndarray:
+    """(M + 1, 4) RGBA in 0-1, sRGB: index 0 (no material) transparent, k the k-th colour."""
+    rgb = np.array([tuple(m.display_color) for m in props.materials], dtype=np.float64).reshape(-1, 3)
+    pal = np.zeros((rgb.shape[0] + 1, 4), dtype=np.float32)
+    pal[1:, :3] = linear_to_srgb(rgb)
+    pal[1:, 3] = 1.0
+    return pal
+
+
+def write_label_image(name: str, labels: np.ndarray, palette: np.ndarray,
+                      max_px: int = LABEL_IMAGE_MAX_PX):
+    """A packed 8-bit image of a label raster in its material colours (replaces ``name``).
+
+    Row 0 of the raster (north) is the top of the image, as the swath is seen in a map.
+    Rasters larger than ``max_px`` on a side are decimated (nearest neighbour).
+    """
+    labels = np.asarray(labels)
+    step = max(1, int(math.ceil(max(labels.shape) / float(max_px))))
+    view = labels[::step, ::step]
+    top = int(view.max(initial=0))
+    if top >= palette.shape[0]:  # labels beyond the material list: transparent
+        palette = np.vstack([palette, np.zeros((top + 1 - palette.shape[0], 4), np.float32)])
+    lut8 = np.rint(np.clip(palette, 0.0, 1.0) * 255.0).astype(np.uint8)
+    old = bpy.data.images.get(name)
+    if old is not None:
+        bpy.data.images.remove(old)
+    img = mesh_data.packed_image(name, lut8[view])
+    img["spectral_brdf_decimation"] = step
+    return img
+
+
+def _material_for_swath(ob):
+    mat = ob.active_material
+    if mat is None:
+        mat = bpy.data.materials.get(f"SBRDF swath {ob.name}") or \
+            bpy.data.materials.new(f"SBRDF swath {ob.name}")
+        if ob.data.materials:
+            ob.material_slots[ob.active_material_index].material = mat
+        else:
+            ob.data.materials.append(mat)
+    if mat.node_tree is None:  # Blender 4.x: new materials have no node tree
+        mat.use_nodes = True
+    return mat
+
+
+def show_labels_on_object(ob, image) -> None:
+    """Overlay a label image on a swath plane's material (idempotent).
+
+    Surface = Mix Shader(factor = label alpha, the existing surface, Emission(label colour)):
+    pixels without a material keep the swath preview; the nodes are found by name on re-runs.
+    The label texture uses the same texture coordinates as an existing image texture (the
+    preview) if there is one, else the default UV map.
+    """
+    mat = _material_for_swath(ob)
+    nt = mat.node_tree
+    nodes, links = nt.nodes, nt.links
+    tex = nodes.get(LABEL_TEXTURE_NODE)
+    if tex is None:
+        tex = nodes.new("ShaderNodeTexImage")
+        tex.name = tex.label = LABEL_TEXTURE_NODE
+    tex.image = image
+    tex.interpolation = "Closest"
+    tex.extension = "CLIP"
+    if not tex.inputs["Vector"].is_linked:
+        for other in nodes:
+            if other is not tex and other.bl_idname == "ShaderNodeTexImage" and \
+                    other.inputs["Vector"].is_linked:
+                links.new(other.inputs["Vector"].links[0].from_socket, tex.inputs["Vector"])
+                break
+    if nodes.get(LABEL_MIX_NODE) is not None:
+        return
+    out = nt.get_output_node("ALL")
+    if out is None:
+        out = nodes.new("ShaderNodeOutputMaterial")
+    emission = nodes.new("ShaderNodeEmission")
+    emission.name = emission.label = LABEL_EMISSION_NODE
+    mix = nodes.new("ShaderNodeMixShader")
+    mix.name = mix.label = LABEL_MIX_NODE
+    surface = out.inputs["Surface"]
+    previous = surface.links[0].from_socket if surface.is_linked else None
+    links.new(tex.outputs["Color"], emission.inputs["Color"])
+    links.new(tex.outputs["Alpha"], mix.inputs[0])
+    if previous is not None:
+        links.new(previous, mix.inputs[1])
+    links.new(emission.outputs[0], mix.inputs[2])
+    links.new(mix.outputs[0], surface)
+    x, y = out.location
+    tex.location = (x - 700, y - 300)
+    emission.location = (x - 400, y - 300)
+    mix.location = (x - 200, y)
+    out.location = (x + 100, y)
+
+
+def show_label_maps(context, survey, labels_by_swath: dict) -> list[str]:
+    """Label images for every swath, overlaid on the swath planes; returns the image names."""
+    props = scene_settings(context)
+    palette = label_palette(props)
+    names = []
+    for swath in survey.swaths:
+        labels = labels_by_swath.get(swath.name)
+        if labels is None:
+            continue
+        img = write_label_image(LABEL_IMAGE_PREFIX + swath.name, labels, palette)
+        names.append(img.name)
+        for ob in swath_objects(context.scene, swath.name, swath.path):
+            show_labels_on_object(ob, img)
+    return names
+
+
+def _tag_redraw(context) -> None:
+    screen = getattr(context, "screen", None)
+    if screen is None:
+        return
+    for area in screen.areas:
+        area.tag_redraw()
+
+
+# --------------------------------------------------------------------------------------------
+# Segmentation
+
+
+def segment_job(context):
+    """(Job, finish) of the *segment* operator, inputs read from the scene now."""
+    from ..core.pipeline import segment_survey
+
+    survey = scene_survey(context)
+
+    def work(progress, cancel):
+        return segment_survey(survey, progress=progress, cancel=cancel)
+
+    def finish(ctx, results):
+        props = scene_settings(ctx)
+        if [m.name for m in props.materials] != [m.name for m in survey.materials] and \
+                len(props.materials):
+            raise InputError(SETTINGS, "the material list changed while segmenting; run again")
+        totals = np.zeros(len(survey.materials), dtype=np.int64)
+        for res in results.values():
+            totals += np.asarray(res.counts, dtype=np.int64)
+        for item, n in zip(props.materials, totals):
+            item.samples_segmented = int(n)
+        show_label_maps(ctx, survey, {name: res.labels for name, res in results.items()})
+        _tag_redraw(ctx)
+        return totals
+
+    return Job(work, "Segmenting"), finish
+
+
+class SPECTRAL_BRDF_OT_segment(JobOperator, bpy.types.Operator):
+    """Classify every swath pixel with the Spectral Angle Mapper against the material list.
+
+    Shows each swath's label map on its plane (image "SBRDF labels <swath>") and writes the
+    labelled pixel counts (Table 1, "Segmented") into the material list. Esc cancels
+    """
+
+    bl_idname = "spectral_brdf.segment"
+    bl_label = "Segment Swaths"
+    bl_options = {"REGISTER", "UNDO"}
+    job_kind = "segment"
+
+    @classmethod
+    def poll(cls, context):
+        props = getattr(context.scene, "spectral_brdf", None)
+        if props is None or not props.survey_path:
+            cls.poll_message_set("Import a survey (or load the demo) first")
+            return False
+        if job_running(cls.job_kind):
+            cls.poll_message_set("Segmentation is already running")
+            return False
+        return True
+
+    def make_job(self, context):
+        job, finish = segment_job(context)
+
+        def done(ctx, totals):
+            self.report({"INFO"}, f"Segmented: {int(totals.sum()):,} pixels labelled with "
+                                  f"{int(np.count_nonzero(totals))} of {totals.size} materials")
+            return {"FINISHED"}
+
+        return job, lambda ctx, res: done(ctx, finish(ctx, res))
+
+
+# --------------------------------------------------------------------------------------------
+# Normals of the point cloud
+
+
+def normals_job(context, k: int = 0, chunk_points: int = 65536):
+    """(Job, finish) of *compute_normals* on the scene's point cloud object."""
+    from ..core import normals as normals_mod
+
+    ob = point_cloud_object(context)
+    if ob is None:
+        raise InputError(SETTINGS, "no point cloud: import a survey or a point cloud first")
+    k = int(k) or int(scene_settings(context).knn)
+    points = mesh_data.vertex_positions(ob.data).astype(np.float64)
+    if points.shape[0] < 3:
+        raise InputError(ob.spectral_brdf.source_path or ob.name,
+                         f"the point cloud has {points.shape[0]} points; normals need at least 3")
+    name = ob.name
+    colour_view = bool(scene_settings(context).show_normals_colour)
+
+    def work(progress, cancel):
+        progress(0.0, "indexing the point cloud")
+        index = normals_mod.build_neighbour_index(points)
+        out = np.empty((points.shape[0], 3), dtype=np.float32)
+        n = points.shape[0]
+        for start in range(0, n, chunk_points):
+            if cancel():
+                raise _cancelled()("cancelled")
+            stop = min(start + chunk_points, n)
+            out[start:stop] = normals_mod.estimate_normals(index, points[start:stop], k=k)
+            progress(stop / n, f"normals {stop:,} / {n:,}")
+        return out
+
+    def finish(ctx, normals):
+        target = bpy.data.objects.get(name)
+        if target is None or target.type != "MESH" or len(target.data.vertices) != normals.shape[0]:
+            raise InputError(name, "the point cloud changed while its normals were computed; "
+                             "run again")
+        apply_normals(target, normals, colour_view)
+        _tag_redraw(ctx)
+        return normals
+
+    return Job(work, "Normals"), finish
+
+
+def apply_normals(ob, normals: np.ndarray, colour_view: bool) -> None:
+    """Write the normal attribute and the "normal as colour" attribute; optionally show it."""
+    mesh = ob.data
+    mesh_data.set_point_attribute(mesh, NORMAL_ATTRIBUTE, normals, "FLOAT_VECTOR")
+    rgba = np.ones((normals.shape[0], 4), dtype=np.float32)
+    rgba[:, :3] = np.nan_to_num(0.5 * (normals + 1.0), nan=0.5)
+    mesh_data.set_point_attribute(mesh, NORMAL_COLOUR_ATTRIBUTE, rgba, "FLOAT_COLOR")
+    mesh.update()
+    set_normal_colour_view(ob, colour_view)
+
+
+def set_normal_colour_view(ob, enabled: bool) -> None:
+    """Show the points coloured by normal (or back by their own colour).
+
+    Sets the mesh's active and render colour attribute, and points the Attribute nodes of the
+    object's materials that read a colour attribute at the chosen one.
+    """
+    mesh = ob.data
+    colours = [a.name for a in mesh.color_attributes]
+    if NORMAL_COLOUR_ATTRIBUTE not in colours:
+        return
+    others = [c for c in colours if c != NORMAL_COLOUR_ATTRIBUTE]
+    if enabled:
+        chosen = NORMAL_COLOUR_ATTRIBUTE
+    elif others:
+        chosen = others[0]
+    else:
+        chosen = None
+    if chosen is not None:
+        mesh.color_attributes.active_color_name = chosen
+        mesh.color_attributes.render_color_index = colours.index(chosen)
+    materials = [s.material for s in ob.material_slots if s.material is not None]
+    for mod in ob.modifiers:
+        group = getattr(mod, "node_group", None)
+        if group is None:
+            continue
+        for node in group.nodes:
+            mat = getattr(node, "material", None)
+            if mat is None and "Material" in getattr(node, "inputs", {}):
+                mat = getattr(node.inputs["Material"], "default_value", None)
+            if mat is not None and mat not in materials:
+                materials.append(mat)
+    for mat in materials:
+        if mat.node_tree is None:
+            continue
+        for node in mat.node_tree.nodes:
+            if node.bl_idname == "ShaderNodeAttribute" and node.attribute_name in colours \
+                    and chosen is not None:
+                node.attribute_name = chosen
+            elif node.bl_idname == "ShaderNodeVertexColor" and node.layer_name in colours \
+                    and chosen is not None:
+                node.layer_name = chosen
+
+
+class SPECTRAL_BRDF_OT_compute_normals(JobOperator, bpy.types.Operator):
+    """Estimate a normal per point of the point cloud (kNN PCA, oriented up).
+
+    Writes the point attributes "sbrdf_normal" (FLOAT_VECTOR, object space) and
+    "sbrdf_normal_colour" (normal mapped to RGB); with "Colour by normal" the points show it.
+    Esc cancels
+    """
+
+    bl_idname = "spectral_brdf.compute_normals"
+    bl_label = "Compute Normals"
+    bl_options = {"REGISTER", "UNDO"}
+    job_kind = "normals"
+
+    k: bpy.props.IntProperty(name="Neighbours (k)", default=0, min=0, max=500,
+                             description="Neighbours per normal; 0 uses the Geometry panel's k")
+
+    @classmethod
+    def poll(cls, context):
+        if getattr(context.scene, "spectral_brdf", None) is None or \
+                point_cloud_object(context) is None:
+            cls.poll_message_set("Import a survey or a point cloud first")
+            return False
+        if job_running(cls.job_kind):
+            cls.poll_message_set("Normals are already being computed")
+            return False
+        return True
+
+    def make_job(self, context):
+        job, finish = normals_job(context, self.k)
+
+        def done(ctx, normals):
+            finish(ctx, normals)
+            self.report({"INFO"}, f"Normals of {normals.shape[0]:,} points written to "
+                                  f"'{NORMAL_ATTRIBUTE}'")
+            return {"FINISHED"}
+
+        return job, done
+
+
+class SPECTRAL_BRDF_OT_show_normal_colours(bpy.types.Operator):
+    """Colour the point cloud by its estimated normals, or back by its own colours"""
+
+    bl_idname = "spectral_brdf.show_normal_colours"
+    bl_label = "Colour by Normal"
+    bl_options = {"REGISTER", "UNDO"}
+
+    enable: bpy.props.BoolProperty(name="Enable", default=True)
+
+    @classmethod
+    def poll(cls, context):
+        ob = point_cloud_object(context)
+        if ob is None or NORMAL_COLOUR_ATTRIBUTE not in ob.data.attributes:
+            cls.poll_message_set("Compute the normals first")
+            return False
+        return True
+
+    def execute(self, context):
+        scene_settings(context).show_normals_colour = self.enable
+        set_normal_colour_view(point_cloud_object(context), self.enable)
+        _tag_redraw(context)
+        return {"FINISHED"}
+
+
+# --------------------------------------------------------------------------------------------
+# The BRDF measurement (the whole pipeline)
+
+
+def default_results_dir(survey_name: str = "survey") -> str:
+    """``//spectral_brdf_results`` next to a saved .blend, else a folder in the temp folder."""
+    from ..core.io.survey import slug
+
+    if bpy.data.filepath:
+        return bpy.path.abspath(DEFAULT_RESULTS)
+    return os.path.join(tempfile.gettempdir(), "spectral_brdf_results", slug(survey_name) or "survey")
+
+
+def _load_result_image(name: str, path: Path, pack: bool):
+    img = bpy.data.images.get(name)
+    if img is not None and img.source == "GENERATED":
+        bpy.data.images.remove(img)
+        img = None
+    if img is None:
+        img = bpy.data.images.load(str(path), check_existing=False)
+        img.name = name
+    else:
+        if img.packed_file is not None:
+            img.unpack(method="REMOVE")
+        img.filepath = str(path)
+        img.reload()
+    if pack:
+        img.pack()
+    return img
+
+
+def result_image_names(slug_name: str) -> dict[str, str]:
+    return {"coverage": f"SBRDF {slug_name} coverage", "brdf_band": f"SBRDF {slug_name} brdf_band"}
+
+
+def attach_results(context, out_dir, survey=None, pack_images: bool = False) -> dict:
+    """Show a results folder in the scene: summary, counts, figures, label maps.
+
+    Stores ``results_dir`` and ``summary_json``; writes each material's ``samples_segmented``
+    and ``samples_used``; loads every material's coverage.png and brdf_band.png as images
+    (reused by name); shows the label rasters on the swath planes when ``survey`` is given.
+
+    Returns
+    -------
+    dict
+        The summary (as read back from summary.json).
+    """
+    from ..core import results as results_mod
+    from ..core.io.cube import open_cube
+    from ..core.io.survey import slug
+
+    out = Path(out_dir)
+    summary = results_mod.read_summary(out)
+    props = scene_settings(context)
+    props.results_dir = str(out)
+    props.summary_json = (out / results_mod.SUMMARY_NAME).read_text(encoding="utf-8")
+    items = {item.name: item for item in props.materials}
+    for entry in summary.get("materials", []):
+        item = items.get(entry.get("name"))
+        if item is not None:
+            item.samples_segmented = int(entry.get("samples_segmented") or 0)
+            item.samples_used = int(entry.get("samples_used") or 0)
+        names = result_image_names(entry["slug"])
+        folder = out / results_mod.MATERIALS_DIR / entry["slug"]
+        for key, filename in (("coverage", results_mod.COVERAGE_PNG),
+                              ("brdf_band", results_mod.BRDF_BAND_PNG)):
+            if (folder / filename).is_file():
+                _load_result_image(names[key], folder / filename, pack_images)
+    if survey is not None:
+        labels = {}
+        for swath in survey.swaths:
+            path = out / results_mod.LABELS_DIR / f"{slug(swath.name)}_labels.hdr"
+            if path.is_file():
+                with open_cube(path) as cube:
+                    raster = np.nan_to_num(cube.read_all()[..., 0])
+                labels[swath.name] = raster.astype(np.uint8)
+        show_label_maps(context, survey, labels)
+    return summary
+
+
+def brdf_job(context, directory: str = "", overwrite: bool = True, pack_images: bool = False):
+    """(Job, finish) of *compute_brdf*: ``run_survey`` into the results folder."""
+    from ..core.pipeline import run_survey
+
+    survey = scene_survey(context)
+    out = bpy.path.abspath(directory) if directory else default_results_dir(survey.name)
+    out = os.path.abspath(out)
+
+    def work(progress, cancel):
+        return run_survey(survey, out, overwrite=overwrite, progress=progress, cancel=cancel)
+
+    def finish(ctx, _summary):
+        summary = attach_results(ctx, out, survey, pack_images=pack_images)
+        _tag_redraw(ctx)
+        return summary
+
+    return Job(work, "Measuring BRDFs"), finish, out
+
+
+class SPECTRAL_BRDF_OT_compute_brdf(JobOperator, bpy.types.Operator):
+    """Run the whole pipeline on the scene's survey and write a results folder.
+
+    Stores the folder and its summary in the scene, writes the sample counts into the material
+    list, loads every material's coverage.png and brdf_band.png as images ("SBRDF <material>
+    coverage" / "brdf_band", for the Image Editor) and shows the label maps. Esc cancels; a
+    cancelled run writes nothing
+    """
+
+    bl_idname = "spectral_brdf.compute_brdf"
+    bl_label = "Measure BRDFs"
+    bl_options = {"REGISTER", "UNDO"}
+    job_kind = "brdf"
+
+    directory: bpy.props.StringProperty(
+        name="Results folder", subtype="DIR_PATH", default="",
+        description="Where to write the results; empty: //spectral_brdf_results next to the "
+                    ".blend, or a temporary folder for an unsaved file")
+    overwrite: bpy.props.BoolProperty(
+        name="Overwrite", default=True,
+        description="Replace an existing results folder (only ever a results folder)")
+    pack_images: bpy.props.BoolProperty(
+        name="Pack images", default=False,
+        description="Pack the figures into the .blend instead of linking the PNG files")
+
+    @classmethod
+    def poll(cls, context):
+        props = getattr(context.scene, "spectral_brdf", None)
+        if props is None or not props.survey_path:
+            cls.poll_message_set("Import a survey (or load the demo) first")
+            return False
+        if job_running(cls.job_kind):
+            cls.poll_message_set("The BRDF measurement is already running")
+            return False
+        return True
+
+    def make_job(self, context):
+        job, finish, out = brdf_job(context, self.directory, self.overwrite, self.pack_images)
+
+        def done(ctx, summary):
+            summary = finish(ctx, summary)
+            used = sum(int(m.get("samples_used") or 0) for m in summary.get("materials", []))
+            self.report({"INFO"}, f"BRDFs of {len(summary.get('materials', []))} materials "
+                                  f"({used:,} samples) written to {out}")
+            return {"FINISHED"}
+
+        return job, done
+
+
+# --------------------------------------------------------------------------------------------
+# Candidate materials (automatic mode)
+
+
+CANDIDATE_COLOURS = ((0.90, 0.10, 0.10), (0.10, 0.60, 0.90), (0.95, 0.75, 0.10),
+                     (0.20, 0.75, 0.25), (0.65, 0.25, 0.85), (0.95, 0.45, 0.10),
+                     (0.10, 0.85, 0.80), (0.85, 0.30, 0.60))
+
+
+def propose_candidates(context, swath_name: str = "", count: int = 0, angle_rad: float = 0.1,
+                       seed: int = 0) -> tuple[str, list]:
+    """``core.sam.propose_materials`` on one swath of the scene's survey (band range applied).
+
+    Returns ``(swath name, candidates)``.
+    """
+    from ..core.io.cube import open_cube
+    from ..core.pipeline import swath_bands
+    from ..core.sam import propose_materials
+
+    survey = scene_survey(context)
+    names = [s.name for s in survey.swaths]
+    if not swath_name:
+        active = context.active_object
+        if active is not None and active.spectral_brdf.kind == "SWATH" and \
+                active.spectral_brdf.name_in_survey in names:
+            swath_name = active.spectral_brdf.name_in_survey
+        else:
+            swath_name = names[0]
+    if swath_name not in names:
+        raise InputError(survey.path, f"swath '{swath_name}' is not a swath of this survey "
+                         f"(swaths: {', '.join(names)})")
+    swath = survey.swath(swath_name)
+    n_max = int(count) or int(scene_settings(context).auto_candidates)
+    with open_cube(swath.path) as cube:
+        band_idx, _, _ = swath_bands(survey, swath, cube)
+        found = propose_materials(cube, bands=band_idx, n_max=n_max, angle_rad=angle_rad,
+                                  seed=seed, source=f"{survey.path}: swath '{swath_name}'")
+    return swath_name, found
+
+
+class SPECTRAL_BRDF_OT_propose_materials(bpy.types.Operator):
+    """Propose materials by clustering a swath's spectra (spherical k-means on angles).
+
+    Adds one material per cluster, referenced by its most typical pixel (a swath reference)
+    with 1.5 times the cluster's 95th-percentile angle as threshold
+    """
+
+    bl_idname = "spectral_brdf.propose_materials"
+    bl_label = "Propose Materials"
+    bl_options = {"REGISTER", "UNDO"}
+
+    swath: bpy.props.StringProperty(name="Swath", default="",
+                                    description="Swath to cluster; empty: the active swath "
+                                                "object, else the first swath")
+    count: bpy.props.IntProperty(name="Candidates", default=0, min=0, max=32,
+                                 description="Most materials proposed; 0 uses the panel's value")
+    angle_rad: bpy.props.FloatProperty(name="Merge angle", subtype="ANGLE", default=0.1,
+                                       min=1e-3, max=math.pi / 2,
+                                       description="Clusters closer than this are merged")
+    replace_list: bpy.props.BoolProperty(name="Replace list", default=False,
+                                         description="Replace the material list instead of "
+                                                     "appending to it")
+
+    @classmethod
+    def poll(cls, context):
+        props = getattr(context.scene, "spectral_brdf", None)
+        if props is None or not props.survey_path:
+            cls.poll_message_set("Import a survey (or load the demo) first")
+            return False
+        return True
+
+    def execute(self, context):
+        try:
+            swath_name, found = propose_candidates(context, self.swath, self.count, self.angle_rad)
+        except InputError as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        props = scene_settings(context)
+        if self.replace_list:
+            props.materials.clear()
+        taken = {m.name for m in props.materials}
+        for i, cand in enumerate(found):
+            n = 1
+            while f"candidate {n}" in taken:
+                n += 1
+            item = props.materials.add()
+            item.name = f"candidate {n}"
+            taken.add(item.name)
+            item.display_color = CANDIDATE_COLOURS[i % len(CANDIDATE_COLOURS)]
+            item.threshold_rad = float(min(max(1.5 * cand.p95_angle_rad, 1e-3), math.pi / 2))
+            item.reference_kind = "SWATH"
+            item.swath = swath_name
+            item.row, item.col, item.radius_px = int(cand.row), int(cand.col), 1
+        props.active_material_index = max(0, len(props.materials) - 1)
+        self.report({"INFO"}, f"{len(found)} candidate materials from {swath_name}")
+        return {"FINISHED"}
+
+
+# --------------------------------------------------------------------------------------------
+# The report
+
+
+class SPECTRAL_BRDF_OT_open_report(bpy.types.Operator):
+    """Open the last run's report.md: in Blender's Text Editor, or in the system's viewer"""
+
+    bl_idname = "spectral_brdf.open_report"
+    bl_label = "Open Report"
+    bl_options = {"REGISTER"}
+
+    external: bpy.props.BoolProperty(name="External", default=False,
+                                     description="Open with the system's application instead")
+
+    @classmethod
+    def poll(cls, context):
+        props = getattr(context.scene, "spectral_brdf", None)
+        if props is None or not props.results_dir:
+            cls.poll_message_set("Measure the BRDFs first")
+            return False
+        return True
+
+    def execute(self, context):
+        from ..core.results import REPORT_NAME
+
+        folder = bpy.path.abspath(scene_settings(context).results_dir)
+        path = os.path.join(folder, REPORT_NAME)
+        if not os.path.isfile(path):
+            self.report({"ERROR"}, f"{path}: the report does not exist (run Measure BRDFs again)")
+            return {"CANCELLED"}
+        if self.external:
+            bpy.ops.wm.path_open(filepath=path)
+            return {"FINISHED"}
+        text = bpy.data.texts.get(REPORT_TEXT) or bpy.data.texts.new(REPORT_TEXT)
+        text.clear()
+        with open(path, encoding="utf-8") as fh:
+            text.write(fh.read())
+        screen = getattr(context, "screen", None)
+        for area in (screen.areas if screen is not None else ()):
+            if area.type == "TEXT_EDITOR":
+                area.spaces.active.text = text
+                break
+        self.report({"INFO"}, f"Report loaded into the text '{REPORT_TEXT}'")
+        return {"FINISHED"}
+
+
+# --------------------------------------------------------------------------------------------
+# The material list
+
+
+class SPECTRAL_BRDF_OT_material_add(bpy.types.Operator):
+    """Add a material to the list (set its reference, then segment)"""
+
+    bl_idname = "spectral_brdf.material_add"
+    bl_label = "Add Material"
+    bl_options = {"REGISTER", "UNDO"}
+
+    name: bpy.props.StringProperty(name="Name", default="material")
+
+    @classmethod
+    def poll(cls, context):
+        return getattr(context.scene, "spectral_brdf", None) is not None
+
+    def execute(self, context):
+        props = scene_settings(context)
+        taken = {m.name for m in props.materials}
+        name, n = self.name or "material", 1
+        while name in taken:
+            n += 1
+            name = f"{self.name or 'material'} {n}"
+        item = props.materials.add()
+        item.name = name
+        props.active_material_index = len(props.materials) - 1
+        return {"FINISHED"}
+
+
+class SPECTRAL_BRDF_OT_material_remove(bpy.types.Operator):
+    """Remove the active material from the list"""
+
+    bl_idname = "spectral_brdf.material_remove"
+    bl_label = "Remove Material"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        props = getattr(context.scene, "spectral_brdf", None)
+        return props is not None and 0 <= props.active_material_index < len(props.materials)
+
+    def execute(self, context):
+        props = scene_settings(context)
+        props.materials.remove(props.active_material_index)
+        props.active_material_index = min(props.active_material_index, len(props.materials) - 1)
+        props.active_material_index = max(props.active_material_index, 0)
+        return {"FINISHED"}

@@ -115,7 +115,8 @@ class FitResult:
     rmse_overall, r2_overall : float
         The same pooled over every band (SS_tot about each band's own mean).
     median_relative_error : float
-        Median over the cells used of ``||f_fit - f_meas||_2 / ||f_meas||_2`` over the bands.
+        Count-weighted median over the cells used (the median over samples) of the spectral
+        relative misfit ``||f_fit - f_meas||_2 / ||f_meas||_2``.
     cells_used, samples_used : int
         Cells entering the fit (``count >= min_cell_samples``, finite mean) and their samples.
     fallback : bool
@@ -359,51 +360,53 @@ def _fit_shape(problem: _Problem, free: Sequence[tuple[str, float, float, tuple[
     """Grid search then ``least_squares`` refinement of the free shape parameters, from the
     ``n_starts`` best grid points and from ``extra_starts``; the lowest cost wins."""
     names = [p[0] for p in free]
-    evaluations = 0
+    calls = [0]
 
     def shape_of(x) -> dict:
         return {**fixed, **{k: float(v) for k, v in zip(names, x)}}
 
+    def evaluate(x) -> tuple[np.ndarray, np.ndarray]:
+        calls[0] += 1
+        return problem.residuals(shape_of(x))
+
     if not free:
-        r, a = problem.residuals(dict(fixed))
-        return dict(fixed), a, 1
+        _, a = evaluate(())
+        return dict(fixed), a, calls[0]
 
     grids = np.meshgrid(*[np.asarray(p[3], dtype=np.float64) for p in free], indexing="ij")
     candidates = np.stack([g.ravel() for g in grids], axis=-1)
-    costs = np.empty(len(candidates))
-    for j, x in enumerate(candidates):
-        r, _ = problem.residuals(shape_of(x))
-        costs[j] = problem.cost(r)
-        evaluations += 1
+    costs = np.array([problem.cost(evaluate(x)[0]) for x in candidates])
     order = np.argsort(costs, kind="stable")[:max(1, n_starts)]
     starts = [candidates[j] for j in order] + [np.array([st[k] for k in names])
                                                for st in extra_starts]
-
     lo = np.array([p[1] for p in free])
     hi = np.array([p[2] for p in free])
-
-    def fun(x):
-        r, _ = problem.residuals(shape_of(x))
-        return r.ravel()
-
     best_x, best_cost = candidates[order[0]], costs[order[0]]
     for start in starts:
         x0 = np.clip(start, lo + 1e-9, hi - 1e-9)
-        sol = least_squares(fun, x0, bounds=(lo, hi), loss=problem.loss, f_scale=problem.f_scale,
-                            method="trf", x_scale=hi - lo, diff_step=1e-4, xtol=1e-10,
-                            ftol=1e-12, gtol=1e-10, max_nfev=200)
-        evaluations += int(sol.nfev) * (1 + len(names))  # finite-difference Jacobians
-        c = problem.cost(fun(sol.x).reshape(problem.y.shape))
-        evaluations += 1
+        sol = least_squares(lambda x: evaluate(x)[0].ravel(), x0, bounds=(lo, hi),
+                            loss=problem.loss, f_scale=problem.f_scale, method="trf",
+                            x_scale=hi - lo, diff_step=1e-4, xtol=1e-8, ftol=1e-10, gtol=1e-10,
+                            max_nfev=100)
+        c = problem.cost(evaluate(sol.x)[0])
         if c < best_cost:
             best_x, best_cost = sol.x, c
     shape = shape_of(best_x)
-    _, a = problem.residuals(shape)
-    return shape, a, evaluations
+    _, a = evaluate(best_x)
+    return shape, a, calls[0]
 
 
 # --------------------------------------------------------------------------------------------
 # Quality measures
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    """The smallest value at which the cumulative weight reaches half the total (NaN if empty)."""
+    if values.size == 0:
+        return float("nan")
+    order = np.argsort(values, kind="stable")
+    cumulative = np.cumsum(np.asarray(weights, dtype=np.float64)[order])
+    return float(values[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
 
 
 def _quality(pred: np.ndarray, y: np.ndarray, count: np.ndarray) -> dict:
@@ -417,13 +420,13 @@ def _quality(pred: np.ndarray, y: np.ndarray, count: np.ndarray) -> dict:
         r2 = np.where(ss_tot > 0, 1.0 - ss_res / ss_tot, np.nan)
         r2_all = 1.0 - ss_res.sum() / ss_tot.sum() if ss_tot.sum() > 0 else float("nan")
         rel = np.linalg.norm(res, axis=1) / np.linalg.norm(y, axis=1)
-    rel = rel[np.isfinite(rel)]
+    ok = np.isfinite(rel)
     return {
         "rmse": np.sqrt(ss_res / total),
         "r2": r2,
         "rmse_overall": float(np.sqrt(ss_res.sum() / (total * y.shape[1]))),
         "r2_overall": float(r2_all),
-        "median_relative_error": float(np.median(rel)) if rel.size else float("nan"),
+        "median_relative_error": _weighted_median(rel[ok], count[ok]),
     }
 
 
@@ -446,23 +449,36 @@ def _check_table(table: Mapping[str, Any], source) -> None:
                                  f"bands (count {count.shape}, mean {mean.shape})")
 
 
-def _fallback(table, name, wl, count, mean, reason, min_cell_samples, weights, loss, f_scale,
-              angles) -> FitResult:
+def _fallback(requested: str, wl: np.ndarray, count: np.ndarray, mean: np.ndarray, reason: str,
+              angles: str, extra: dict) -> FitResult:
+    """Lambertian of the count-weighted mean albedo over every cell with samples."""
     have = (count > 0) & np.all(np.isfinite(mean), axis=-1)
     c = count[have].astype(np.float64)
-    y = mean[have].astype(np.float64)
+    y = mean[have]
     albedo = np.pi * (c[:, None] * y).sum(axis=0) / c.sum()
-    model = Lambertian(albedo)
-    pred = np.broadcast_to(albedo / np.pi, y.shape)
-    q = _quality(pred, y, c)
-    return FitResult(model_name="lambertian", requested_model=name, model=model,
+    q = _quality(np.broadcast_to(albedo / np.pi, y.shape), y, c)
+    return FitResult(model_name="lambertian", requested_model=requested, model=Lambertian(albedo),
                      wavelengths_nm=wl, rmse=q["rmse"], r2=q["r2"],
                      rmse_overall=q["rmse_overall"], r2_overall=q["r2_overall"],
                      median_relative_error=q["median_relative_error"],
                      cells_used=int(have.sum()), samples_used=int(c.sum()), fallback=True,
-                     reason=reason, weights="count", loss="linear", f_scale=float(f_scale),
-                     angles=angles, n_evaluations=0,
-                     extra={"min_cell_samples": int(min_cell_samples)})
+                     reason=reason, weights="count", loss="linear", f_scale=float("nan"),
+                     angles=angles, n_evaluations=0, extra=extra)
+
+
+def _residual_weights(weights: str, c: np.ndarray, y: np.ndarray, s: np.ndarray,
+                      std_floor: float) -> np.ndarray:
+    """Residual weights (N, B): residual = weight * (model - measured)."""
+    if weights == "sem":
+        s_eff = np.maximum(np.nan_to_num(s, nan=0.0), std_floor * np.abs(y))
+        s_eff = np.where(s_eff > 0, s_eff, np.finfo(np.float64).tiny)
+        return np.sqrt(c)[:, None] / s_eff
+    # Relative residuals: divided by the band's count-weighted mean BRDF, so every band
+    # weighs alike in the shared shape parameters.
+    band_scale = np.sum(c[:, None] * np.abs(y), axis=0) / c.sum()
+    band_scale = np.where(band_scale > 0, band_scale, 1.0)
+    per_cell = np.sqrt(c)[:, None] if weights == "count" else np.ones((c.size, 1))
+    return per_cell / band_scale[None, :]
 
 
 def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str = "diffuse_ggx",
@@ -470,7 +486,7 @@ def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str =
                  outlier_threshold: float = 2.0,
                  weights: str = "sem", std_floor: float = 0.02, min_cells: int = DEFAULT_MIN_CELLS,
                  layer: str = "mean", fixed: Mapping[str, float] | None = None,
-                 n_starts: int = 3, irls_iterations: int = 30,
+                 n_starts: int = 2, irls_iterations: int = 15,
                  source: str | os.PathLike | None = None) -> FitResult:
     """Fit an analytic BRDF model to one material's measured table.
 
@@ -485,10 +501,13 @@ def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str =
     loss : {"soft_l1", "linear", "huber", "cauchy", "arctan"}
         Robust loss of :func:`scipy.optimize.least_squares`, used by the shape search and the
         inner albedo solve alike.
-    f_scale : float
+    f_scale : float, optional
         Residual size (in weighted units: standard errors for ``weights="sem"``, relative
         error times sqrt(count) for ``"count"``, relative error for ``"uniform"``) beyond which
-        the robust loss treats a residual as an outlier.
+        the robust loss treats a residual as an outlier. Default: ``outlier_threshold`` times
+        a robust sigma (1.4826 x the median absolute residual) of a plain least-squares fit.
+    outlier_threshold : float
+        Multiple of that robust sigma used as ``f_scale`` when it is not given.
     weights : {"sem", "count", "uniform"}
         Residual weighting (module docstring).
     std_floor : float
@@ -534,75 +553,285 @@ def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str =
         raise InputError(source, f"unknown layer {layer!r} (expected mean or trimmed_mean)")
     _check_table(brdf_table, source)
     if layer == "trimmed_mean" and "trimmed_mean" not in brdf_table:
-        raise InputError(source, "has no trimmed_mean layer")
+        raise InputError(source, "has no trimmed_mean layer to fit")
     params = _SHAPE_PARAMS[model]
-    fixed = dict(fixed or {})
+    fixed = {k: float(v) for k, v in (fixed or {}).items()}
     unknown = sorted(set(fixed) - {p[0] for p in params})
     if unknown:
         raise InputError(source, f"{model} has no parameter {', '.join(unknown)} to fix")
 
-    prefix = "" if layer == "mean" else "trimmed_"
+    trimmed = layer == "trimmed_mean"
     wl = np.asarray(brdf_table["wavelengths_nm"], dtype=np.float64).reshape(-1)
-    count = np.asarray(brdf_table[f"{prefix}count" if prefix else "count"], dtype=np.int64)
+    count_key = "trimmed_count" if trimmed and "trimmed_count" in brdf_table else "count"
+    std_key = "trimmed_std" if trimmed else "std"
+    count = np.asarray(brdf_table[count_key], dtype=np.int64)
     mean = np.asarray(brdf_table[layer], dtype=np.float64)
-    std_key = f"{prefix}std"
     std = (np.asarray(brdf_table[std_key], dtype=np.float64) if std_key in brdf_table
            else np.full(mean.shape, np.nan))
     theta_i, theta_o, phi_o, angles = cell_geometry(brdf_table)
+    extra = {"min_cell_samples": int(min_cell_samples), "min_cells": int(min_cells),
+             "layer": layer, "fixed": fixed}
 
     finite = np.all(np.isfinite(mean), axis=-1)
     if not np.any((count > 0) & finite):
         raise InputError(source, "the BRDF table has no samples; nothing to fit")
     use = (count >= max(1, int(min_cell_samples))) & finite
     n_use = int(use.sum())
-    if n_use < min_cells:
-        reason = (f"only {n_use} cells have >= {min_cell_samples} samples (a {model} fit needs "
-                  f"{min_cells}); fell back to a Lambertian of the count-weighted mean albedo")
-        return _fallback(brdf_table, model, wl, count, mean, reason, min_cell_samples, weights,
-                         loss, f_scale, angles)
+    free = [p for p in params if p[0] not in fixed]
+    needed = min_cells if free else 1
+    if n_use < needed:
+        reason = (f"only {n_use} cells have >= {min_cell_samples} samples and a {model} fit "
+                  f"needs {needed}; fell back to a Lambertian of the count-weighted mean albedo")
+        return _fallback(model, wl, count, mean, reason, angles, extra)
 
     c = count[use].astype(np.float64)
     y = mean[use]
-    s = std[use]
-    if weights == "sem":
-        s_eff = np.maximum(np.nan_to_num(s, nan=0.0), std_floor * np.abs(y))
-        s_eff = np.where(s_eff > 0, s_eff, np.finfo(float).tiny)
-        w = np.sqrt(c)[:, None] / s_eff
-    else:
-        band_scale = np.sum(c[:, None] * np.abs(y), axis=0) / c.sum()
-        band_scale = np.where(band_scale > 0, band_scale, 1.0)
-        w = (np.sqrt(c)[:, None] if weights == "count" else np.ones((n_use, 1))) / band_scale[None, :]
     w_i = _local_direction(theta_i[use], np.zeros(n_use))
     w_o = _local_direction(theta_o[use], phi_o[use])
-    free = [p for p in params if p[0] not in fixed]
     problem = _Problem(model_name=model, w_i=w_i, w_o=w_o, n=np.array([0.0, 0.0, 1.0]), y=y,
-                       w=w, loss="linear", f_scale=1.0, albedo_max=_ALBEDO_MAX[model],
+                       w=_residual_weights(weights, c, y, std[use], std_floor), loss="linear",
+                       f_scale=1.0, albedo_max=_ALBEDO_MAX[model],
                        irls_iterations=int(irls_iterations))
     evaluations = 0
     starts: list[dict] = []
     if loss != "linear" and f_scale is None:
-        # Robust scale: the median absolute weighted residual of a plain least-squares fit
-        # (1.4826 MAD estimates a Gaussian sigma); residuals beyond outlier_threshold sigma
-        # are treated as outliers. It adapts to the misfit every real table has (cell-centre
-        # geometry, normal errors), which a fixed scale in standard errors would call outliers.
+        # Robust scale from a plain least-squares fit: 1.4826 times the median absolute
+        # weighted residual estimates a Gaussian sigma, and residuals beyond
+        # outlier_threshold sigma count as outliers. It adapts to the misfit every real table
+        # has (cell-centre geometry, normal errors) which a fixed scale in standard errors
+        # would treat as outliers, down-weighting the best-sampled cells.
         shape0, _, evaluations = _fit_shape(problem, free, fixed, 1)
         r0, _ = problem.residuals(shape0)
         sigma = 1.4826 * float(np.median(np.abs(r0)))
         f_scale = outlier_threshold * sigma if sigma > 0 else 1.0
         starts.append(shape0)
     f_scale = 1.0 if f_scale is None else float(f_scale)
+    if not f_scale > 0:
+        raise InputError(source, f"f_scale must be > 0, got {f_scale}")
     if loss != "linear":
         problem = replace(problem, loss=loss, f_scale=f_scale)
     shape, albedo, n_eval = _fit_shape(problem, free, fixed, n_starts, starts)
-    evaluations += n_eval
     fitted = _MODEL_CLASSES[model](albedo=albedo, **shape)
-    pred = fitted.evaluate(w_i, w_o, problem.n)
-    q = _quality(pred, y, c)
+    q = _quality(fitted.evaluate(w_i, w_o, problem.n), y, c)
     return FitResult(model_name=model, requested_model=model, model=fitted, wavelengths_nm=wl,
                      rmse=q["rmse"], r2=q["r2"], rmse_overall=q["rmse_overall"],
                      r2_overall=q["r2_overall"], median_relative_error=q["median_relative_error"],
                      cells_used=n_use, samples_used=int(c.sum()), fallback=False, reason="",
-                     weights=weights, loss=loss, f_scale=float(f_scale), angles=angles,
-                     n_evaluations=evaluations,
-                     extra={"min_cell_samples": int(min_cell_samples), "layer": layer,
-                            "fixed": dict(fixed)})
+                     weights=weights, loss=loss, f_scale=f_scale, angles=angles,
+                     n_evaluations=evaluations + n_eval, extra=extra)
+
+
+# --------------------------------------------------------------------------------------------
+# A results folder: fit every material, write and read fit.json
+
+
+def _preferred(fits: Mapping[str, FitResult]) -> str | None:
+    """The model with the lowest median relative error against the measured cells (ties:
+    the first in order); fallbacks only when nothing else was fitted."""
+    ranked = [(f.fallback, _sort_key(f.median_relative_error), k)
+              for k, (name, f) in enumerate(fits.items())]
+    if not ranked:
+        return None
+    return list(fits)[min(ranked)[2]]
+
+
+def _sort_key(x: float) -> float:
+    return float(x) if math.isfinite(float(x)) else math.inf
+
+
+def fit_results_dir(results_dir: str | os.PathLike,
+                    models: str | Sequence[str] = ("diffuse_ggx", "rpv"), *,
+                    materials: Iterable[str] | None = None,
+                    **fit_kwargs) -> dict[str, dict[str, FitResult]]:
+    """Fit every material of a results folder.
+
+    Parameters
+    ----------
+    results_dir : path
+        A results folder (``spectral-brdf run``); its layout is checked.
+    models : str or sequence of str
+        Model names (:data:`MODEL_NAMES`) fitted to every material.
+    materials : iterable of str, optional
+        Slugs to fit (default: every material of summary.json).
+    **fit_kwargs
+        Passed to :func:`fit_material` (``min_cell_samples``, ``loss``, ``weights`` ...).
+
+    Returns
+    -------
+    dict
+        ``{slug: {model name: FitResult}}`` in survey order. A material without any sample
+        maps to an empty dict (nothing can be fitted).
+    """
+    from .results import MATERIALS_DIR, read_material_brdf, read_summary
+
+    root = Path(os.fspath(results_dir))
+    summary = read_summary(root)
+    names = [models] if isinstance(models, str) else list(models)
+    for name in names:
+        if name not in _MODEL_CLASSES:
+            raise InputError(None, f"unknown BRDF model {name!r} (expected one of "
+                                   f"{', '.join(MODEL_NAMES)})")
+    slugs = [m["slug"] for m in summary.get("materials") or []]
+    if materials is not None:
+        wanted = list(materials)
+        missing = [s for s in wanted if s not in slugs]
+        if missing:
+            raise InputError(root, f"has no material {', '.join(missing)} "
+                                   f"(materials: {', '.join(slugs)})")
+        slugs = [s for s in slugs if s in wanted]
+    out: dict[str, dict[str, FitResult]] = {}
+    for slug in slugs:
+        path = root / MATERIALS_DIR / slug
+        table = read_material_brdf(path)
+        count = np.asarray(table["count"])
+        if count.sum() == 0:
+            out[slug] = {}
+            continue
+        out[slug] = {name: fit_material(table, name, source=path / "brdf.npz", **fit_kwargs)
+                     for name in names}
+    return out
+
+
+def _json_ready(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_ready(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _json_ready(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return _finite_or_none(obj)
+    return obj
+
+
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    text = json.dumps(_json_ready(obj), indent=1, allow_nan=False) + "\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_fits(results_dir: str | os.PathLike, fits: Mapping[str, Mapping[str, FitResult]], *,
+               update_summary: bool = True) -> dict:
+    """Write ``materials/<slug>/fit.json`` for every fitted material, atomically.
+
+    Parameters
+    ----------
+    results_dir : path
+        The results folder the fits came from.
+    fits : mapping
+        ``{slug: {model name: FitResult}}`` as returned by :func:`fit_results_dir`.
+    update_summary : bool
+        Also store the returned section as ``summary.json["fits"]`` (rewritten atomically;
+        RESULTS.md allows extra keys).
+
+    Returns
+    -------
+    dict
+        The ``fits`` section of summary.json: ``{"fit_version", "models", "materials":
+        {slug: {"file", "preferred", "models": {name: FitResult.quality()}}}}``; a material
+        without samples has ``"file": None`` and a ``reason``.
+    """
+    from .results import MATERIALS_DIR, SUMMARY_NAME, check_results_layout
+
+    root = Path(os.fspath(results_dir))
+    check_results_layout(root)
+    summary = json.loads((root / SUMMARY_NAME).read_text(encoding="utf-8"))
+    names_by_slug = {m.get("slug"): m.get("name") for m in summary.get("materials") or []}
+    section: dict[str, Any] = {"fit_version": FIT_VERSION, "models": [], "materials": {}}
+    for slug, by_model in fits.items():
+        if slug not in names_by_slug:
+            raise InputError(root, f"has no material {slug!r} to write a fit for")
+        for name in by_model:
+            if name not in section["models"]:
+                section["models"].append(name)
+        if not by_model:
+            section["materials"][slug] = {"file": None, "preferred": None, "models": {},
+                                          "reason": "no samples"}
+            continue
+        preferred = _preferred(by_model)
+        rel = f"{MATERIALS_DIR}/{slug}/{FIT_JSON}"
+        _write_json_atomic(root / rel, {
+            "fit_version": FIT_VERSION,
+            "material": {"name": names_by_slug[slug], "slug": slug},
+            "preferred": preferred,
+            "fits": {name: f.to_dict() for name, f in by_model.items()},
+        })
+        section["materials"][slug] = {"file": rel, "preferred": preferred,
+                                      "models": {name: f.quality() for name, f in by_model.items()}}
+    if update_summary:
+        summary["fits"] = section
+        _write_json_atomic(root / SUMMARY_NAME, summary)
+    return section
+
+
+def _fit_from_dict(d: Mapping[str, Any], source: Path) -> FitResult:
+    try:
+        model = model_from_dict(d["model"], source=source)
+        return FitResult(
+            model_name=str(d["model_name"]), requested_model=str(d["requested_model"]),
+            model=model,
+            wavelengths_nm=np.asarray(d["wavelengths_nm"], dtype=np.float64),
+            rmse=np.array([_nan_if_none(x) for x in d["rmse"]]),
+            r2=np.array([_nan_if_none(x) for x in d["r2"]]),
+            rmse_overall=_nan_if_none(d["rmse_overall"]),
+            r2_overall=_nan_if_none(d["r2_overall"]),
+            median_relative_error=_nan_if_none(d["median_relative_error"]),
+            cells_used=int(d["cells_used"]), samples_used=int(d["samples_used"]),
+            fallback=bool(d["fallback"]), reason=str(d["reason"]), weights=str(d["weights"]),
+            loss=str(d["loss"]), f_scale=_nan_if_none(d["f_scale"]), angles=str(d["angles"]),
+            n_evaluations=int(d["n_evaluations"]))
+    except KeyError as exc:
+        raise InputError(source, f"is not a fit.json of this version: missing {exc.args[0]}") from None
+    except (TypeError, ValueError) as exc:
+        raise InputError(source, f"has an invalid fit entry ({exc})") from None
+
+
+def read_fits(path: str | os.PathLike) -> dict[str, FitResult]:
+    """Every fit of a ``fit.json`` (or of a ``materials/<slug>`` folder): ``{model: FitResult}``."""
+    p = Path(os.fspath(path))
+    if p.is_dir():
+        p = p / FIT_JSON
+    if not p.is_file():
+        raise InputError(p, "does not exist")
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(p, f"is not valid JSON ({exc})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("fits"), dict):
+        raise InputError(p, "is not a fit.json (no fits table)")
+    version = data.get("fit_version")
+    if version != FIT_VERSION:
+        raise InputError(p, f"has fit_version {version!r}; this version reads {FIT_VERSION}")
+    return {name: _fit_from_dict(d, p) for name, d in data["fits"].items()}
+
+
+def read_fit(path: str | os.PathLike, model: str | None = None) -> FitResult:
+    """One fit of a ``fit.json`` (or of a ``materials/<slug>`` folder).
+
+    Parameters
+    ----------
+    path : path
+    model : str, optional
+        The model name; default the file's ``preferred`` fit.
+    """
+    p = Path(os.fspath(path))
+    fits = read_fits(p)
+    if model is None:
+        if p.is_dir():
+            p = p / FIT_JSON
+        model = json.loads(p.read_text(encoding="utf-8")).get("preferred")
+        if model not in fits:
+            raise InputError(p, f"preferred fit {model!r} is not among its fits")
+    if model not in fits:
+        raise InputError(p, f"has no {model} fit (fits: {', '.join(fits)})")
+    return fits[model]

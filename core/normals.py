@@ -6,12 +6,20 @@ of its ``k`` nearest cloud points (Hoppe et al. 1992), oriented up (``n.z >= 0``
 figure is the *surface variation* ``lambda0 / (lambda0 + lambda1 + lambda2)`` (Pauly et al. 2002):
 0 for a perfect plane, 1/3 for an isotropic blob.
 
-Speed comes from one scipy ``cKDTree`` over the Morton (Z-order) sorted cloud with a bounded
-(but exact) k-NN search; queries sorted in the same order so consecutive queries touch the same
-tree nodes and memory; chunks of queries on a thread pool (all cores); the covariance from six
-vectorised float64 product sums per chunk; and a closed-form symmetric 3x3 eigen-solver
-(:func:`smallest_eigenvector_sym3`, checked against ``numpy.linalg.eigh`` in the tests).
-Results are returned in the caller's order. Figures: docs/GEOMETRY.md.
+The k nearest neighbours are **exact** (the same sets as a k-d tree's) and are found, for nearly
+every query, by a vectorised search over a uniform grid of vertical *columns* (square cells in
+``(x, y)``, unbounded in ``z``; drone and LiDAR clouds are 2.5-D, so most cells of a 3-D grid
+would be empty). The cloud is sorted by column, so a row of neighbouring columns is one contiguous
+slice; the candidates of a query are the points of the ``(2w+1) x (2w+1)`` columns around its own,
+and the ``k`` nearest candidates are the ``k`` nearest points whenever the k-th candidate distance
+is shorter than the horizontal distance from the query to the edge of that block (checked per
+query). The others are searched again with the block widened just enough (the k-th candidate
+distance bounds the true one), and the few left over (isolated points, far-away queries) by the
+scipy ``cKDTree``. Distances are first compared in float32, with a rounding-error bound that sends
+every near tie to an exact float64 comparison, so the float32 pass never changes a neighbour set.
+The covariance is taken over the neighbours in a fixed (cloud) order, so a query gets bit-identical
+normals whichever path found its neighbours, and whatever the chunking or the other queries.
+Figures and the benchmark against Open3D: docs/GEOMETRY.md.
 
 Frames: a :class:`~spectral_brdf.core.io.pointcloud.PointCloud` is used in *world*
 coordinates (``xyz + origin``) so that it shares the swaths' map frame; a plain ``(N, 3)``
@@ -31,15 +39,26 @@ from scipy.spatial import cKDTree
 from .errors import InputError
 
 __all__ = [
+    "ColumnGrid",
     "NeighbourIndex",
     "build_neighbour_index",
     "estimate_normals",
     "morton_order",
+    "nearest_neighbours",
     "smallest_eigenvector_sym3",
     "world_points",
 ]
 
 _MORTON_BITS = 21  # 3 x 21 bits fit one uint64 code
+
+# Column edge = this percentile of the (estimated) k-th neighbour distance over a sample of the
+# cloud: ~80 % of the queries then resolve in the first 3 x 3-column pass (bench_normals.py).
+_CELL_PERCENTILE = 70.0
+_CHUNK_QUERIES = 2048  # queries per grid batch: its float32 arrays stay in a core's L2 cache
+_BATCH_ELEMENTS = 1 << 19  # cap on queries x candidates per batch (memory ~ 4 bytes x 4 x this)
+_MAX_CANDIDATES = 8192  # a block with more candidates goes to the k-d tree
+_MAX_BLOCK_WIDTH = 64  # w beyond this (a (2w+1)^2-column block): the k-d tree
+_F32_ROUNDING = 2.0**-22  # 4 x float32's unit round-off, the margin of every float32 decision
 
 
 def world_points(points) -> tuple[np.ndarray, str | None]:
@@ -107,19 +126,59 @@ def morton_order(xyz: np.ndarray, lo=None, size=None) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
+class ColumnGrid:
+    """The cloud sorted into square vertical columns of a uniform ``(x, y)`` grid.
+
+    Column ``(ix, iy)`` covers ``lo + [ix, ix + 1) * cell_m`` in x and the same in y, every z.
+    Its key is ``ix * ny + iy``; only occupied columns are stored (sorted keys, a hash by
+    ``np.searchsorted``), so a 2.5-D cloud costs memory in proportion to its points.
+
+    Attributes
+    ----------
+    cell_m : column edge length (local frame units)
+    lo : (2,) float64 grid corner in the local frame
+    nx, ny : grid size in columns
+    keys : (V,) int64 occupied column keys, ascending
+    offsets : (V + 1,) int64, the points of ``keys[i]`` are grid rows ``offsets[i]:offsets[i+1]``
+    coords : (3, N + 1) float64 x, y, z of the grid rows (column order), then a sentinel point at
+        infinity that pads candidate lists
+    rows : (N,) intp or None, the ``NeighbourIndex.points_local`` row of each grid row (None:
+        the same order)
+    knn_scale_m : the k-th neighbour distance the cell was sized for, and ``k`` its ``k``
+    """
+
+    cell_m: float
+    lo: np.ndarray
+    nx: int
+    ny: int
+    keys: np.ndarray
+    offsets: np.ndarray
+    coords: np.ndarray
+    rows: np.ndarray | None
+    knn_scale_m: float
+    k: int
+
+    @property
+    def n_points(self) -> int:
+        return int(self.coords.shape[1] - 1)
+
+
+@dataclass(frozen=True, eq=False)
 class NeighbourIndex:
-    """A k-d tree over a cloud, reusable across many :func:`estimate_normals` calls.
+    """A cloud prepared once for many :func:`estimate_normals` / :func:`nearest_neighbours` calls.
 
     Attributes
     ----------
     origin : (3,) float64, the local origin subtracted from every coordinate
-    points_local : (N, 3) float64, Morton-sorted cloud relative to ``origin``
-    tree : scipy.spatial.cKDTree over ``points_local``
-    grid_lo, grid_size : the Morton grid (local frame), reused to sort queries
+    points_local : (N, 3) float64, the cloud relative to ``origin``, sorted by grid column
+        (``morton_sort=True``) or in the caller's order
+    tree : scipy.spatial.cKDTree over ``points_local`` (for the queries the grid leaves over)
+    grid_lo, grid_size : the cloud's bounding cube (local frame), for :func:`morton_order`
     order : (N,) intp or None, the caller's index of each sorted row (None: not sorted)
     columns : (3, N) float64, ``points_local`` transposed (contiguous x, y, z for gathers)
     path : the cloud's file, for error messages, or None
-    search_radius : dict, k -> k-NN search bound, filled on first use
+    search_radius : dict, k -> estimated k-th neighbour distance, filled on first use
+    grid : :class:`ColumnGrid` or None (None: every query is searched in the k-d tree)
     """
 
     origin: np.ndarray
@@ -131,22 +190,69 @@ class NeighbourIndex:
     columns: np.ndarray | None = None
     path: str | None = None
     search_radius: dict = field(default_factory=dict, repr=False)
+    grid: ColumnGrid | None = None
 
     @property
     def n_points(self) -> int:
         return int(self.points_local.shape[0])
 
 
+def _knn_scale(local: np.ndarray, k: int) -> float:
+    """The ``_CELL_PERCENTILE`` percentile of the k-th neighbour distance, estimated cheaply.
+
+    From a stride subsample of 1/s of the cloud: the distance to its ``k/s``-th nearest
+    subsample point estimates the distance to the k-th nearest cloud point (the same expected
+    count inside). Only the search's speed depends on this figure, never its result.
+    """
+    n = local.shape[0]
+    stride = max(1, min(n // 50000, max(1, k // 4)))
+    sub = local[::stride]
+    k_sub = int(min(sub.shape[0], max(1, round(k / stride))))
+    probe = local[:: max(1, n // 4000)]
+    dist, _ = cKDTree(sub).query(probe, k=k_sub)
+    dist = dist.reshape(probe.shape[0], -1)[:, -1]
+    # Planar density: the radius holding k points grows as sqrt(k).
+    return float(np.percentile(dist, _CELL_PERCENTILE) * np.sqrt(k / (k_sub * stride)))
+
+
+def _column_cell(local: np.ndarray, scale_m: float) -> float:
+    """A positive column size near ``scale_m`` that keeps the grid's key in int64."""
+    extent = float(np.ptp(local[:, :2], axis=0).max()) if local.shape[0] else 0.0
+    cell = scale_m
+    if not np.isfinite(cell) or cell <= 0.0:
+        cell = extent / 1000.0 if extent > 0 else 1.0
+    # At most 2^26 columns along an axis (keys < 2^52) and never below the coordinates' grain.
+    return max(cell, extent / 2.0**26, 1e-9 * max(extent, 1.0))
+
+
+def _build_grid(local: np.ndarray, scale_m: float, k: int):
+    """Sort the cloud into columns. Returns ``(order, ColumnGrid without coords, keys)``."""
+    cell = _column_cell(local, scale_m)
+    lo = local[:, :2].min(axis=0)
+    ij = np.floor((local[:, :2] - lo) / cell).astype(np.int64)
+    nx, ny = (int(v) + 1 for v in ij.max(axis=0))
+    key = ij[:, 0] * ny + ij[:, 1]
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    starts = np.flatnonzero(np.diff(key)) + 1
+    keys = key[np.concatenate([[0], starts])]
+    offsets = np.concatenate([[0], starts, [key.shape[0]]]).astype(np.int64)
+    return order, dict(cell_m=cell, lo=lo, nx=nx, ny=ny, keys=keys, offsets=offsets,
+                       knn_scale_m=float(scale_m), k=int(k))
+
+
 def build_neighbour_index(
-    points, *, morton_sort: bool = True, leafsize: int = 16
+    points, *, morton_sort: bool = True, leafsize: int = 16, k: int = 30
 ) -> NeighbourIndex:
-    """Build the k-d tree once for a cloud (``PointCloud`` or ``(N, 3)`` array).
+    """Prepare a cloud (``PointCloud`` or ``(N, 3)`` array) once for many searches.
 
     Parameters
     ----------
     points : PointCloud or (N, 3) array
-    morton_sort : sort the cloud along a Z-order curve first (faster queries and gathers)
+    morton_sort : sort the cloud by grid column (the name is historical; it was a Z-order
+        sort): gathers from the cloud then read contiguous memory
     leafsize : cKDTree leaf size
+    k : the neighbour count the grid is sized for (any ``k`` works, this one fastest)
 
     Raises
     ------
@@ -154,8 +260,9 @@ def build_neighbour_index(
         If the cloud has fewer than 3 points or non-finite coordinates.
     """
     xyz, path = world_points(points)
-    if xyz.shape[0] < 3:
-        raise InputError(path, f"point cloud has {xyz.shape[0]} points; normals need at least 3")
+    n = xyz.shape[0]
+    if n < 3:
+        raise InputError(path, f"point cloud has {n} points; normals need at least 3")
     lo = xyz.min(axis=0)
     hi = xyz.max(axis=0)
     # Local origin: the bounding-box centre, so local coordinates are as small as they can be.
@@ -163,13 +270,23 @@ def build_neighbour_index(
     local = xyz - origin
     grid_lo = lo - origin
     grid_size = float((hi - lo).max())
-    order = None
+    k = int(min(max(k, 1), n))
+    scale = _knn_scale(local, k)
+    perm, spec = _build_grid(local, scale, k)
+    coords = np.empty((3, n + 1))
+    coords[:, :n] = local[perm].T
+    coords[:, n] = np.inf
     if morton_sort:
-        order = morton_order(local, grid_lo, grid_size)
-        local = np.ascontiguousarray(local[order])
+        local = np.ascontiguousarray(coords[:, :n].T)
+        order, rows, columns = perm, None, coords[:, :n]
+    else:
+        order, rows, columns = None, perm, np.ascontiguousarray(local.T)
+    grid = ColumnGrid(coords=coords, rows=rows, **spec)
     tree = cKDTree(local, leafsize=leafsize, balanced_tree=False, compact_nodes=False)
-    columns = np.ascontiguousarray(local.T)
-    return NeighbourIndex(origin, local, tree, grid_lo, grid_size, order, columns, path)
+    index = NeighbourIndex(origin, local, tree, grid_lo, grid_size, order, columns, path,
+                           grid=grid)
+    index.search_radius[k] = scale
+    return index
 
 
 def smallest_eigenvector_sym3(a00, a01, a02, a11, a12, a22):
@@ -260,53 +377,402 @@ def smallest_eigenvector_sym3(a00, a01, a02, a11, a12, a22):
     return vec, lam
 
 
-def _search_radius(index: NeighbourIndex, k: int) -> float:
-    """A k-NN search bound that holds for nearly every cloud point (from a fixed sample).
+# --- the exact k-NN search -----------------------------------------------------------------
 
-    A bounded search prunes the tree sooner; queries with fewer than ``k`` points inside it are
-    searched again unbounded, so the neighbours are exactly the k nearest either way.
+
+def _columns_of(grid: ColumnGrid, q: np.ndarray):
+    """Column indices ``(ix, iy)`` (int64, may lie outside the grid) and the position inside
+    the column as fractions ``(fx, fy)`` of the cell, for query rows ``q`` (local frame)."""
+    t = (q[:, :2] - grid.lo) / grid.cell_m
+    np.clip(t, -2.0**30, 2.0**30, out=t)  # a query 2^30 cells away is as far as any
+    cell = np.floor(t)
+    frac = t - cell
+    cell = cell.astype(np.int64)
+    return cell[:, 0], cell[:, 1], frac[:, 0], frac[:, 1]
+
+
+def _block_ranges(grid: ColumnGrid, gx: np.ndarray, gy: np.ndarray, w: int):
+    """Grid-row ranges ``[start, stop)`` of the ``2w + 1`` column rows of each group's block.
+
+    Rows of columns outside the grid are empty; a row of ``2w + 1`` columns ``ix + dx,
+    iy - w .. iy + w`` (clipped to the grid) is one contiguous slice of the sorted cloud.
     """
-    if k not in index.search_radius:
-        step = max(1, index.n_points // 2000)
-        dist, _ = index.tree.query(index.points_local[::step], k=k)
-        index.search_radius[k] = float(1.5 * np.percentile(dist[:, -1], 95))
-    return index.search_radius[k]
+    y0 = np.clip(gy - w, 0, grid.ny - 1)
+    y1 = np.clip(gy + w, 0, grid.ny - 1)
+    y_ok = (gy + w >= 0) & (gy - w <= grid.ny - 1)
+    start = np.zeros((gx.shape[0], 2 * w + 1), dtype=np.int64)
+    stop = np.zeros_like(start)
+    for j, dx in enumerate(range(-w, w + 1)):
+        x = gx + dx
+        ok = y_ok & (x >= 0) & (x < grid.nx)
+        base = np.where(ok, x, 0) * grid.ny
+        a = grid.offsets[np.searchsorted(grid.keys, base + y0, side="left")]
+        b = grid.offsets[np.searchsorted(grid.keys, base + y1, side="right")]
+        start[:, j] = np.where(ok, a, 0)
+        stop[:, j] = np.where(ok, b, 0)
+    return start, stop
 
 
-def _knn(index: NeighbourIndex, q_local: np.ndarray, k: int, bound: float) -> np.ndarray:
-    _, idx = index.tree.query(q_local, k=k, distance_upper_bound=bound)
-    short = idx[:, -1] == index.n_points
-    if np.any(short):
-        _, idx[short] = index.tree.query(q_local[short], k=k)
-    return idx
+def _groups(ix: np.ndarray, iy: np.ndarray):
+    """Runs of equal columns in column-sorted queries: first row of each run, run of each row."""
+    change = (ix[1:] != ix[:-1]) | (iy[1:] != iy[:-1])
+    first = np.concatenate([[0], np.flatnonzero(change) + 1])
+    sizes = np.diff(np.append(first, ix.shape[0]))
+    return first, np.repeat(np.arange(first.shape[0]), sizes)
 
 
-def _normals_chunk(index: NeighbourIndex, q_local: np.ndarray, k: int, bound: float):
-    idx = _knn(index, q_local, k, bound)
+def _safe_radius2(grid: ColumnGrid, ix, iy, fx, fy, w: int) -> np.ndarray:
+    """Squared horizontal distance from each query to the edge of its block, where the grid
+    goes on beyond that edge (no point lies farther than the grid, so edges at the grid's
+    border do not limit it): every point outside the block is at least this far."""
+    h = grid.cell_m
+    inf = np.inf
+    r = np.minimum.reduce([
+        np.where(ix - w > 0, (fx + w) * h, inf),
+        np.where(ix + w < grid.nx - 1, (1.0 - fx + w) * h, inf),
+        np.where(iy - w > 0, (fy + w) * h, inf),
+        np.where(iy + w < grid.ny - 1, (1.0 - fy + w) * h, inf),
+    ])
+    return r * r
+
+
+def _next_width(w: int, k: int, count: np.ndarray, kth2: np.ndarray, cell_m: float):
+    """Block half-width for a query that the width-``w`` block could not settle (0: the tree).
+
+    With at least ``k`` candidates, the k-th candidate distance bounds the true k-th distance,
+    so a block reaching that far horizontally is certain to settle it. With fewer, double.
+    """
+    with np.errstate(invalid="ignore", over="ignore"):
+        reach = np.floor(np.sqrt(kth2) / cell_m) + 1.0
+    nxt = np.where(count >= k, np.maximum(reach, w + 1), 2 * w + 1)
+    nxt = np.where(np.isfinite(nxt), nxt, 2 * w + 1)
+    # The candidates grow with the block's area: past the caps the k-d tree is cheaper.
+    grown = count * ((2.0 * nxt + 1.0) / (2.0 * w + 1.0)) ** 2
+    nxt = np.where((nxt > _MAX_BLOCK_WIDTH) | (grown > _MAX_CANDIDATES), 0, nxt)
+    return nxt.astype(np.int64)
+
+
+def _grid_batch(grid: ColumnGrid, q: np.ndarray, w: int, k: int):
+    """Exact k nearest neighbours of column-sorted queries ``q`` from width-``w`` blocks.
+
+    Returns
+    -------
+    done : (n,) intp rows of ``q`` settled here
+    nb : (n, k) intp their neighbours as grid rows, ascending
+    left : (m,) intp rows not settled
+    next_w : (m,) int64 the block half-width to try next for them (0: the k-d tree)
+    """
+    n_pts = grid.n_points
+    ix, iy, fx, fy = _columns_of(grid, q)
+    first, inv = _groups(ix, iy)
+    gx, gy = ix[first], iy[first]
+    start, stop = _block_ranges(grid, gx, gy, w)
+    cum = np.cumsum(stop - start, axis=1)
+    count_g = cum[:, -1]
+    count = count_g[inv]
+    rs2 = _safe_radius2(grid, ix, iy, fx, fy, w)
+
+    # Too many candidates (a dense clump): straight to the tree.
+    big = count > _MAX_CANDIDATES
+    if big.any():
+        keep = np.flatnonzero(~big)
+        done, nb, left, next_w = _grid_batch(grid, q[keep], w, k) if keep.size else (
+            np.zeros(0, np.intp), np.zeros((0, k), np.intp), np.zeros(0, np.intp),
+            np.zeros(0, np.int64))
+        left = np.concatenate([keep[left], np.flatnonzero(big)])
+        return keep[done], nb, left, np.concatenate([next_w, np.zeros(int(big.sum()), np.int64)])
+
+    # Candidate grid rows of each group, the block's row slices one after the other, padded with
+    # the sentinel point at infinity.
+    width = max(int(count_g.max()), k + 1)
+    col = np.arange(width)
+    cand = col + start[:, :1]
+    for j in range(1, start.shape[1]):
+        c0 = cum[:, j - 1 : j]
+        cand = np.where(col >= c0, col + (start[:, j : j + 1] - c0), cand)
+    cand[col >= count_g[:, None]] = n_pts
+
+    # float32 distances relative to a reference point per group (its column's centre, the
+    # first candidate's height), so the float32 numbers are of the size of the block.
+    h = grid.cell_m
+    ref = [grid.lo[0] + (gx + 0.5) * h, grid.lo[1] + (gy + 0.5) * h,
+           np.where(count_g > 0, grid.coords[2][cand[:, 0]], 0.0)]
+    cand32, q32 = [], []
+    for axis in range(3):
+        cand32.append((np.take(grid.coords[axis], cand) - ref[axis][:, None]).astype(np.float32))
+        q32.append((q[:, axis] - ref[axis][inv]).astype(np.float32))
+    # Largest coordinate magnitude of each group's candidates and queries, for the error bound.
+    reach_z = np.maximum.reduce(np.abs(cand32[2]), axis=1, where=col < count_g[:, None],
+                                initial=0.0)
+    span = np.maximum((w + 0.5) * h, reach_z.astype(np.float64))[inv] + np.maximum.reduce(
+        [np.abs(v) for v in q32]).astype(np.float64)
+
+    d2 = np.take(cand32[0], inv, axis=0)
+    d2 -= q32[0][:, None]
+    d2 *= d2
+    buf = np.empty_like(d2)
+    for axis in (1, 2):
+        np.take(cand32[axis], inv, axis=0, out=buf)
+        buf -= q32[axis][:, None]
+        buf *= buf
+        d2 += buf
+
+    # One sort finds the k nearest and their columns: each distance's low mantissa bits are
+    # replaced by its column (as bits, non-negative floats order like integers), so a row sorts
+    # by (truncated distance, column). The truncation is part of the error bound below.
+    nbits = np.frexp(np.maximum(count_g - 1, 1).astype(np.float64))[1].astype(np.int32)
+    low = ((np.int32(1) << nbits) - 1)[inv]
+    packed = d2.view(np.int32)
+    packed &= ~low[:, None]
+    packed |= col.astype(np.int32)
+    packed.sort(axis=1)
+
+    # Bounds on the exact (float64) squared distances of the k-th and (k+1)-th candidates: the
+    # float32 rounding of coordinates and arithmetic is below _F32_ROUNDING * (8 d span + 4 d^2).
+    f32_inf = np.int32(0x7F800000)
+    kth, after = packed[:, k - 1], packed[:, k]
+    with np.errstate(invalid="ignore", over="ignore"):
+        kth_lo = (kth & ~low).view(np.float32).astype(np.float64)
+        kth_hi = np.where(kth < f32_inf, kth | low, f32_inf).view(np.float32).astype(np.float64)
+        after_lo = np.where(after < f32_inf, after & ~low, f32_inf).view(np.float32)
+        after_lo = after_lo.astype(np.float64)
+
+        def err(v):
+            return _F32_ROUNDING * (8.0 * np.sqrt(v) * span + 4.0 * v)
+
+        kth_up = kth_hi + err(kth_hi)
+        kth_down = kth_lo - err(kth_lo)
+        apart = (after >= f32_inf) | (after_lo - err(after_lo) > kth_up)
+    enough = count >= k
+    whole = count == n_pts  # the block holds the whole cloud: nothing outside to miss
+    inside = whole | (kth_up < rs2 * (1.0 - 1e-12))
+    sure = enough & apart & inside
+    out = ~enough | (~whole & (kth_down >= rs2))
+    unsure = ~sure & ~out
+
+    done = np.flatnonzero(sure)
+    cols = np.sort(packed[done, :k] & low[done, None], axis=1)
+    nb = np.take(cand.ravel(), (inv[done] * width)[:, None] + cols)
+
+    kth2 = kth_up
+    if unsure.any():
+        # Near ties, or a k-th distance at the edge: decide in float64, with the arithmetic of
+        # scipy's k-d tree (coordinate differences to the query, squared and summed).
+        u = np.flatnonzero(unsure)
+        rows = cand[inv[u]]
+        d64 = np.zeros(rows.shape)
+        for axis in range(3):
+            diff = np.take(grid.coords[axis], rows) - q[u, axis : axis + 1]
+            d64 += diff * diff
+        nearest = np.argsort(d64, axis=1, kind="stable")[:, :k]
+        kth64 = np.take_along_axis(d64, nearest[:, k - 1 : k], axis=1)[:, 0]
+        ok = whole[u] | (kth64 < rs2[u])
+        done = np.concatenate([done, u[ok]])
+        nb = np.concatenate([nb, np.sort(np.take_along_axis(rows[ok], nearest[ok], axis=1), axis=1)])
+        kth2 = kth2.copy()
+        kth2[u] = kth64
+        out[u[~ok]] = True
+    left = np.flatnonzero(out)
+    next_w = _next_width(w, k, count[left], kth2[left], h)
+    return done, nb, left, next_w
+
+
+def _batches(grid: ColumnGrid, q: np.ndarray, rows: np.ndarray, w: int, chunk: int):
+    """Split column-sorted query rows into batches of similar candidate counts.
+
+    Queries are ordered by the (geometric) size class of their block's candidate count, then by
+    column, so a batch's padded candidate matrix wastes little; each batch holds at most
+    ``chunk`` queries and ``_BATCH_ELEMENTS`` query-candidate pairs.
+    """
+    ix, iy, _, _ = _columns_of(grid, q[rows])
+    first, inv = _groups(ix, iy)
+    start, stop = _block_ranges(grid, ix[first], iy[first], w)
+    count = (stop - start).sum(axis=1)
+    size_class = np.floor(np.log2(np.maximum(count, 1)) * 3.0).astype(np.int16)[inv]
+    rows = rows[np.argsort(size_class, kind="stable")]
+    per_class = np.bincount(size_class - size_class.min()) if rows.size else np.zeros(0, int)
+    top = np.maximum(np.exp2((np.arange(per_class.shape[0]) + size_class.min() + 1) / 3.0), 1)
+    out, pos = [], 0
+    for n_class, widest in zip(per_class, top):
+        step = int(max(1, min(chunk, _BATCH_ELEMENTS // widest)))
+        for s in range(pos, pos + int(n_class), step):
+            out.append(rows[s : min(s + step, pos + int(n_class))])
+        pos += int(n_class)
+    return out
+
+
+def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk: int, handle):
+    """Exact k nearest cloud points of every row of ``q`` (local frame, column-sorted).
+
+    ``handle(rows, nb)`` receives rows of ``q`` and their neighbours as ``(n, k)`` grid rows in
+    ascending order (from several threads at once; the rows never overlap).
+    """
+    grid = index.grid
+    m = q.shape[0]
+    pool = ThreadPoolExecutor(n_threads) if n_threads > 1 else None
+
+    def run_all(fn, jobs):
+        return list(pool.map(fn, jobs)) if pool is not None and len(jobs) > 1 else list(map(fn, jobs))
+
+    to_tree = [np.zeros(0, np.intp)]
+    try:
+        if grid is not None and m:
+            scale = index.search_radius.get(grid.k, grid.knn_scale_m)
+            reach = scale * np.sqrt(k / grid.k)  # planar density: radius ~ sqrt(k)
+            width = np.full(m, max(1, int(round(reach / grid.cell_m))), dtype=np.int64)
+            pending = np.arange(m)
+            while pending.size:
+                jobs = []
+                for w in np.unique(width):
+                    sel = pending[width == w]
+                    jobs += [(int(w), b) for b in _batches(grid, q, sel, int(w), chunk)]
+
+                def job(item):
+                    w, rows = item
+                    done, nb, left, next_w = _grid_batch(grid, q[rows], w, k)
+                    if done.size:
+                        handle(rows[done], nb)
+                    return rows[left], next_w
+
+                results = run_all(job, jobs)
+                pending = np.concatenate([r for r, _ in results])
+                width = np.concatenate([w for _, w in results])
+                to_tree.append(pending[width == 0])
+                pending, width = pending[width > 0], width[width > 0]
+        else:
+            to_tree.append(np.arange(m))
+        rest = np.concatenate(to_tree)
+        if rest.size:
+            _, idx = index.tree.query(q[rest], k=k, workers=n_threads)
+            idx = idx.reshape(rest.shape[0], k)
+            if grid is not None and grid.rows is not None:
+                rank = np.empty_like(grid.rows)
+                rank[grid.rows] = np.arange(grid.rows.shape[0])
+                idx = rank[idx]
+            idx = np.sort(idx, axis=1)
+            jobs = [(rest[s : s + chunk], idx[s : s + chunk]) for s in range(0, rest.size, chunk)]
+            run_all(lambda item: handle(*item), jobs)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+
+
+def _coordinates(index: NeighbourIndex) -> np.ndarray:
+    """(3, >= N) coordinates addressed by the neighbour rows :func:`_search` hands out."""
+    if index.grid is not None:
+        return index.grid.coords
+    return index.columns if index.columns is not None else np.ascontiguousarray(
+        index.points_local.T)
+
+
+def _pca(coords: np.ndarray, q_local: np.ndarray, nb: np.ndarray, k: int):
+    """Normals (oriented up) and surface variation from the neighbours' covariance."""
     # Coordinates relative to each query point: neighbourhood-sized numbers, so the one-pass
     # covariance (mean of products minus product of means) does not cancel catastrophically.
     cols = []
     for axis in range(3):
-        c = np.take(index.columns[axis], idx)
+        c = np.take(coords[axis], nb)
         c -= q_local[:, axis : axis + 1]
         cols.append(c)
-    x, y, z = cols
     inv_k = 1.0 / k
-    mx, my, mz = (c.sum(axis=1) * inv_k for c in cols)
+    means = [c.sum(axis=1) * inv_k for c in cols]
 
-    def cov(u, v, mu, mv):
-        return np.einsum("ij,ij->i", u, v) * inv_k - mu * mv
+    def cov(i, j):
+        return np.einsum("ij,ij->i", cols[i], cols[j]) * inv_k - means[i] * means[j]
 
-    vec, lam = smallest_eigenvector_sym3(
-        cov(x, x, mx, mx), cov(x, y, mx, my), cov(x, z, mx, mz),
-        cov(y, y, my, my), cov(y, z, my, mz), cov(z, z, mz, mz),
-    )
+    vec, lam = smallest_eigenvector_sym3(cov(0, 0), cov(0, 1), cov(0, 2), cov(1, 1), cov(1, 2),
+                                         cov(2, 2))
     vec[vec[:, 2] < 0] *= -1.0
     lam = np.maximum(lam, 0.0)
     total = lam.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         variation = np.where(total > 0, lam[:, 0] / total, np.nan)
     return vec, variation
+
+
+def _prepare(points, query, k: int, morton_sort: bool, workers: int, chunk_size: int):
+    """Shared front end: the index, the column-sorted finite queries and how to undo the sort."""
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be positive, got {chunk_size}")
+    if isinstance(points, NeighbourIndex):
+        index = points
+    else:
+        index = build_neighbour_index(points, morton_sort=morton_sort, k=max(int(k), 1))
+    k = min(int(k), index.n_points)
+    finite = None
+    if query is None:
+        q_local = index.points_local
+        caller = index.order  # caller's row of each (sorted) cloud row, None if unsorted
+    else:
+        qa = np.asarray(query, dtype=np.float64)
+        if qa.ndim != 2 or qa.shape[1] != 3:
+            raise ValueError(f"query must be (M, 3), got shape {qa.shape}")
+        q_local = qa - index.origin
+        finite = np.isfinite(q_local).all(axis=1)
+        if finite.all():
+            finite = None
+        else:
+            q_local = q_local[finite]
+        caller = None
+    if index.grid is not None and q_local.shape[0] > 1:
+        ix, iy, _, _ = _columns_of(index.grid, q_local)
+        key = (ix - ix.min()) * (int(iy.max() - iy.min()) + 1) + (iy - iy.min())
+        if np.any(key[1:] < key[:-1]):
+            perm = np.argsort(key)
+            q_local = q_local[perm]
+            caller = perm if caller is None else caller[perm]
+    n_threads = (os.cpu_count() or 1) if workers == -1 else max(1, int(workers))
+    return index, k, q_local, caller, finite, n_threads, min(int(chunk_size), _CHUNK_QUERIES)
+
+
+def _unsort(values: np.ndarray, caller, finite, fill):
+    """Put per-query results back in the caller's order, ``fill`` on non-finite query rows."""
+    if caller is not None:
+        out = np.empty_like(values)
+        out[caller] = values
+        values = out
+    if finite is not None:
+        full = np.full((finite.shape[0],) + values.shape[1:], fill, dtype=values.dtype)
+        full[finite] = values
+        values = full
+    return values
+
+
+def nearest_neighbours(
+    points, query=None, k: int = 30, *, workers: int = -1, chunk_size: int = 32768,
+    morton_sort: bool = True,
+) -> np.ndarray:
+    """The exact ``k`` nearest cloud points of each query (the search behind the normals).
+
+    Parameters
+    ----------
+    points : PointCloud, (N, 3) array or :class:`NeighbourIndex`
+    query : (M, 3) array in the same frame, or None for every cloud point (itself included)
+    k : neighbours per query, clamped to the cloud size
+    workers, chunk_size, morton_sort : as in :func:`estimate_normals`
+
+    Returns
+    -------
+    (M, k) intp rows of the cloud in the caller's order, each row ascending (a set: among
+    points at exactly the k-th distance, which ones are taken is unspecified); -1 on
+    non-finite query rows.
+    """
+    if k < 1:
+        raise ValueError(f"k must be at least 1, got {k}")
+    index, k, q_local, caller, finite, n_threads, chunk = _prepare(
+        points, query, k, morton_sort, workers, chunk_size)
+    out = np.empty((q_local.shape[0], k), dtype=np.intp)
+    grid = index.grid
+    # Rows handed out -> points_local rows -> the caller's rows.
+    to_cloud = grid.rows if grid is not None else None
+    if index.order is not None:
+        to_cloud = index.order if to_cloud is None else index.order[to_cloud]
+
+    def handle(rows, nb):
+        out[rows] = nb if to_cloud is None else np.sort(to_cloud[nb], axis=1)
+
+    _search(index, q_local, k, n_threads, chunk, handle)
+    return _unsort(out, caller, finite, -1)
 
 
 def estimate_normals(
@@ -332,14 +798,14 @@ def estimate_normals(
     k : int
         Neighbours per query (clamped to the cloud size), at least 3.
     chunk_size : int
-        Queries processed at once per thread; memory stays near
-        ``threads * chunk_size * k * 40`` bytes. Results do not depend on it.
+        At most this many queries are processed at once per thread (and never more than
+        2048 by the grid search); memory stays near ``threads * 2048 * 200 * 16`` bytes.
+        Results do not depend on it.
     workers : int
-        Threads working on chunks in parallel (-1: all cores).
+        Threads working on batches in parallel (-1: all cores).
     morton_sort : bool
-        Sort cloud and queries along a Z-order curve for cache locality (results unchanged,
-        returned in the caller's order). A prebuilt index keeps the cloud order it was built
-        with; the queries are still sorted.
+        Sort the cloud by grid column for contiguous gathers (results unchanged, returned in
+        the caller's order). A prebuilt index keeps the cloud order it was built with.
     return_quality : bool
         Also return the surface variation.
 
@@ -351,62 +817,19 @@ def estimate_normals(
     """
     if k < 3:
         raise ValueError(f"k must be at least 3, got {k}")
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size must be positive, got {chunk_size}")
-    index = points if isinstance(points, NeighbourIndex) else build_neighbour_index(
-        points, morton_sort=morton_sort
-    )
-    k = min(int(k), index.n_points)
-    if query is None:
-        # The cloud itself, already in Morton order: undo the sort at the end.
-        q_local = index.points_local
-        inverse = index.order
-        finite = None
-    else:
-        qa = np.asarray(query, dtype=np.float64)
-        if qa.ndim != 2 or qa.shape[1] != 3:
-            raise ValueError(f"query must be (M, 3), got shape {qa.shape}")
-        q_local = qa - index.origin
-        finite = np.isfinite(q_local).all(axis=1)
-        if not finite.all():
-            q_local = q_local[finite]
-        inverse = None
-        if morton_sort and q_local.shape[0] > 1:
-            inverse = morton_order(q_local, index.grid_lo, index.grid_size)
-            q_local = q_local[inverse]
-
+    index, k, q_local, caller, finite, n_threads, chunk = _prepare(
+        points, query, k, morton_sort, workers, chunk_size)
     m = q_local.shape[0]
     normals = np.empty((m, 3), dtype=np.float32)
     variation = np.empty(m, dtype=np.float32)
-    bound = _search_radius(index, k)
+    coords = _coordinates(index)
 
-    def run(start):
-        stop = min(start + chunk_size, m)
-        vec, var = _normals_chunk(index, q_local[start:stop], k, bound)
-        normals[start:stop] = vec
-        variation[start:stop] = var
+    def handle(rows, nb):
+        vec, var = _pca(coords, q_local[rows], nb, k)
+        normals[rows] = vec
+        variation[rows] = var
 
-    starts = range(0, m, chunk_size)
-    n_threads = (os.cpu_count() or 1) if workers == -1 else max(1, int(workers))
-    if n_threads == 1 or len(starts) <= 1:
-        for start in starts:
-            run(start)
-    else:
-        # Chunks in parallel threads: the tree queries and numpy's loops release the GIL.
-        with ThreadPoolExecutor(min(n_threads, len(starts))) as pool:
-            list(pool.map(run, starts))
-
-    if inverse is not None:
-        # `inverse` holds, for each sorted row, its position in the caller's order.
-        out_n = np.empty_like(normals)
-        out_v = np.empty_like(variation)
-        out_n[inverse] = normals
-        out_v[inverse] = variation
-        normals, variation = out_n, out_v
-    if finite is not None and not finite.all():
-        full_n = np.full((finite.shape[0], 3), np.nan, dtype=np.float32)
-        full_v = np.full(finite.shape[0], np.nan, dtype=np.float32)
-        full_n[finite] = normals
-        full_v[finite] = variation
-        normals, variation = full_n, full_v
+    _search(index, q_local, k, n_threads, chunk, handle)
+    normals = _unsort(normals, caller, finite, np.nan)
+    variation = _unsort(variation, caller, finite, np.nan)
     return (normals, variation) if return_quality else normals

@@ -6,17 +6,22 @@ Stages (docs/PIPELINE.md), each in its own module:
 1. band subset (:mod:`.bands`);
 2. Spectral Angle Mapper segmentation (:mod:`.sam`), label rasters into ``labels/``;
 3. a 3-D position (map x, y + the surface height, :mod:`.dsm`) and a kNN-PCA normal
-   (:mod:`.normals`) for every labelled pixel;
+   (:mod:`.normals`) for every labelled pixel, refined next to edges and steps
+   (:func:`refine_normals`);
 4. the sun vector (:mod:`.solar`); 5. the view vector (:mod:`.sensor`);
-6. validity: cast shadow (:mod:`.shadows`), grazing sun, facing away from the sensor;
+6. validity: cast shadow (:mod:`.shadows`, on the DSM grid with a safety margin), height
+   step, rough geometry, grazing sun, facing away from the sensor;
 7. the local BRDF frame (:mod:`.frames`); 8. BRDF values (:mod:`.radiometry`);
 9. binning with mergeable accumulators (:mod:`.binning`);
 10. the paper's statistics (:mod:`.statistics`, :mod:`.forecast`) and, for a synthetic
     survey, validation against its ground truth (:mod:`.validation`).
 
-Swaths are streamed by row chunks; peak memory is bounded by the chunk size, the point cloud,
-the label rasters (one byte a pixel) and a few float32 scalars per used sample. Per-sample BRDF
-spectra go to a disk-backed :class:`.binning.SampleStore` for the trimmed statistics.
+Swaths are streamed by row chunks. Peak memory is bounded by the chunk size, the point cloud
+and its DSM, the label raster of one swath (one byte a pixel, plus SAM's float32 angle raster)
+and the trimming of the largest material (a few scalars per sample, docs/PIPELINE.md); every
+other per-sample quantity is reduced on the fly (BRDF accumulators, the forecast's occupied
+cells, confusion matrices, normal-error histograms). Per-sample BRDF spectra go to a
+disk-backed :class:`.binning.SampleStore` for the trimmed statistics.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from scipy import ndimage
 
 from . import bands as bands_mod
 from . import binning, dsm, forecast, frames, normals, radiometry, sam, sensor, shadows, solar
@@ -41,11 +47,13 @@ from .errors import InputError
 from .io.cube import open_cube
 from .io.pointcloud import read_point_cloud
 from .io.spectra import read_csv_spectrum, read_envi_library
-from .io.survey import Survey, load_survey, slug
+from .io.survey import Survey, load_survey
 from .results import ResultsWriter, report_markdown
 
-# Reasons a segmented sample does not reach the BRDF grid (summary.json `discarded`).
-DISCARD_REASONS = ("no_point_cloud", "shadow", "grazing_sun", "facing_away", "outside_grid", "nan")
+# Reasons a segmented sample does not reach the BRDF grid (summary.json `discarded`), in the
+# order they are tested: each sample is counted under the first one it fails.
+DISCARD_REASONS = ("no_point_cloud", "shadow", "height_step", "rough_geometry", "grazing_sun",
+                   "facing_away", "outside_grid", "nan")
 
 
 class Cancelled(Exception):
@@ -54,12 +62,13 @@ class Cancelled(Exception):
 
 @dataclass(frozen=True)
 class PipelineOptions:
-    """Settings that are not part of the survey (defaults suit real swaths).
+    """Settings that are not part of the survey (defaults suit real swaths; docs/PIPELINE.md).
 
     Attributes
     ----------
     rows_per_chunk : int
-        Swath rows processed at once (memory ~ rows x samples x bands x 4 bytes).
+        Swath rows processed at once (memory ~ rows x samples x bands x 4 bytes). The results
+        do not depend on it.
     grazing_limit_deg : float
         Samples lit more obliquely than this incidence angle are discarded (paper: 85 deg).
     trim_fraction : float
@@ -72,6 +81,24 @@ class PipelineOptions:
     planar_window_px : int
         Half-width of the window over which the *true* normal must be constant for a pixel to
         count as a planar facet in the normal validation.
+    shadow_margin_m : float
+        Safety margin of the cast shadows: DSM cells within this distance of a cell the sun
+        ray test finds shadowed count as shadowed too. The ray test on a DSM finds shadows
+        short by about half a cell plus ``tolerance / tan(elevation)`` (docs/GEOMETRY.md), and
+        a sky-lit pixel taken as sunlit biases its cell's mean low by ~90 %. 0 disables it.
+    refine_normals : bool
+        Re-estimate normals next to edges and steps from shifted neighbourhoods
+        (:func:`refine_normals`).
+    refine_shift_m : float or None
+        How far the shifted neighbourhoods are moved; None: the kNN radius of the cloud,
+        ``sqrt(knn / (pi density))``.
+    rough_variation : float
+        A sample whose (refined) neighbourhood has a surface variation above ``rough_variation
+        + 2 x`` the cloud's planar noise floor is discarded as ``rough_geometry``.
+    height_step_m : float or None
+        A sample whose DSM cell and its 8 neighbours differ by more than this stands at a
+        wall: its height (and so its neighbourhood) may be the other surface's; discarded as
+        ``height_step`` (:func:`height_step_raster`). None disables the test.
     """
 
     rows_per_chunk: int = 64
@@ -80,9 +107,309 @@ class PipelineOptions:
     dsm_cell_m: float | None = None
     forecast_flights: tuple[int, ...] = (1, 2, 4)
     planar_window_px: int = 3
+    shadow_margin_m: float = 0.2
+    refine_normals: bool = True
+    refine_shift_m: float | None = None
+    rough_variation: float = 0.02
+    refine_ratio: float = 1.0 / 3.0
+    refine_accept_factor: float = 2.0
+    refine_accept_abs: float = 1e-5
+    height_step_m: float | None = 0.5
 
 
 ProgressFn = Callable[[float, str], None]
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry of the samples: normal refinement, noise floor, shadows on the DSM grid
+
+
+@dataclass(frozen=True)
+class GeometryRules:
+    """The normal-quality thresholds of one run, derived from the point cloud.
+
+    Surface variation ``sv = lambda0 / (lambda0 + lambda1 + lambda2)`` of a kNN neighbourhood
+    (:func:`.normals.estimate_normals`) is ~0 on a noise-free plane and ``~2 sigma^2 / R^2`` with
+    height noise ``sigma`` and neighbourhood radius ``R``. The thresholds are multiples of the
+    cloud's own planar noise floor (the median ``sv`` of a fixed subsample of cloud points),
+    plus small absolute terms for noise-free clouds, so the same rules hold for a clean and a
+    noisy cloud. The floor depends on the cloud alone: every swath of a survey, run alone or
+    together, uses the same rules.
+
+    Attributes
+    ----------
+    knn : int
+    knn_radius_m : float
+        ``sqrt(knn / (pi density))``, density = points / area of the cloud's bounding box.
+    variation_floor : float
+        Median surface variation at the cloud's points.
+    refine_trigger : float
+        Neighbourhoods rougher than this are candidates for refinement.
+    refine_accept : float
+        A shifted neighbourhood replaces the centred one only if its variation is at most this
+        (and at most a third of the centred one's).
+    refine_tolerance_m : float
+        ... and if its plane, drawn through the sample, meets the DSM at the shifted position
+        within this height.
+    shift_m : float
+        Shift of the refinement neighbourhoods.
+    rough_max : float
+        Samples rougher than this after refinement are discarded (``rough_geometry``).
+    """
+
+    knn: int
+    knn_radius_m: float
+    variation_floor: float
+    refine_trigger: float
+    refine_accept: float
+    refine_tolerance_m: float
+    shift_m: float
+    rough_max: float
+    refine_ratio: float = 1.0 / 3.0
+
+    def to_dict(self) -> dict:
+        return {k: (float(v) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
+
+
+def geometry_rules(index, n_points: int, area_m2: float, knn: int,
+                   options: "PipelineOptions" = None, n_probe: int = 20000) -> GeometryRules:
+    """The :class:`GeometryRules` of a cloud (see there).
+
+    ``index`` is the cloud's :class:`.normals.NeighbourIndex`; the noise floor is measured at
+    every ``ceil(n / n_probe)``-th point of its (Morton) order, so it is deterministic.
+    """
+    opt = options or PipelineOptions()
+    density = n_points / max(float(area_m2), 1e-9)
+    radius = math.sqrt(knn / (math.pi * density))
+    step = max(1, -(-index.n_points // n_probe))
+    probe = index.points_local[::step] + index.origin
+    _, sv = normals.estimate_normals(index, probe, k=knn, return_quality=True)
+    floor = float(np.nanmedian(sv)) if np.isfinite(sv).any() else 0.0
+    # Planar noise: sv ~ 2 sigma^2 / R^2 -> sigma ~ R sqrt(sv / 2); three sigma of height noise
+    # (at least 2 cm) tells "the same plane" from "another surface" at the shifted position.
+    sigma = radius * math.sqrt(max(floor, 0.0) / 2.0)
+    return GeometryRules(
+        knn=int(knn), knn_radius_m=float(radius), variation_floor=floor,
+        refine_trigger=3.0 * floor + 1e-4, refine_accept=opt.refine_accept_factor * floor + opt.refine_accept_abs,
+        refine_tolerance_m=max(0.02, 3.0 * sigma),
+        shift_m=float(opt.refine_shift_m) if opt.refine_shift_m else float(radius),
+        rough_max=float(opt.rough_variation) + 2.0 * floor, refine_ratio=float(opt.refine_ratio))
+
+
+def refine_normals(index, dsm_grid, dsm_transform, positions, normals0, variation0,
+                   rules: GeometryRules):
+    """Edge-aware normals: fix kNN-PCA normals whose neighbourhood straddles an edge or step.
+
+    A neighbourhood that spans two surfaces (a kerb, a roof ridge or eave, a wall foot) gives
+    a plane tilted between them. For every sample rougher than ``rules.refine_trigger``, two
+    neighbourhoods shifted by ``rules.shift_m`` along the horizontal direction of its normal's
+    tilt (one toward the edge, one away from it) are fitted too. A shifted fit replaces the
+    centred one when (a) it is planar (variation <= ``refine_accept`` and <= a third of the
+    centred one) and (b) its plane, drawn through the sample, meets the DSM at the shifted
+    position within ``refine_tolerance_m`` — the shifted neighbourhood lies on the sample's own
+    surface, not on the other side of the edge. Of two such fits the flatter wins. Smooth
+    curved surfaces (crowns, bumpy terrain) rarely pass (a), so their normals are kept.
+
+    Parameters
+    ----------
+    index : NeighbourIndex of the cloud; dsm_grid, dsm_transform : the DSM
+    positions : (N, 3) sample positions (the cloud's frame)
+    normals0 : (N, 3), variation0 : (N,) the centred estimate
+    rules : GeometryRules
+
+    Returns
+    -------
+    normals (N, 3) float64, variation (N,) float64, refined (N,) bool
+    """
+    n = np.asarray(normals0, dtype=np.float64).copy()
+    sv = np.asarray(variation0, dtype=np.float64).copy()
+    refined = np.zeros(n.shape[0], dtype=bool)
+    tilt = np.hypot(n[:, 0], n[:, 1])
+    todo = np.nonzero(np.isfinite(sv) & (sv > rules.refine_trigger) & (tilt > 1e-6))[0]
+    if todo.size == 0:
+        return n, sv, refined
+    direction = n[todo, :2] / tilt[todo, None]
+    pos = np.asarray(positions, dtype=np.float64)[todo]
+    offsets = np.concatenate([direction, -direction]) * rules.shift_m  # (2m, 2)
+    xy = np.concatenate([pos[:, :2], pos[:, :2]]) + offsets
+    z = dsm.sample_heights(dsm_grid, xy, dsm_transform)
+    cand, cand_sv = normals.estimate_normals(index, np.column_stack([xy, z]), k=rules.knn,
+                                             return_quality=True)
+    cand = cand.astype(np.float64)
+    cand_sv = cand_sv.astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # height of the candidate's plane through the sample, at the shifted position
+        z_plane = np.concatenate([pos[:, 2], pos[:, 2]]) - (
+            cand[:, 0] * offsets[:, 0] + cand[:, 1] * offsets[:, 1]) / cand[:, 2]
+    sv_c = np.concatenate([sv[todo], sv[todo]])
+    ok = (np.isfinite(z) & (np.abs(z - z_plane) <= rules.refine_tolerance_m)
+          & (cand_sv <= rules.refine_accept) & (cand_sv <= rules.refine_ratio * sv_c))
+    m = todo.size
+    score = np.where(ok, cand_sv, np.inf).reshape(2, m)
+    pick = np.argmin(score, axis=0)
+    best = score[pick, np.arange(m)]
+    use = np.isfinite(best)
+    rows = pick[use] * m + np.nonzero(use)[0]
+    n[todo[use]] = cand[rows]
+    sv[todo[use]] = cand_sv[rows]
+    refined[todo[use]] = True
+    return n, sv, refined
+
+
+def shadow_raster(dsm_grid, dsm_transform, sun_vector, margin_m: float = 0.0, *,
+                  block_cells: int = 65536, poll=None) -> np.ndarray:
+    """Cast shadow of every DSM cell centre (:func:`.shadows.cast_shadow_mask`), dilated.
+
+    Each cell centre at its own DSM height is ray-marched toward the sun; cells within
+    ``margin_m`` (a disc) of a shadowed cell are marked shadowed too (see
+    :attr:`PipelineOptions.shadow_margin_m`). Computed once per flight for all its swaths, so
+    a sample's shadow does not depend on the chunking or on which swaths are run.
+
+    Returns
+    -------
+    (rows, cols) bool, True = shadowed. NaN cells are never shadowed.
+    """
+    rows, cols = dsm_grid.shape
+    out = np.zeros(rows * cols, dtype=bool)
+    flat = np.asarray(dsm_grid, dtype=np.float64).ravel()
+    for start in range(0, flat.size, block_cells):
+        stop = min(start + block_cells, flat.size)
+        k = np.arange(start, stop)
+        x, y = dsm_transform.pixel_to_map(k % cols + 0.5, k // cols + 0.5)
+        pos = np.column_stack([x, y, flat[start:stop]])
+        out[start:stop] = shadows.cast_shadow_mask(dsm_grid, dsm_transform, sun_vector, pos)
+        if poll is not None:
+            poll(stop / flat.size)
+    out = out.reshape(rows, cols)
+    cell = float(min(dsm_transform.pixel_size_m))
+    r = float(margin_m) / cell
+    if r >= 1.0 and out.any():
+        half = int(math.floor(r))
+        yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+        out = ndimage.binary_dilation(out, structure=(xx * xx + yy * yy) <= r * r + 1e-9)
+    return out
+
+
+def _cell_of(dsm_transform, shape, x, y):
+    col, row = dsm_transform.map_to_pixel(x, y)
+    r = np.clip(np.floor(row).astype(np.int64), 0, shape[0] - 1)
+    c = np.clip(np.floor(col).astype(np.int64), 0, shape[1] - 1)
+    return r, c
+
+
+def height_step_raster(dsm_grid, step_m: float) -> np.ndarray:
+    """True where the 3 x 3 DSM cells around a cell span more than ``step_m`` in height.
+
+    A swath pixel next to a wall can take the other surface's height from the DSM (a "max"
+    cell holding one roof point), and its normal from the roof; the pixels of such a cell and
+    of its eight neighbours are not trusted (``height_step``).
+    """
+    grid = np.where(np.isfinite(dsm_grid), dsm_grid, np.nan).astype(np.float64)
+    hi = ndimage.maximum_filter(np.where(np.isnan(grid), -np.inf, grid), size=3, mode="nearest")
+    lo = ndimage.minimum_filter(np.where(np.isnan(grid), np.inf, grid), size=3, mode="nearest")
+    with np.errstate(invalid="ignore"):
+        return (hi - lo) > float(step_m)
+
+
+# --------------------------------------------------------------------------------------------
+# On-the-fly reductions (memory does not grow with the swath length)
+
+
+class AngleHistogram:
+    """Angle errors reduced to a histogram of ``bin_deg`` bins over 0-180 deg.
+
+    :meth:`summary` gives :func:`.validation.summary_deg`'s keys; the median and the 95th
+    percentile (numpy's linear rule on the ranks) are exact to within one bin (1e-3 deg), and
+    ``count`` exactly. 180,001 int64 bins (1.4 MB) replace 4 bytes per sample.
+    """
+
+    def __init__(self, bin_deg: float = 1e-3):
+        self.bin_deg = float(bin_deg)
+        self.counts = np.zeros(int(round(180.0 / self.bin_deg)) + 1, dtype=np.int64)
+
+    def add(self, errors_deg) -> None:
+        e = np.asarray(errors_deg, dtype=np.float64).ravel()
+        e = e[np.isfinite(e)]
+        if e.size:
+            k = np.clip((e / self.bin_deg).astype(np.int64), 0, self.counts.size - 1)
+            self.counts += np.bincount(k, minlength=self.counts.size)
+
+    def merge(self, other: "AngleHistogram") -> None:
+        self.counts += other.counts
+
+    def quantile(self, q: float) -> float:
+        n = int(self.counts.sum())
+        if n == 0:
+            return float("nan")
+        rank = q * (n - 1)
+        cum = np.cumsum(self.counts)
+
+        def value(r):  # the r-th smallest value (0-based), placed evenly inside its bin
+            b = int(np.searchsorted(cum, r, side="right"))
+            before = cum[b - 1] if b else 0
+            return (b + (r - before + 0.5) / self.counts[b]) * self.bin_deg
+
+        lo = math.floor(rank)
+        hi = min(lo + 1, n - 1)
+        return float(value(lo) + (rank - lo) * (value(hi) - value(lo)))
+
+    def summary(self) -> dict:
+        n = int(self.counts.sum())
+        return {"median_deg": self.quantile(0.5), "p95_deg": self.quantile(0.95), "count": n}
+
+
+class ForecastReducer:
+    """Keeps the few samples that decide Table 4, so the forecast needs no per-sample lists.
+
+    :func:`.forecast.forecast_occupation` reports which cells (BRDF cells and normal cells)
+    the samples occupy under each planned sun. A sample matters only if it is the first to
+    occupy some (flight, cell): this reducer bins every chunk exactly as the forecast does and
+    keeps those samples, at most ``2 x flights x cells`` per material (8,192 for the default
+    grid), so running the forecast on the kept samples gives the same occupation tables as on
+    all of them. The float32 normals and views are what the forecast receives in either case.
+    """
+
+    def __init__(self, grid: binning.BinGrid, plan, max_incidence_deg=forecast.MAX_INCIDENCE_DEG):
+        self.grid = grid
+        suns = [np.asarray(p.sun_vector if hasattr(p, "sun_vector") else p, dtype=np.float64)
+                .reshape(3) for p in plan]
+        self.suns = [s / np.linalg.norm(s) for s in suns]
+        self.min_cos_i = np.cos(np.radians(max_incidence_deg))
+        self.occupied = np.zeros((len(self.suns), grid.n_cells), dtype=bool)
+        self.normal_occupied = np.zeros_like(self.occupied)
+        self.kept_normals: list = []
+        self.kept_views: list = []
+
+    def add(self, normals32: np.ndarray, views32: np.ndarray) -> None:
+        n = np.asarray(normals32, dtype=np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nc = n / np.linalg.norm(n, axis=1, keepdims=True)
+        wc = np.asarray(views32, dtype=np.float64)
+        facing = (np.einsum("ij,ij->i", nc, wc) > 0) & np.isfinite(nc).all(axis=1)
+        theta_n, phi_n = statistics.normal_angles(nc)
+        keep = np.zeros(n.shape[0], dtype=bool)
+        for f, s in enumerate(self.suns):
+            idx = np.nonzero(facing & (nc @ s >= self.min_cos_i))[0]
+            if idx.size == 0:
+                continue
+            theta_i, theta_o, phi_o = frames.local_angles(s, wc[idx], nc[idx])
+            for occ, cells in ((self.occupied[f], self.grid.cell_index(theta_i, theta_o, phi_o)),
+                               (self.normal_occupied[f],
+                                self.grid.cell_index(theta_i, theta_n[idx], phi_n[idx]))):
+                inside = cells >= 0
+                c, who = cells[inside], idx[inside]
+                new = ~occ[c]
+                first_cells, first = np.unique(c[new], return_index=True)
+                keep[who[new][first]] = True
+                occ[first_cells] = True
+        if keep.any():
+            self.kept_normals.append(np.asarray(normals32)[keep])
+            self.kept_views.append(np.asarray(views32)[keep])
+
+    def samples(self) -> tuple[np.ndarray, np.ndarray]:
+        if not self.kept_normals:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
+        return np.concatenate(self.kept_normals), np.concatenate(self.kept_views)
 
 
 # --------------------------------------------------------------------------------------------
@@ -97,14 +424,14 @@ class _MaterialState:
     acc: binning.BrdfAccumulator
     store: binning.SampleStore
     normal_counts: np.ndarray
+    forecast: ForecastReducer | None = None
     segmented: int = 0
+    refined: int = 0
     discarded: dict = field(default_factory=lambda: {r: 0 for r in DISCARD_REASONS})
-    normals: list = field(default_factory=list)  # float32 (n, 3) world normals, for Table 4
-    views: list = field(default_factory=list)  # float32 (n, 3) world w_o, for Table 4
     truth_acc: binning.BrdfAccumulator | None = None  # true BRDF of the validated samples
     pair_acc: binning.BrdfAccumulator | None = None  # measured BRDF of the same samples
-    normal_err_planar: list = field(default_factory=list)
-    normal_err_all: list = field(default_factory=list)
+    normal_err_planar: AngleHistogram | None = None
+    normal_err_all: AngleHistogram | None = None
 
     @property
     def used(self) -> int:
@@ -187,14 +514,39 @@ class _Truth:
                   for s in doc.get("swaths", [])}
         return cls(models=models, swaths=swaths)
 
-    def rasters(self, swath_name: str):
+    def open_swath(self, swath_name: str, shape) -> "_TruthSwath | None":
         entry = self.swaths.get(swath_name)
         if entry is None:
             return None
-        labels = open_cube(entry["labels"]).read_all()[..., 0]
-        n_true = open_cube(entry["normals"]).read_all()
-        geom = open_cube(entry["geometry"]).read_all()
-        return np.nan_to_num(labels).astype(np.int64), n_true, geom
+        cubes = {k: open_cube(entry[k]) for k in ("labels", "normals", "geometry")}
+        for k, c in cubes.items():
+            if (c.lines, c.samples) != tuple(shape):
+                raise InputError(c.path, f"truth raster is {c.lines} x {c.samples}, the swath "
+                                         f"{shape[0]} x {shape[1]}")
+        return _TruthSwath(cubes["labels"], cubes["normals"], cubes["geometry"])
+
+
+@dataclass
+class _TruthSwath:
+    """The truth rasters of one swath, read chunk by chunk like the swath."""
+
+    labels: object
+    normals: object
+    geometry: object
+
+    def rows(self, row0: int, row1: int, half: int):
+        """Labels (int64), true normals, geometry and the planar mask of rows row0:row1."""
+        lines = self.labels.lines
+        labels = np.nan_to_num(self.labels.read_rows(row0, row1)[..., 0]).astype(np.int64)
+        geom = self.geometry.read_rows(row0, row1)
+        h0, h1 = max(0, row0 - half), min(lines, row1 + half)
+        n_win = self.normals.read_rows(h0, h1)
+        # Edge rows are replicated only at the ends of the raster, so the mask of a row does
+        # not depend on the chunking.
+        n_win = np.pad(n_win, ((half - (row0 - h0), half - (h1 - row1)), (0, 0), (0, 0)),
+                       mode="edge")
+        planar = _planar_mask(n_win, half)[half:half + (row1 - row0)]
+        return labels, n_win[half:half + (row1 - row0)], geom, planar
 
 
 def _planar_mask(n_true: np.ndarray, half: int, tol_deg: float = 0.5) -> np.ndarray:
@@ -222,7 +574,7 @@ def _local_vectors(theta_i_deg, theta_o_deg, phi_o_deg):
 
 
 # --------------------------------------------------------------------------------------------
-# The run
+# Checks and the segmentation stage (also used by the Blender operators)
 
 
 def _sun_angles(flight, survey_path) -> tuple[float, float]:
@@ -309,9 +661,14 @@ def segment_survey(survey: Survey | str | Path, *, progress: ProgressFn | None =
     return out
 
 
+# --------------------------------------------------------------------------------------------
+# The run
+
+
 def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
                progress: ProgressFn | None = None, cancel: Callable[[], bool] | None = None,
-               options: PipelineOptions = PipelineOptions(), log=None) -> dict:
+               options: PipelineOptions = PipelineOptions(), log=None,
+               accumulators_out=None) -> dict:
     """Run the whole pipeline on a survey and write its results folder atomically.
 
     Parameters
@@ -325,6 +682,12 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
     cancel : callable() -> bool, optional
         Polled between chunks; True aborts with :class:`Cancelled` and writes nothing.
     options : PipelineOptions
+    log : callable(str), optional
+        Receives a line per stage.
+    accumulators_out : path, optional
+        Also save each material's :class:`.binning.BrdfAccumulator` (float64 sums) as
+        ``<slug>.npz`` in this folder (created), for merging runs of single swaths
+        (:meth:`.binning.BrdfAccumulator.combine_files`). Not part of the results layout.
 
     Returns
     -------
@@ -346,10 +709,15 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
     writer.open()
     scratch = Path(tempfile.mkdtemp(prefix=".spectral-brdf-samples-", dir=writer.path.parent))
     try:
-        summary = _run(survey, writer, scratch, options, report, say)
+        summary, states = _run(survey, writer, scratch, options, report, say)
         summary["timing_s"] = round(time.perf_counter() - t_start, 3)
         writer.write_summary(summary)
         writer.write_report(report_markdown(summary))
+        if accumulators_out is not None:
+            folder = Path(accumulators_out)
+            folder.mkdir(parents=True, exist_ok=True)
+            for st in states:
+                st.acc.save_npz(folder / f"{st.slug}.npz")
         writer.commit()
     except BaseException:
         writer.abort()
@@ -359,115 +727,152 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
     return summary
 
 
+@dataclass
+class _SwathJob:
+    swath: object
+    flight: object
+    cube: object
+    band_idx: np.ndarray
+    wavelengths_nm: np.ndarray
+    fwhm_nm: np.ndarray | None
+    trajectory: np.ndarray | None = None
+
+
+def _preflight(survey: Survey, cubes: dict, cloud_bounds_world) -> tuple[list, list]:
+    """Every check that needs the data opened, before any heavy work (docs/PIPELINE.md)."""
+    suns = [_sun_angles(f, survey.path) for f in survey.flights]
+    jobs = []
+    first_wl = None
+    for flight in survey.flights:
+        for swath in flight.swaths:
+            cube = cubes[swath.name]
+            _check_cube(swath, cube)
+            band_idx, wl, fwhm = swath_bands(survey, swath, cube)
+            if first_wl is None:
+                first_wl = wl
+            elif wl.shape != first_wl.shape or not np.allclose(wl, first_wl, atol=0.5):
+                raise InputError(cube.path, "its bands differ from the first swath's; all swaths "
+                                 "of a survey must share the sensor's bands")
+            # A swath that misses the cloud is a user error; a partial overlap is normal (the
+            # samples outside are discarded as "no_point_cloud").
+            dsm.check_footprint_overlap(cube.path, cube.transform, (cube.lines, cube.samples),
+                                        cloud_bounds_world, min_fraction=0.05)
+            job = _SwathJob(swath, flight, cube, band_idx, wl, fwhm)
+            if hasattr(swath.sensor, "path"):
+                job.trajectory = sensor.read_trajectory_csv(swath.sensor.path, n_rows=cube.lines)
+            jobs.append(job)
+    return suns, jobs
+
+
 def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOptions, report,
-         say) -> dict:
+         say) -> tuple[dict, list]:
     brdf = survey.brdf
     report(0.0, "reading the point cloud")
     cloud = read_point_cloud(survey.point_cloud.path, origin="auto")
     origin = np.asarray(cloud.origin, dtype=np.float64)
     if cloud.count < brdf.knn:
         raise InputError(cloud.path, f"has {cloud.count} points, fewer than knn = {brdf.knn}")
-    report(0.02, "indexing the point cloud")
-    index = normals.build_neighbour_index(cloud.xyz)
     cloud_lo, cloud_hi = cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
-
     cubes = {s.name: open_cube(s.path) for s in survey.swaths}
-    for s in survey.swaths:
-        _check_cube(s, cubes[s.name])
-    first = cubes[survey.swaths[0].name]
-    gsd = min(abs(v) for v in first.transform.pixel_size_m)
-    spacing = math.sqrt(max((cloud_hi[0] - cloud_lo[0]) * (cloud_hi[1] - cloud_lo[1]), 1e-6)
-                        / cloud.count)
-    cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
-    report(0.04, "building the surface model")
-    dsm_grid, dsm_transform = dsm.rasterize_dsm(cloud.xyz, cell)
-
+    suns, jobs = _preflight(survey, cubes, (cloud_lo[0] + origin[0], cloud_lo[1] + origin[1],
+                                            cloud_hi[0] + origin[0], cloud_hi[1] + origin[1]))
     sources = _reference_sources(survey, cubes)
     truth = _Truth.load(survey.truth.path) if survey.truth is not None else None
-
     grid = binning.BinGrid(tuple(brdf.theta_i_edges_deg), brdf.theta_o_bins, brdf.phi_o_bins)
-    cos_grazing = math.cos(math.radians(opt.grazing_limit_deg))
-    states: list[_MaterialState] | None = None
-    wavelengths_used = None
-    seg_true, seg_pred = [], []
-    flights_out = []
-    swaths_out = []
-    n_total_rows = sum(c.lines for c in cubes.values())
-    rows_done = 0
+    wavelengths_used = jobs[0].wavelengths_nm
 
-    for flight in survey.flights:
-        el, az = _sun_angles(flight, survey.path)
+    report(0.01, "indexing the point cloud")
+    index = normals.build_neighbour_index(cloud.xyz)
+    gsd = min(abs(v) for v in jobs[0].cube.transform.pixel_size_m)
+    area = max((cloud_hi[0] - cloud_lo[0]) * (cloud_hi[1] - cloud_lo[1]), 1e-6)
+    spacing = math.sqrt(area / cloud.count)
+    cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
+    report(0.02, "building the surface model")
+    dsm_grid, dsm_transform = dsm.rasterize_dsm(cloud.xyz, cell)
+    rules = geometry_rules(index, cloud.count, area, brdf.knn, opt)
+    step_grid = None if opt.height_step_m is None else height_step_raster(dsm_grid,
+                                                                         opt.height_step_m)
+    say(f"point cloud: {cloud.count} points, DSM {dsm_grid.shape[0]} x {dsm_grid.shape[1]} "
+        f"cells of {cell:g} m, kNN radius {rules.knn_radius_m:.3f} m, surface variation floor "
+        f"{rules.variation_floor:.2e}")
+
+    plan = forecast.plan_flights_for_sun(survey.flights[0].sun,
+                                         n_flights=max(opt.forecast_flights))
+    states = _new_states(survey, grid, wavelengths_used.size, scratch, truth is not None, plan)
+    n_classes = len(survey.materials) + 1
+    confusion = np.zeros((n_classes, n_classes), dtype=np.int64)
+    cos_grazing = math.cos(math.radians(opt.grazing_limit_deg))
+    flights_out, swaths_out = [], []
+    n_total_rows = sum(j.cube.lines for j in jobs)
+    rows_done = 0
+    shadow_cache: dict = {}
+
+    for job in jobs:
+        swath, flight, cube = job.swath, job.flight, job.cube
+        el, az = suns[survey.flights.index(flight)]
         w_i = solar.sun_vector(el, az)
         cos_sun = float(w_i[2])
-        flights_out.append({"name": flight.name, "sun_elevation_deg": el, "sun_azimuth_deg": az,
-                            "sun_vector_enu": [float(v) for v in w_i]})
-        for swath in flight.swaths:
-            cube = cubes[swath.name]
-            where = f"{survey.path}: swath '{swath.name}'"
-            base = rows_done / n_total_rows
-            share = cube.lines / n_total_rows
-            report(0.05 + 0.8 * base, f"{swath.name}: segmenting")
-            seg, band_idx, wl = segment_swath(
-                survey, swath, cube, sources, rows_per_chunk=opt.rows_per_chunk,
-                progress=lambda r, n: report(0.05 + 0.8 * (base + 0.3 * share * r / n),
-                                             f"{swath.name}: segmenting"))
-            if wavelengths_used is None:
-                wavelengths_used = wl
-                states = _new_states(survey, grid, wl.size, scratch, truth is not None)
-            elif wl.shape != wavelengths_used.shape or not np.allclose(wl, wavelengths_used, atol=0.5):
-                raise InputError(cube.path, "its bands differ from the first swath's; all swaths "
-                                 "of a survey must share the sensor's bands")
-            # A swath that misses the cloud is a user error; a partial overlap is normal (the
-            # samples outside are discarded as "no_point_cloud").
-            dsm.check_footprint_overlap(cube.path, cube.transform, (cube.lines, cube.samples),
-                                        (cloud_lo[0] + origin[0], cloud_lo[1] + origin[1],
-                                         cloud_hi[0] + origin[0], cloud_hi[1] + origin[1]),
-                                        min_fraction=0.05)
-            writer.write_label_raster(swath.name, seg.labels, transform=cube.transform,
-                                      class_names=[m.name for m in survey.materials],
-                                      class_colors=[m.display_color for m in survey.materials]
-                                      if all(m.display_color for m in survey.materials) else None)
-            for st, c in zip(states, seg.counts):
-                st.segmented += int(c)
-
-            truth_r = truth.rasters(swath.name) if truth is not None else None
-            planar = None
-            if truth_r is not None:
-                t_labels, t_normals, t_geom = truth_r
-                sunlit = t_geom[..., 5] > 0.5
-                seg_true.append(t_labels[sunlit])
-                seg_pred.append(seg.labels[sunlit].astype(np.int64))
-                planar = _planar_mask(t_normals, opt.planar_window_px)
-
-            sensor_spec = swath.sensor
-            trajectory = None
-            if hasattr(sensor_spec, "path"):
-                trajectory = sensor.read_trajectory_csv(sensor_spec.path, n_rows=cube.lines) - origin
-
-            for row0, block in cube.iter_row_chunks(opt.rows_per_chunk, bands=band_idx):
-                rows = block.shape[0]
-                lab = seg.labels[row0:row0 + rows]
-                rr, cc = np.nonzero(lab)
-                if rr.size:
-                    _process_chunk(
-                        states, rr, cc, row0, lab[rr, cc].astype(np.int64), block[rr, cc], cube,
-                        origin, index, dsm_grid, dsm_transform, w_i, cos_sun, cos_grazing,
-                        sensor_spec, trajectory, grid, brdf.knn, truth, truth_r, planar,
-                        band_idx, where)
-                report(0.05 + 0.8 * (base + share * (0.3 + 0.7 * (row0 + rows) / cube.lines)),
-                       f"{swath.name}: BRDF samples")
-            rows_done += cube.lines
-            swaths_out.append({"name": swath.name, "flight": flight.name, "lines": cube.lines,
-                               "samples": cube.samples, "bands_used": int(band_idx.size),
-                               "masked_pixels": int(seg.n_masked),
-                               "unlabelled_pixels": int(seg.n_unlabelled),
-                               "segmented": [int(c) for c in seg.counts]})
+        if flight.name not in shadow_cache:
+            flights_out.append({"name": flight.name, "sun_elevation_deg": el,
+                                "sun_azimuth_deg": az, "sun_vector_enu": [float(v) for v in w_i]})
+            base0 = rows_done / n_total_rows
+            shadow_cache[flight.name] = shadow_raster(
+                dsm_grid, dsm_transform, w_i, opt.shadow_margin_m,
+                poll=lambda f: report(0.03 + 0.8 * base0, f"{flight.name}: casting shadows "
+                                                          f"({100 * f:.0f} %)"))
+        shadow_grid = shadow_cache[flight.name]
+        where = f"{survey.path}: swath '{swath.name}'"
+        base = rows_done / n_total_rows
+        share = cube.lines / n_total_rows
+        report(0.05 + 0.8 * base, f"{swath.name}: segmenting")
+        seg, _, _ = segment_swath(
+            survey, swath, cube, sources, rows_per_chunk=opt.rows_per_chunk,
+            progress=lambda r, n: report(0.05 + 0.8 * (base + 0.3 * share * r / n),
+                                         f"{swath.name}: segmenting"))
+        writer.write_label_raster(swath.name, seg.labels, transform=cube.transform,
+                                  class_names=[m.name for m in survey.materials],
+                                  class_colors=[m.display_color for m in survey.materials]
+                                  if all(m.display_color for m in survey.materials) else None)
+        for st, c in zip(states, seg.counts):
+            st.segmented += int(c)
+        truth_sw = truth.open_swath(swath.name, (cube.lines, cube.samples)) \
+            if truth is not None else None
+        ctx = _ChunkContext(
+            cube=cube, origin=origin, index=index, dsm_grid=dsm_grid, dsm_transform=dsm_transform,
+            shadow_grid=shadow_grid, step_grid=step_grid, rules=rules, options=opt, w_i=w_i, cos_sun=cos_sun,
+            cos_grazing=cos_grazing, sensor_spec=swath.sensor,
+            trajectory=None if job.trajectory is None else job.trajectory - origin,
+            grid=grid, truth=truth, band_idx=job.band_idx, where=where)
+        for row0, block in cube.iter_row_chunks(opt.rows_per_chunk, bands=job.band_idx):
+            rows = block.shape[0]
+            lab = seg.labels[row0:row0 + rows]
+            truth_rows = None
+            if truth_sw is not None:
+                truth_rows = truth_sw.rows(row0, row0 + rows, opt.planar_window_px)
+                t_labels, geom = truth_rows[0], truth_rows[2]
+                sunlit = geom[..., 5] > 0.5
+                confusion += np.bincount(
+                    t_labels[sunlit] * n_classes + lab[sunlit].astype(np.int64),
+                    minlength=n_classes * n_classes).reshape(n_classes, n_classes)
+            rr, cc = np.nonzero(lab)
+            if rr.size:
+                _process_chunk(ctx, states, rr, cc, row0, lab[rr, cc].astype(np.int64),
+                               block[rr, cc], truth_rows)
+            report(0.05 + 0.8 * (base + share * (0.3 + 0.7 * (row0 + rows) / cube.lines)),
+                   f"{swath.name}: BRDF samples")
+        rows_done += cube.lines
+        swaths_out.append({"name": swath.name, "flight": flight.name, "lines": cube.lines,
+                           "samples": cube.samples, "bands_used": int(job.band_idx.size),
+                           "masked_pixels": int(seg.n_masked),
+                           "unlabelled_pixels": int(seg.n_unlabelled),
+                           "segmented": [int(c) for c in seg.counts]})
+        del seg
 
     report(0.86, "statistics")
     materials_out = []
     for st in states:
         materials_out.append(_finish_material(st, survey, grid, wavelengths_used, writer, opt,
-                                              flights=survey.flights, truth=truth))
+                                              plan=plan, truth=truth))
         report(0.86 + 0.12 * len(materials_out) / len(states), f"{st.name}: written")
 
     summary = {
@@ -479,13 +884,16 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                   "report_band_nm": float(brdf.report_band_nm)},
         "point_cloud": {"path": str(cloud.path), "points": int(cloud.count),
                         "origin": [float(v) for v in origin], "dsm_cell_m": cell},
+        "geometry": {**rules.to_dict(), "shadow_margin_m": float(opt.shadow_margin_m),
+                     "height_step_m": opt.height_step_m, "refine_normals": bool(opt.refine_normals),
+                     "normals_refined": int(sum(st.refined for st in states))},
         "flights": flights_out,
         "swaths": swaths_out,
         "materials": materials_out,
     }
     if truth is not None:
-        summary["validation"] = _overall_validation(states, seg_true, seg_pred, survey, grid, brdf)
-    return summary
+        summary["validation"] = _overall_validation(states, confusion, survey, brdf)
+    return summary, states
 
 
 def _bad_bands(cube, survey_bad) -> np.ndarray | None:
@@ -499,7 +907,7 @@ def _bad_bands(cube, survey_bad) -> np.ndarray | None:
     return bad
 
 
-def _new_states(survey, grid, n_bands, scratch, with_truth) -> list[_MaterialState]:
+def _new_states(survey, grid, n_bands, scratch, with_truth, plan) -> list[_MaterialState]:
     out = []
     for m in survey.materials:
         out.append(_MaterialState(
@@ -507,19 +915,46 @@ def _new_states(survey, grid, n_bands, scratch, with_truth) -> list[_MaterialSta
             acc=binning.BrdfAccumulator(grid, n_bands),
             store=binning.SampleStore(scratch / m.slug, n_bands),
             normal_counts=np.zeros(grid.shape, dtype=np.int64),
+            forecast=ForecastReducer(grid, plan),
             truth_acc=binning.BrdfAccumulator(grid, n_bands) if with_truth else None,
-            pair_acc=binning.BrdfAccumulator(grid, n_bands) if with_truth else None))
+            pair_acc=binning.BrdfAccumulator(grid, n_bands) if with_truth else None,
+            normal_err_planar=AngleHistogram() if with_truth else None,
+            normal_err_all=AngleHistogram() if with_truth else None))
     return out
 
 
-def _process_chunk(states, rr, cc, row0, labels, reflectance, cube, origin, index, dsm_grid,
-                   dsm_transform, w_i, cos_sun, cos_grazing, sensor_spec, trajectory, grid, knn,
-                   truth, truth_r, planar, band_idx, where) -> None:
+@dataclass(frozen=True, eq=False)
+class _ChunkContext:
+    """What every chunk of one swath needs (read-only)."""
+
+    cube: object
+    origin: np.ndarray
+    index: object
+    dsm_grid: np.ndarray
+    dsm_transform: object
+    shadow_grid: np.ndarray
+    step_grid: np.ndarray | None
+    rules: GeometryRules
+    options: PipelineOptions
+    w_i: np.ndarray
+    cos_sun: float
+    cos_grazing: float
+    sensor_spec: object
+    trajectory: np.ndarray | None
+    grid: binning.BinGrid
+    truth: _Truth | None
+    band_idx: np.ndarray
+    where: str
+
+
+def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance,
+                   truth_rows) -> None:
     """Geometry, validity, local angles, BRDF values and binning for one chunk's samples."""
+    opt, origin = ctx.options, ctx.origin
     rows_abs = rr + row0
-    x, y = cube.transform.pixel_to_map(cc + 0.5, rows_abs + 0.5)
+    x, y = ctx.cube.transform.pixel_to_map(cc + 0.5, rows_abs + 0.5)
     xy = np.column_stack([x - origin[0], y - origin[1]])
-    z = dsm.sample_heights(dsm_grid, xy, dsm_transform)
+    z = dsm.sample_heights(ctx.dsm_grid, xy, ctx.dsm_transform)
     pos = np.column_stack([xy, z])
     n_samples = rr.size
     reason = np.full(n_samples, -1, dtype=np.int64)  # -1 = used
@@ -528,32 +963,42 @@ def _process_chunk(states, rr, cc, row0, labels, reflectance, cube, origin, inde
         sel = (reason < 0) & mask
         reason[sel] = DISCARD_REASONS.index(name)
 
-    has_geom = np.isfinite(z)
-    mark(~has_geom, "no_point_cloud")
+    mark(~np.isfinite(z), "no_point_cloud")
+    sr, sc = _cell_of(ctx.dsm_transform, ctx.dsm_grid.shape, xy[:, 0], xy[:, 1])
+    mark(ctx.shadow_grid[sr, sc], "shadow")
+    if ctx.step_grid is not None:
+        mark(ctx.step_grid[sr, sc], "height_step")
     n = np.full((n_samples, 3), np.nan, dtype=np.float64)
-    if has_geom.any():
-        n[has_geom] = normals.estimate_normals(index, pos[has_geom], k=knn)
+    sv = np.full(n_samples, np.nan)
+    refined = np.zeros(n_samples, dtype=bool)
+    ok = np.nonzero(reason < 0)[0]
+    if ok.size:
+        n0, sv0 = normals.estimate_normals(ctx.index, pos[ok], k=ctx.rules.knn,
+                                           return_quality=True)
+        if opt.refine_normals:
+            n[ok], sv[ok], refined[ok] = refine_normals(ctx.index, ctx.dsm_grid,
+                                                        ctx.dsm_transform, pos[ok], n0, sv0,
+                                                        ctx.rules)
+        else:
+            n[ok], sv[ok] = n0, sv0
     mark(~np.isfinite(n).all(axis=1), "no_point_cloud")
-    ok = reason < 0
-    shadow = np.zeros(n_samples, dtype=bool)
-    if ok.any():
-        shadow[ok] = shadows.cast_shadow_mask(dsm_grid, dsm_transform, w_i, pos[ok])
-    mark(shadow, "shadow")
-    cos_i = n @ w_i
-    mark(~(cos_i >= cos_grazing), "grazing_sun")
+    mark(~(sv <= ctx.rules.rough_max), "rough_geometry")
+    cos_i = n @ ctx.w_i
+    mark(~(cos_i >= ctx.cos_grazing), "grazing_sun")
 
     w_o = np.full((n_samples, 3), np.nan)
     ok = reason < 0
     if ok.any():
-        if trajectory is not None:
-            w_o[ok] = sensor.view_vectors_trajectory(pos[ok], rows_abs[ok], trajectory,
-                                                     source=where, check=False)
+        if ctx.trajectory is not None:
+            w_o[ok] = sensor.view_vectors_trajectory(pos[ok], rows_abs[ok], ctx.trajectory,
+                                                     source=ctx.where, check=False)
         else:
-            start = np.asarray(sensor_spec.line_start_xy, float) - origin[:2]
-            end = np.asarray(sensor_spec.line_end_xy, float) - origin[:2]
+            spec = ctx.sensor_spec
+            start = np.asarray(spec.line_start_xy, float) - origin[:2]
+            end = np.asarray(spec.line_end_xy, float) - origin[:2]
             w_o[ok] = sensor.view_vectors_flight_line(pos[ok], start, end,
-                                                      sensor_spec.altitude_m - origin[2],
-                                                      source=where, check=False)
+                                                      spec.altitude_m - origin[2],
+                                                      source=ctx.where, check=False)
     cos_o = np.einsum("ij,ij->i", n, w_o)
     mark(~(cos_o > 0), "facing_away")
 
@@ -562,15 +1007,15 @@ def _process_chunk(states, rr, cc, row0, labels, reflectance, cube, origin, inde
     to = np.full(n_samples, np.nan)
     po = np.full(n_samples, np.nan)
     if ok.any():
-        ti[ok], to[ok], po[ok] = frames.local_angles(np.broadcast_to(w_i, (int(ok.sum()), 3)),
+        ti[ok], to[ok], po[ok] = frames.local_angles(np.broadcast_to(ctx.w_i, (int(ok.sum()), 3)),
                                                      w_o[ok], n[ok])
     cell = np.full(n_samples, -1, dtype=np.int64)
-    cell[ok] = grid.cell_index(ti[ok], to[ok], po[ok])
+    cell[ok] = ctx.grid.cell_index(ti[ok], to[ok], po[ok])
     mark(cell < 0, "outside_grid")
     f = np.full(reflectance.shape, np.nan, dtype=np.float32)
     ok = reason < 0
     if ok.any():
-        f[ok] = radiometry.brdf_from_reflectance(reflectance[ok], cos_sun, cos_i[ok])
+        f[ok] = radiometry.brdf_from_reflectance(reflectance[ok], ctx.cos_sun, cos_i[ok])
     mark(~np.isfinite(f).all(axis=1), "nan")
     used = reason < 0
 
@@ -578,28 +1023,30 @@ def _process_chunk(states, rr, cc, row0, labels, reflectance, cube, origin, inde
         mine = labels == st.label
         if not mine.any():
             continue
+        counts = np.bincount(reason[mine] + 1, minlength=len(DISCARD_REASONS) + 1)
         for k, name in enumerate(DISCARD_REASONS):
-            st.discarded[name] += int(np.count_nonzero(mine & (reason == k)))
-        sel = mine & used
-        if not sel.any():
+            st.discarded[name] += int(counts[k + 1])
+        sel = np.nonzero(mine & used)[0]
+        if not sel.size:
             continue
+        st.refined += int(np.count_nonzero(refined[sel]))
         st.acc.add(cell[sel], f[sel])
         st.store.append(cell[sel], f[sel])
-        st.normal_counts += statistics.normal_counts(ti[sel], n[sel], grid)
-        st.normals.append(n[sel].astype(np.float32))
-        st.views.append(w_o[sel].astype(np.float32))
-        if truth_r is not None:
-            _truth_for_samples(st, truth, truth_r, planar, rows_abs[sel], cc[sel], n[sel],
-                               cell[sel], f[sel], band_idx)
+        st.normal_counts += statistics.normal_counts(ti[sel], n[sel], ctx.grid)
+        st.forecast.add(n[sel].astype(np.float32), w_o[sel].astype(np.float32))
+        if truth_rows is not None:
+            _truth_for_samples(st, ctx.truth, truth_rows, rr[sel], cc[sel], n[sel], cell[sel],
+                               f[sel], ctx.band_idx)
 
 
-def _truth_for_samples(st, truth, truth_r, planar, rows, cols, n_est, cell, f_meas,
+def _truth_for_samples(st, truth, truth_rows, rows, cols, n_est, cell, f_meas,
                        band_idx) -> None:
-    t_labels, t_normals, t_geom = truth_r
+    """``rows`` are relative to the chunk (the rows of ``truth_rows``)."""
+    t_labels, t_normals, t_geom, planar = truth_rows
     n_true = t_normals[rows, cols].astype(np.float64)
     err = validation.angle_errors_deg(n_est, n_true)
-    st.normal_err_all.append(err.astype(np.float32))
-    st.normal_err_planar.append(err[planar[rows, cols]].astype(np.float32))
+    st.normal_err_all.add(err)
+    st.normal_err_planar.add(err[planar[rows, cols]])
     # The true BRDF of each sample: the model of its *true* material at its true local
     # geometry (the generator's angles, computed from the analytic scene). Samples whose true
     # material is not a listed one have no truth and are left out of both accumulators, so the
@@ -619,7 +1066,7 @@ def _truth_for_samples(st, truth, truth_r, planar, rows, cols, n_est, cell, f_me
         st.pair_acc.add(cell[sel], f_meas[sel])
 
 
-def _finish_material(st: _MaterialState, survey, grid, wl, writer, opt, flights, truth) -> dict:
+def _finish_material(st: _MaterialState, survey, grid, wl, writer, opt, plan, truth) -> dict:
     brdf = survey.brdf
     st.store.flush()
     count = st.acc.count
@@ -637,60 +1084,53 @@ def _finish_material(st: _MaterialState, survey, grid, wl, writer, opt, flights,
                                      normal_cell_counts=st.normal_counts, samples=samples,
                                      min_samples=brdf.min_cell_samples)
     fc = None
-    if st.normals:
-        n_all = np.concatenate(st.normals)
-        wo_all = np.concatenate(st.views)
-        plan = forecast.plan_flights_for_sun(flights[0].sun, n_flights=max(opt.forecast_flights))
-        fc = forecast.forecast_occupation(n_all, wo_all, plan, grid,
+    if st.used:
+        n_kept, wo_kept = st.forecast.samples()
+        fc = forecast.forecast_occupation(n_kept, wo_kept, plan, grid,
                                           flight_counts=opt.forecast_flights)
     entry = {"id": st.label, "name": st.name, "slug": st.slug}
     entry.update(statistics.results_fields(ms, fc))
     entry.setdefault("forecast_coverage_pct", {str(c): None for c in opt.forecast_flights})
+    entry["samples_refined"] = int(st.refined)
     if fc is not None:
-        entry["forecast_flights"] = [f.to_dict() if hasattr(f, "to_dict") else f
-                                     for f in forecast.plan_flights_for_sun(
-                                         flights[0].sun, n_flights=max(opt.forecast_flights))]
+        entry["forecast_flights"] = [f.to_dict() if hasattr(f, "to_dict") else f for f in plan]
     if truth is not None:
         entry["validation"] = _material_validation(st, brdf)
     return entry
 
 
 def _material_validation(st: _MaterialState, brdf) -> dict:
-    out = {}
-    planar = np.concatenate(st.normal_err_planar) if st.normal_err_planar else np.zeros(0)
-    every = np.concatenate(st.normal_err_all) if st.normal_err_all else np.zeros(0)
-    out["normals"] = validation.summary_deg(planar)
-    out["normals"]["all_samples"] = validation.summary_deg(every)
-    if st.truth_acc is not None:
-        out["brdf"] = validation.brdf_errors(st.pair_acc.mean(), st.truth_acc.mean(),
-                                             st.truth_acc.count, min_samples=brdf.min_cell_samples)
+    out = {"normals": st.normal_err_planar.summary()}
+    out["normals"]["all_samples"] = st.normal_err_all.summary()
+    out["brdf"] = validation.brdf_errors(st.pair_acc.mean(), st.truth_acc.mean(),
+                                         st.truth_acc.count, min_samples=brdf.min_cell_samples)
     return out
 
 
-def _overall_validation(states, seg_true, seg_pred, survey, grid, brdf) -> dict:
-    t = np.concatenate(seg_true) if seg_true else np.zeros(0, np.int64)
-    p = np.concatenate(seg_pred) if seg_pred else np.zeros(0, np.int64)
+def _overall_validation(states, confusion, survey, brdf) -> dict:
     labels = list(range(len(survey.materials) + 1))
-    seg = validation.segmentation_scores(t, p, labels=labels)
-    per_class = seg.get("per_class", {})
-    planar = [e for st in states for e in st.normal_err_planar]
-    every = [e for st in states for e in st.normal_err_all]
-    normals_v = validation.summary_deg(np.concatenate(planar) if planar else np.zeros(0))
-    normals_v["all_samples"] = validation.summary_deg(np.concatenate(every) if every else np.zeros(0))
-    means, truths, counts = [], [], []
+    if confusion.sum():
+        seg = validation.scores_from_confusion(confusion, labels)
+    else:
+        seg = {"overall_accuracy": float("nan"), "kappa": float("nan"), "per_class": {}}
+    planar, every = AngleHistogram(), AngleHistogram()
     for st in states:
-        if st.truth_acc is None:
-            continue
-        means.append(st.pair_acc.mean())
-        truths.append(st.truth_acc.mean())
-        counts.append(st.truth_acc.count)
+        planar.merge(st.normal_err_planar)
+        every.merge(st.normal_err_all)
+    normals_v = planar.summary()
+    normals_v["all_samples"] = every.summary()
+    means = [st.pair_acc.mean() for st in states]
+    truths = [st.truth_acc.mean() for st in states]
+    counts = [st.truth_acc.count for st in states]
     brdf_v = validation.brdf_errors(np.concatenate([m.reshape(-1, m.shape[-1]) for m in means]),
                                     np.concatenate([m.reshape(-1, m.shape[-1]) for m in truths]),
                                     np.concatenate([c.reshape(-1) for c in counts]),
-                                    min_samples=brdf.min_cell_samples) if means else None
+                                    min_samples=brdf.min_cell_samples)
+    brdf_v["min_samples"] = int(brdf.min_cell_samples)
     return {"segmentation": {"overall_accuracy": seg["overall_accuracy"], "kappa": seg["kappa"],
-                             "mask": "truth sunlit pixels", "pixels": int(t.size),
-                             "per_class": per_class},
+                             "mask": "truth sunlit pixels", "pixels": int(confusion.sum()),
+                             "per_class": seg.get("per_class", {}),
+                             "confusion": confusion.tolist()},
             "normals": normals_v, "brdf": brdf_v}
 
 
@@ -702,10 +1142,50 @@ def print_tables(summary: dict, stream=None) -> None:
     """Print Tables 1-5 and the validation (the command line's view of the summary)."""
     stream = stream or sys.stdout
     print(report_markdown(summary), file=stream)
+    if summary.get("validation"):
+        print(validation_text(summary), file=stream)
+
+
+def _pct(v) -> str:
+    return "n/a" if v is None or not np.isfinite(v) else f"{100.0 * v:.2f} %"
+
+
+def _deg(v) -> str:
+    return "n/a" if v is None or not np.isfinite(v) else f"{v:.2f} deg"
+
+
+def validation_text(summary: dict) -> str:
+    """The validation against the ground truth as plain text (overall, then per material)."""
+    v = summary.get("validation") or {}
+    seg, nor, brdf = v.get("segmentation") or {}, v.get("normals") or {}, v.get("brdf") or {}
+    acc, kappa = seg.get("overall_accuracy"), seg.get("kappa")
+    lines = ["Validation against the ground truth",
+             f"  segmentation: overall accuracy "
+             f"{'n/a' if acc is None else f'{acc:.5f}'}, kappa "
+             f"{'n/a' if kappa is None else f'{kappa:.4f}'} over {seg.get('pixels', 0):,} "
+             "truly sunlit pixels",
+             f"  normals on planar facets: median {_deg(nor.get('median_deg'))}, p95 "
+             f"{_deg(nor.get('p95_deg'))} ({nor.get('count', 0):,} samples); all samples: "
+             f"median {_deg((nor.get('all_samples') or {}).get('median_deg'))}",
+             f"  BRDF cells (>= {brdf.get('min_samples', 10)} samples): median relative "
+             f"error {_pct(brdf.get('median_relative_error'))}, p95 "
+             f"{_pct(brdf.get('p95_relative_error'))} over {brdf.get('cells', 0):,} cells",
+             "  per material:        normals median / p95      BRDF median / p95        cells"]
+    per_class = seg.get("per_class") or {}
+    for m in summary.get("materials") or []:
+        mv = m.get("validation") or {}
+        mn, mb = mv.get("normals") or {}, mv.get("brdf") or {}
+        pc = per_class.get(str(m["id"])) or per_class.get(m["id"]) or {}
+        pa = pc.get("producer_accuracy")
+        lines.append(f"    {m['id']:>2} {m['name'][:18]:18s} {_deg(mn.get('median_deg')):>10} / "
+                     f"{_deg(mn.get('p95_deg')):>10}   {_pct(mb.get('median_relative_error')):>8}"
+                     f" / {_pct(mb.get('p95_relative_error')):>8}   {mb.get('cells', 0):>5}"
+                     f"   (producer's accuracy {'n/a' if pa is None else f'{pa:.4f}'})")
+    return "\n".join(lines)
 
 
 def run_survey_cli(survey_path, out, overwrite: bool = False) -> int:
-    """``spectral-brdf run``: run, print the tables, return the exit status."""
+    """``spectral-brdf run``: run, print the tables and the validation, return the status."""
     def progress(fraction, message, _last=[-1.0]):
         if fraction - _last[0] >= 0.1 or fraction >= 1.0:
             _last[0] = fraction

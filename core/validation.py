@@ -72,6 +72,34 @@ def segmentation_scores(true_labels, pred_labels, mask=None, labels=None) -> dic
     pi = order[np.searchsorted(sorted_classes, pred)]
     k = classes.size
     confusion = np.bincount(ti * k + pi, minlength=k * k).reshape(k, k).astype(np.int64)
+    return scores_from_confusion(confusion, classes)
+
+
+def scores_from_confusion(confusion, labels) -> dict:
+    """The scores of :func:`segmentation_scores` from a confusion matrix of counts.
+
+    For callers that accumulate the matrix chunk by chunk (the pipeline), so that the label
+    rasters are never held whole.
+
+    Parameters
+    ----------
+    confusion : (K, K) array_like of int
+        Truth on rows, prediction on columns, in the order of ``labels``.
+    labels : sequence of int (K,)
+        The class of each row/column.
+
+    Returns
+    -------
+    dict
+        As :func:`segmentation_scores`.
+    """
+    confusion = np.asarray(confusion, dtype=np.int64)
+    classes = np.asarray(labels)
+    k = classes.size
+    if confusion.shape != (k, k):
+        raise ValueError(f"confusion {confusion.shape} does not match {k} labels")
+    if confusion.sum() == 0:
+        raise ValueError("no pixels to score")
     overall, kappa = _kappa(confusion)
 
     rows, cols = confusion.sum(axis=1), confusion.sum(axis=0)

@@ -161,6 +161,8 @@ class SPECTRAL_BRDF_OT_load_demo(JobOperator, bpy.types.Operator):
     """
 
     bl_idname = "spectral_brdf.load_demo"
+    bl_description = ("Generate the synthetic ground-truth survey (or reuse it), import it and "
+                      "frame it in the viewport. Esc cancels the generation")
     bl_label = "Load Demo Survey"
     bl_options = {"REGISTER", "UNDO"}
     job_kind = "demo"

@@ -274,10 +274,17 @@ class _Built:
         self.collections = []
 
     def undo(self) -> None:
-        remove_objects([ob for ob in self.objects if ob.name in bpy.data.objects])
+        remove_objects([ob for ob in self.objects if _alive(ob, bpy.data.objects)])
         for c in self.collections:
-            if c.name in bpy.data.collections:
+            if _alive(c, bpy.data.collections):
                 bpy.data.collections.remove(c)
+
+
+def _alive(block, collection) -> bool:
+    try:
+        return collection.get(block.name) == block
+    except ReferenceError:  # already removed
+        return False
 
 
 def scene_origin(scene):
@@ -388,11 +395,16 @@ def _stats_far(stats: CloudStats) -> float:
     return float(max(np.abs(stats.lo).max(), np.abs(stats.hi).max()))
 
 
+def _deselect_all(context) -> None:
+    """Deselect the view layer's objects. Call it *before* removing any object: the view
+    layer's object list is synced lazily, and iterating it after a removal touches freed
+    objects (Blender 5.0 crashes)."""
+    for other in context.view_layer.objects:
+        other.select_set(False)
+
+
 def _make_active(context, ob) -> None:
     view_layer = context.view_layer
-    for other in view_layer.objects:  # lazily synced: removed objects show as None until then
-        if other is not None:
-            other.select_set(False)
     try:
         ob.select_set(True, view_layer=view_layer)
     except RuntimeError:  # its collection is excluded from the view layer: nothing to select
@@ -402,6 +414,14 @@ def _make_active(context, ob) -> None:
 
 def _target_collection(context):
     return context.view_layer.active_layer_collection.collection
+
+
+def _replacement_collection(context, old):
+    """Where a re-imported object goes: the collection of the object it replaces, else the
+    active collection."""
+    if old and old[0].users_collection:
+        return old[0].users_collection[0]
+    return _target_collection(context)
 
 
 def _cloud_height_m(scene, origin) -> float:
@@ -503,8 +523,9 @@ class SPECTRAL_BRDF_OT_import_point_cloud(_ImportOperator, bpy.types.Operator):
         except InputError as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
+        _deselect_all(context)
         old = tagged_objects("POINT_CLOUD", path)
-        collection = old[0].users_collection[0] if old and old[0].users_collection else _target_collection(context)
+        collection = _replacement_collection(context, old)
         remove_objects(old)
         built = _Built()
         try:
@@ -551,10 +572,11 @@ class SPECTRAL_BRDF_OT_import_swath(_ImportOperator, bpy.types.Operator):
         if origin is None:
             origin = np.array([*np.floor(data.corners_xy.min(axis=0)), 0.0])
         height = self.height_m if self.use_height else _cloud_height_m(scene, origin)
+        _deselect_all(context)
         old = tagged_objects("SWATH", path)
         height += SWATH_STACK_STEP_M * (len([o for o in scene.objects
                                              if o.spectral_brdf.kind == "SWATH"]) - len(old))
-        collection = old[0].users_collection[0] if old and old[0].users_collection else _target_collection(context)
+        collection = _replacement_collection(context, old)
         remove_objects(old)
         built = _Built()
         try:
@@ -597,6 +619,7 @@ class SPECTRAL_BRDF_OT_import_survey(_ImportOperator, bpy.types.Operator):
         origin = cloud.origin
         # Replace the previous import: its collection (objects the user added are kept) and the
         # objects made from the same files elsewhere.
+        _deselect_all(context)
         kept = []
         for old in survey_collections(survey.name):
             kept += [ob for ob in old.objects if ob.spectral_brdf.kind == "NONE"]

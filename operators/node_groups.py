@@ -4,8 +4,9 @@
 Every builder looks its datablock up by name and reuses it: a datablock built by the current
 version of this module (``spectral_brdf_version`` custom property) is returned as is (edits the
 user made to it are kept); one without the current stamp (older, or made by hand) is rebuilt
-*in place* (same datablock, same name), so re-importing never makes "Spectral BRDF Points.001". A datablock of the wrong type that happens to have the name is
-renamed out of the way (never deleted: it may be the user's).
+*in place* (same datablock, same name), so re-importing never makes "Spectral BRDF
+Points.001". A datablock of the wrong type that happens to have the name is renamed out of the
+way (never deleted: it may be the user's).
 """
 
 from __future__ import annotations

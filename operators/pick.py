@@ -1,11 +1,11 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Pick a material's reference spectrum by clicking a swath pixel in the 3D Viewport.
 
-A click casts a ray from the view through the mouse onto the scene; the first swath plane hit
+A click casts a ray from the view through the mouse onto the swath planes
 (``object.spectral_brdf.kind == "SWATH"``; anything else in front, such as point-cloud
-instances, is looked through) gives a scene location, which plus the scene's local origin is a
-map coordinate, which the swath's map transform (read from its cube's header) turns into a
-0-based raster row and column. The active material then references that pixel
+instances, is looked through). The first plane hit gives a scene location; plus the scene's
+local origin that is a map coordinate, which the swath's map transform (read from its cube's
+header) turns into a 0-based raster row and column. The active material then references that pixel
 (``reference_kind = "SWATH"``), and the report gives the row, column and the mean of the
 reference spectrum (the pixels within the material's radius).
 """
@@ -20,11 +20,6 @@ import numpy as np
 from mathutils import Vector
 
 from ..core.errors import InputError
-
-# Rays through point-cloud instances or other objects in front of a swath: at most this many
-# hits are looked through.
-_MAX_HITS = 64
-
 
 @dataclass(frozen=True)
 class Pick:
@@ -72,23 +67,34 @@ def location_to_pixel(context, ob, location, cache: dict | None = None) -> tuple
 
 
 def pick_from_ray(context, origin, direction, cache: dict | None = None) -> Pick | None:
-    """The first swath pixel along a ray (scene coordinates), or None."""
-    scene = context.scene
+    """The swath pixel a ray (scene coordinates) meets first, or None.
+
+    Only visible swath planes are tested (point-cloud instances or anything else in front are
+    looked through). Where swaths overlap, the active object wins, then a selected one, then
+    the nearest plane along the ray.
+    """
     depsgraph = context.evaluated_depsgraph_get()
     start = Vector(origin)
     ray = Vector(direction).normalized()
-    for _ in range(_MAX_HITS):
-        hit, location, _normal, _index, ob, _matrix = scene.ray_cast(depsgraph, start, ray)
-        if not hit:
-            return None
-        original = ob.original if ob is not None else None
-        if original is not None and original.spectral_brdf.kind == "SWATH":
-            rc = location_to_pixel(context, original, location, cache)
-            if rc is not None:
-                return Pick(original.name, original.spectral_brdf.name_in_survey or original.name,
-                            rc[0], rc[1])
-        start = location + ray * 1e-4
-    return None
+    hits = []
+    for ob in context.scene.objects:
+        if ob.spectral_brdf.kind != "SWATH" or ob.type != "MESH" or not ob.visible_get():
+            continue
+        to_local = ob.matrix_world.inverted()
+        ok, location, _normal, _index = ob.ray_cast(to_local @ start, to_local.to_3x3() @ ray,
+                                                    depsgraph=depsgraph)
+        if not ok:
+            continue
+        world = ob.matrix_world @ location
+        rc = location_to_pixel(context, ob, world, cache)
+        if rc is not None:
+            hits.append(((world - start).length, ob, rc))
+    if not hits:
+        return None
+    active = context.view_layer.objects.active
+    hits.sort(key=lambda h: (h[1] != active, not h[1].select_get(), h[0]))
+    _dist, ob, (row, col) = hits[0]
+    return Pick(ob.name, ob.spectral_brdf.name_in_survey or ob.name, row, col)
 
 
 def pick_below(context, location, cache: dict | None = None) -> Pick | None:
@@ -185,6 +191,8 @@ class SPECTRAL_BRDF_OT_pick_reference(bpy.types.Operator):
     """
 
     bl_idname = "spectral_brdf.pick_reference"
+    bl_description = ("Click a swath pixel in the 3D Viewport to make it the active material's "
+                      "reference spectrum. Esc or right click cancels")
     bl_label = "Pick Reference Pixel"
     bl_options = {"REGISTER", "UNDO"}
 
@@ -207,7 +215,8 @@ class SPECTRAL_BRDF_OT_pick_reference(bpy.types.Operator):
         try:
             pick = pick_below(context, self.location)
             if pick is None:
-                self.report({"ERROR"}, f"No swath plane below {tuple(round(v, 3) for v in self.location)}")
+                where = tuple(round(v, 3) for v in self.location)
+                self.report({"ERROR"}, f"No swath plane below {where}")
                 return {"CANCELLED"}
             self.report({"INFO"}, apply_pick(context, pick))
         except InputError as err:

@@ -445,14 +445,17 @@ def point_cloud_object(context):
 
 
 def linear_to_srgb(linear) -> np.ndarray:
-    """IEC 61966-2-1 transfer function (the colour pickers are scene-linear)."""
+    """Scene-linear 0-1 (the colour pickers) to sRGB-encoded 0-1 (IEC 61966-2-1, colour-science)."""
+    import colour
+
     c = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
-    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
+    return np.asarray(colour.cctf_encoding(c, function="sRGB"), dtype=np.float64)
 
 
 def label_palette(props) -> np.ndarray:
     """(M + 1, 4) RGBA in 0-1, sRGB: index 0 (no material) transparent, k the k-th colour."""
-    rgb = np.array([tuple(m.display_color) for m in props.materials], dtype=np.float64).reshape(-1, 3)
+    rgb = np.array([tuple(m.display_color) for m in props.materials],
+                   dtype=np.float64).reshape(-1, 3)
     pal = np.zeros((rgb.shape[0] + 1, 4), dtype=np.float32)
     pal[1:, :3] = linear_to_srgb(rgb)
     pal[1:, 3] = 1.0
@@ -478,6 +481,7 @@ def write_label_image(name: str, labels: np.ndarray, palette: np.ndarray,
         bpy.data.images.remove(old)
     img = mesh_data.packed_image(name, lut8[view])
     img["spectral_brdf_decimation"] = step
+    img.use_fake_user = True  # kept in a saved .blend even where no swath plane shows it
     return img
 
 
@@ -605,6 +609,9 @@ class SPECTRAL_BRDF_OT_segment(JobOperator, bpy.types.Operator):
     """
 
     bl_idname = "spectral_brdf.segment"
+    bl_description = ("Classify every swath pixel against the material list (Spectral Angle "
+                      "Mapper), show the label maps on the swath planes and write the pixel "
+                      "counts into the list. Esc cancels")
     bl_label = "Segment Swaths"
     bl_options = {"REGISTER", "UNDO"}
     job_kind = "segment"
@@ -738,6 +745,9 @@ class SPECTRAL_BRDF_OT_compute_normals(JobOperator, bpy.types.Operator):
     """
 
     bl_idname = "spectral_brdf.compute_normals"
+    bl_description = ("Estimate a normal per point of the point cloud (kNN PCA, oriented up) "
+                      "into its 'normal_est' attribute, with a 'normal as colour' view. "
+                      "Esc cancels")
     bl_label = "Compute Normals"
     bl_options = {"REGISTER", "UNDO"}
     job_kind = "normals"
@@ -802,7 +812,8 @@ def default_results_dir(survey_name: str = "survey") -> str:
 
     if bpy.data.filepath:
         return bpy.path.abspath(DEFAULT_RESULTS)
-    return os.path.join(tempfile.gettempdir(), "spectral_brdf_results", slug(survey_name) or "survey")
+    return os.path.join(tempfile.gettempdir(), "spectral_brdf_results",
+                        slug(survey_name) or "survey")
 
 
 def _load_result_image(name: str, path: Path, pack: bool):
@@ -820,6 +831,7 @@ def _load_result_image(name: str, path: Path, pack: bool):
         img.reload()
     if pack:
         img.pack()
+    img.use_fake_user = True  # viewed in the Image Editor only: keep it in a saved .blend
     return img
 
 
@@ -877,6 +889,9 @@ def brdf_job(context, directory: str = "", overwrite: bool = True, pack_images: 
     from ..core.pipeline import run_survey
 
     survey = scene_survey(context)
+    if directory.startswith("//") and not bpy.data.filepath:
+        raise InputError(directory, "a folder relative to the .blend needs a saved .blend; "
+                         "save it first or choose an absolute folder")
     out = bpy.path.abspath(directory) if directory else default_results_dir(survey.name)
     out = os.path.abspath(out)
 
@@ -901,6 +916,9 @@ class SPECTRAL_BRDF_OT_compute_brdf(JobOperator, bpy.types.Operator):
     """
 
     bl_idname = "spectral_brdf.compute_brdf"
+    bl_description = ("Run the whole pipeline on the scene's survey into a results folder, "
+                      "then load its summary, sample counts, figures and label maps. Esc "
+                      "cancels; a cancelled run writes nothing")
     bl_label = "Measure BRDFs"
     bl_options = {"REGISTER", "UNDO"}
     job_kind = "brdf"
@@ -988,6 +1006,8 @@ class SPECTRAL_BRDF_OT_propose_materials(bpy.types.Operator):
     """
 
     bl_idname = "spectral_brdf.propose_materials"
+    bl_description = ("Propose materials by clustering a swath's spectra; each becomes a "
+                      "swath-pixel reference with a threshold from its cluster's spread")
     bl_label = "Propose Materials"
     bl_options = {"REGISTER", "UNDO"}
 

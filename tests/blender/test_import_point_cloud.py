@@ -64,7 +64,8 @@ def test_points_modifier_makes_a_coloured_point_cloud(addon, shared_data):
     [ob] = _clouds()
     [mod] = ob.modifiers
     assert mod.type == "NODES" and mod.node_group.name == "Spectral BRDF Points"
-    lo, hi = np.array(ob.spectral_brdf.metadata()["bounds_min_m"]), np.array(ob.spectral_brdf.metadata()["bounds_max_m"])
+    meta = ob.spectral_brdf.metadata()
+    lo, hi = np.array(meta["bounds_min_m"]), np.array(meta["bounds_max_m"])
     spacing_m = math.sqrt((hi[0] - lo[0]) * (hi[1] - lo[1]) / 110_000)
     radius = mod[node_groups.input_identifier(mod.node_group, "Radius")]
     assert radius == pytest.approx(0.5 * spacing_m, rel=1e-6)
@@ -149,7 +150,8 @@ def test_ply_with_normals_and_a_text_cloud(addon, tmp_path):
 
 def test_dropped_file_imports_without_a_file_browser(addon, shared_data):
     # A FileHandler drop calls invoke with the path set.
-    assert bpy.ops.spectral_brdf.import_point_cloud("INVOKE_DEFAULT", filepath=str(shared_data / AUTZEN_SUBSET)) == {"FINISHED"}
+    path = str(shared_data / AUTZEN_SUBSET)
+    assert bpy.ops.spectral_brdf.import_point_cloud("INVOKE_DEFAULT", filepath=path) == {"FINISHED"}
     assert [ob.name for ob in _clouds()] == ["simple"]
 
 
@@ -165,3 +167,22 @@ def test_errors_name_the_file_and_build_nothing(addon, shared_data, tmp_path):
         _import(broken)
     assert len(bpy.data.objects) == 0 and len(bpy.data.meshes) == 0
     assert not bpy.context.scene.spectral_brdf.origin_set
+
+
+def test_node_group_is_rebuilt_in_place_never_duplicated(addon, shared_data):
+    foreign = bpy.data.node_groups.new("Spectral BRDF Points", "ShaderNodeTree")  # the user's
+    stale = bpy.data.materials.new("Spectral BRDF Point Colour")  # hand-made, no version stamp
+    assert _import(shared_data / AUTZEN_SUBSET) == {"FINISHED"}
+    assert foreign.name == "Spectral BRDF Points (not Spectral BRDF)"  # renamed, not deleted
+    group = bpy.data.node_groups["Spectral BRDF Points"]
+    assert group.bl_idname == "GeometryNodeTree"
+    assert {n.bl_idname for n in group.nodes} >= {"GeometryNodeMeshToPoints", "GeometryNodeSetMaterial"}
+    assert bpy.data.materials["Spectral BRDF Point Colour"] == stale  # the same datablock, rebuilt
+    assert any(n.bl_idname == "ShaderNodeAttribute" for n in stale.node_tree.nodes)
+    group.nodes.clear()  # stamped: an edit of the user's is kept by later imports ...
+    assert _import(shared_data / AUTZEN) == {"FINISHED"}
+    assert len(group.nodes) == 0 and len(bpy.data.node_groups) == 2
+    del group["spectral_brdf_version"]  # ... unless the stamp is gone
+    assert _import(shared_data / AUTZEN) == {"FINISHED"}
+    assert len(group.nodes) == 4 and sorted(g.name for g in bpy.data.node_groups) == [
+        "Spectral BRDF Points", "Spectral BRDF Points (not Spectral BRDF)"]

@@ -177,7 +177,8 @@ def test_panel_mistakes_are_reported_not_raised(imported, tmp_path):
 
 
 def test_segment_counts_and_label_maps_equal_core(imported, core_segmentation):
-    from spectral_brdf.operators.pipeline_ops import LABEL_MIX_NODE, LABEL_TEXTURE_NODE, label_palette
+    from spectral_brdf.operators.pipeline_ops import (LABEL_MIX_NODE, LABEL_TEXTURE_NODE,
+                                                      label_palette)
 
     assert bpy.ops.spectral_brdf.segment() == {"FINISHED"}
     props = imported.scene.spectral_brdf
@@ -185,6 +186,12 @@ def test_segment_counts_and_label_maps_equal_core(imported, core_segmentation):
     assert [m.samples_segmented for m in props.materials] == totals.tolist()
     assert totals.sum() > 200_000  # the tiny survey: 2 swaths of 200 x 640 px, mostly labelled
     palette8 = np.rint(label_palette(props) * 255).astype(np.int64)
+    # The label colours are the survey's sRGB display colours (the list holds them linear).
+    from spectral_brdf.core.io.survey import load_survey
+
+    srgb = np.array([m.display_color for m in load_survey(props.survey_path).materials])
+    np.testing.assert_array_equal(palette8[1:, :3], np.rint(srgb * 255))
+    assert palette8[0, 3] == 0 and (palette8[1:, 3] == 255).all()
     for name, res in core_segmentation.items():
         img = bpy.data.images[f"SBRDF labels {name}"]
         assert tuple(img.size) == (res.labels.shape[1], res.labels.shape[0])
@@ -392,13 +399,15 @@ def test_compute_brdf_writes_the_core_results_and_loads_figures(imported, tmp_pa
         for key in ("name", "samples_segmented", "samples_used", "discarded", "coverage_pct",
                     "normal_coverage_pct", "max_trimmed_variance_pct", "variability_ratio"):
             assert mine[key] == ref[key], (mine["name"], key)
-    assert [m.samples_used for m in props.materials] == [m["samples_used"] for m in core["materials"]]
+    assert [m.samples_used for m in props.materials] == \
+        [m["samples_used"] for m in core["materials"]]
     assert [m.samples_segmented for m in props.materials] == \
         [m["samples_segmented"] for m in core["materials"]]
     for entry in stored["materials"]:
         for key, filename in (("coverage", "coverage.png"), ("brdf_band", "brdf_band.png")):
             img = bpy.data.images[result_image_names(entry["slug"])[key]]
-            png = np.asarray(Image.open(out / "materials" / entry["slug"] / filename).convert("RGB"))
+            with Image.open(out / "materials" / entry["slug"] / filename) as pic:
+                png = np.asarray(pic.convert("RGB"))
             assert tuple(img.size) == (png.shape[1], png.shape[0])
             np.testing.assert_array_equal(np.rint(image_pixels(img)[..., :3] * 255), png)
     assert bpy.data.images.get("SBRDF labels swath-1") is not None  # labels from the results
@@ -459,7 +468,8 @@ def test_results_of_another_layout_are_reported(imported, tmp_path):
     driver.start(imported)
     assert job.wait(10)
     assert driver.handle(imported, "TIMER", "NOTHING") == {"CANCELLED"}
-    assert reports.of("ERROR") == [f"{tmp_path / 'res'}: is not a folder (expected a results folder)"]
+    assert reports.of("ERROR") == [
+        f"{tmp_path / 'res'}: is not a folder (expected a results folder)"]
 
 
 # --------------------------------------------------------------------------------------------

@@ -97,17 +97,6 @@ class SPECTRAL_BRDF_PG_scene(bpy.types.PropertyGroup):
                                 description="Folder of the last pipeline run")
     summary_json: StringProperty(name="Summary", description="summary.json of the last run")
 
-    def origin(self) -> tuple[float, float, float]:
-        """The local origin as floats (world = local + origin)."""
-        return tuple(float(v) for v in self.origin_m)
-
-    def summary(self) -> dict:
-        """The last run's summary.json as a dict ({} when there is none)."""
-        try:
-            return json.loads(self.summary_json) if self.summary_json else {}
-        except ValueError:
-            return {}
-
 
 class SPECTRAL_BRDF_PG_object(bpy.types.PropertyGroup):
     """``object.spectral_brdf``: what the object stands for and where its data lives."""
@@ -119,11 +108,32 @@ class SPECTRAL_BRDF_PG_object(bpy.types.PropertyGroup):
     metadata_json: StringProperty(name="Metadata",
                                   description="JSON: dimensions, bands, map transform, ...")
 
-    def metadata(self) -> dict:
-        try:
-            return json.loads(self.metadata_json) if self.metadata_json else {}
-        except ValueError:
-            return {}
+
+# Helpers are module functions, not methods: a PropertyGroup class with methods crashes the
+# Blender 4.2 Python module at interpreter exit (seen with bpy 4.2.23), and 4.2 is supported.
+
+
+def scene_origin(scene) -> tuple[float, float, float]:
+    """The scene's local origin as floats (world = local + origin)."""
+    return tuple(float(v) for v in scene.spectral_brdf.origin_m)
+
+
+def scene_summary(scene) -> dict:
+    """The last pipeline run's summary.json as a dict ({} when there is none)."""
+    text = scene.spectral_brdf.summary_json
+    try:
+        return json.loads(text) if text else {}
+    except ValueError:
+        return {}
+
+
+def object_metadata(ob) -> dict:
+    """An add-on object's metadata (dimensions, bands, map transform, ...) as a dict."""
+    text = ob.spectral_brdf.metadata_json
+    try:
+        return json.loads(text) if text else {}
+    except ValueError:
+        return {}
 
 
 CLASSES = (SPECTRAL_BRDF_PG_material, SPECTRAL_BRDF_PG_scene, SPECTRAL_BRDF_PG_object)

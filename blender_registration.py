@@ -15,6 +15,8 @@ from .operators import demo
 from .operators import pick, pipeline_ops
 from .operators import importers
 from .panels import main as main_panel
+from .operators import shading
+from .panels import shading as shading_panel
 
 CLASSES: tuple[type, ...] = (
     # property groups (blender_properties.py)
@@ -38,6 +40,8 @@ CLASSES: tuple[type, ...] = (
     importers.SPECTRAL_BRDF_FH_swath,
     importers.SPECTRAL_BRDF_FH_survey,
     importers.SPECTRAL_BRDF_MT_import,
+    shading.SPECTRAL_BRDF_OT_build_materials,
+    shading.SPECTRAL_BRDF_OT_preview_material,
     # panels
     main_panel.SPECTRAL_BRDF_UL_materials,
     main_panel.SPECTRAL_BRDF_PT_main,
@@ -46,7 +50,7 @@ CLASSES: tuple[type, ...] = (
     main_panel.SPECTRAL_BRDF_PT_segmentation,
     main_panel.SPECTRAL_BRDF_PT_geometry,
     main_panel.SPECTRAL_BRDF_PT_brdf,
-    main_panel.SPECTRAL_BRDF_PT_shading,
+    shading_panel.SPECTRAL_BRDF_PT_shading,
     main_panel.SPECTRAL_BRDF_PT_export,
 )
 

@@ -5,11 +5,14 @@ Writes one binary PLY (x, y, z as float32 local coordinates with a ``comment ori
 ``--double`` for float64 map coordinates; uchar red, green, blue; uchar classification) into a
 temporary folder, then in the same run imports it alternately with ``bpy.ops.wm.ply_import``
 and with ``bpy.ops.spectral_brdf.import_point_cloud`` (each from a factory-empty scene), and
-prints the median times and the ratio ours / Blender. The task's target is a ratio <= 1.5.
+prints the median times and the ratio ours / Blender (after one untimed warm-up of each, in
+alternating order). The task's target is a ratio <= 1.5.
 
 Ours does more than Blender's importer: a local origin (the floor of the minimum), the colour
 as a BYTE_COLOR attribute, the classification as INT, and the Geometry Nodes points modifier.
-Neither import evaluates the modifier stack (no viewport in background mode).
+Both are timed through ``bpy.ops``, which updates the view layer after the call: for ours that
+includes evaluating the points modifier (Mesh to Points, about 0.05 s for 5 M points). The wall
+clock of a shared machine includes waiting for a core, so the process's CPU time is printed too.
 No assertions: it prints throughputs and the ratio.
 
 Run: ``.venv/bin/python bench/bench_import_points.py [--points 5000000] [--repeats 3] [--double]``
@@ -65,8 +68,12 @@ def main(argv=None) -> int:
         times = {"blender": [], "ours": []}
         cpu = {"blender": [], "ours": []}
         registered = False
-        for _ in range(args.repeats):
-            for name, run in (("blender", blender), ("ours", ours)):
+        # One untimed warm-up of each (module imports, page cache), then the timed runs in
+        # alternating order (A B, B A, ...): whichever import follows the other's 5 M points
+        # pays for freeing them, so a fixed order would bias the ratio.
+        order = [("blender", blender), ("ours", ours)]
+        for rep in range(-1, args.repeats):
+            for name, run in (order if rep % 2 == 0 else order[::-1]):
                 if registered:
                     spectral_brdf.unregister()
                     registered = False
@@ -75,8 +82,9 @@ def main(argv=None) -> int:
                 registered = True
                 t, c = time.perf_counter(), time.process_time()
                 run()
-                times[name].append(time.perf_counter() - t)
-                cpu[name].append(time.process_time() - c)
+                if rep >= 0:
+                    times[name].append(time.perf_counter() - t)
+                    cpu[name].append(time.process_time() - c)
                 ob = bpy.context.view_layer.objects.active or bpy.context.selected_objects[0]
                 assert len(ob.data.vertices) == args.points
         spectral_brdf.unregister()

@@ -27,7 +27,12 @@ Method (docs/FITTING.md has the details and the measured accuracy):
   ``weights="uniform"``: relative residuals, one weight per cell.
 * **Robustness.** The outer search uses ``least_squares``' robust ``loss`` (``soft_l1`` by
   default); the inner albedo solve uses the same loss through iteratively reweighted least
-  squares, so a few outlying cells move neither the shape nor the albedo.
+  squares, so a few outlying cells move neither the shape nor the albedo. The loss scale
+  ``f_scale`` is by default twice a robust sigma (1.4826 MAD) of a plain least-squares fit.
+* **GGX specifics.** ``metallic`` is fitted as a choice, 0 (dielectric) or 1 (metal), the
+  lower robust cost winning; a dielectric's ``specular_f0`` has a Gaussian prior 0.04 +- 0.02
+  (IOR 1.5) worth one cell of data, which decides only when the cells do not (a table with
+  no sample near the mirror lobe trades f0 against roughness).
 * **Fallback.** With fewer than ``min_cells`` cells holding ``min_cell_samples`` samples, the
   result is a Lambertian of the count-weighted mean albedo (``fallback=True`` and a reason).
 
@@ -74,11 +79,11 @@ _WEIGHTS = ("sem", "count", "uniform")
 
 # Shape parameters of each model: (name, lower bound, upper bound, coarse grid for the search).
 # Bounds keep the models valid (roughness > 0, |theta_hg| < 1) and physically sensible
-# (a dielectric's f0 <= 0.5 is an IOR up to about 5.8; RPV's hotspot factor stays >= 0).
+# (a dielectric's f0 <= 0.25 is an IOR up to 3; RPV's hotspot factor stays >= 0).
 _SHAPE_PARAMS: dict[str, tuple[tuple[str, float, float, tuple[float, ...]], ...]] = {
     "diffuse_ggx": (
         ("roughness", 0.05, 1.0, (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)),
-        ("specular_f0", 0.0, 0.5, (0.0, 0.04, 0.1, 0.25)),
+        ("specular_f0", 0.0, 0.25, (0.02, 0.04, 0.08, 0.16)),
         ("metallic", 0.0, 1.0, (0.0, 0.5, 1.0)),
     ),
     "rpv": (
@@ -280,6 +285,36 @@ def _rho_prime(loss: str, z: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + z * z)  # arctan
 
 
+def _rho_second(loss: str, z: np.ndarray) -> np.ndarray:
+    if loss == "linear":
+        return np.zeros_like(z)
+    if loss == "soft_l1":
+        return -0.5 / (1.0 + z) ** 1.5
+    if loss == "huber":
+        return np.where(z <= 1.0, 0.0, -0.5 / np.maximum(z, 1.0) ** 1.5)
+    if loss == "cauchy":
+        return -1.0 / (1.0 + z) ** 2
+    return -2.0 * z / (1.0 + z * z) ** 2  # arctan
+
+
+def _partly_robust_loss(loss: str, n_robust: int):
+    """A ``least_squares`` loss callable: ``loss`` on the first ``n_robust`` residuals (the
+    data), plain squares on the rest (the priors, which must not be down-weighted)."""
+
+    def rho(z: np.ndarray) -> np.ndarray:
+        out = np.empty((3, z.size))
+        data = z[:n_robust]
+        out[0, :n_robust] = _rho(loss, data)
+        out[1, :n_robust] = _rho_prime(loss, data)
+        out[2, :n_robust] = _rho_second(loss, data)
+        out[0, n_robust:] = z[n_robust:]
+        out[1, n_robust:] = 1.0
+        out[2, n_robust:] = 0.0
+        return out
+
+    return rho
+
+
 # --------------------------------------------------------------------------------------------
 # The separable least-squares problem
 
@@ -298,6 +333,8 @@ class _Problem:
     f_scale: float
     albedo_max: float
     irls_iterations: int
+    prior: tuple[tuple[str, float, float], ...] = ()  # (parameter, centre, width)
+    prior_scale: float = 0.0  # weighted-residual size of one prior width
 
     def basis(self, shape: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
         """``c0, c1`` (N,) such that the model is ``c0 + albedo_b c1`` in every band.
@@ -341,17 +378,38 @@ class _Problem:
                     break
         return a
 
-    def residuals(self, shape: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    def data_residuals(self, shape: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
         """Weighted residuals (N, B) at the shape's best albedo, and that albedo (B,)."""
         c0, c1 = self.basis(shape)
         a = self.albedo(c0, c1)
         pred = c0[:, None] + c1[:, None] * a[None, :]
         return self.w * (pred - self.y), a
 
+    def residuals(self, shape: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
+        """The residual vector of the outer search: the data residuals, then one residual
+        per prior, ``prior_scale (value - centre) / width``; and the albedo (B,)."""
+        r, a = self.data_residuals(shape)
+        extra = [self.prior_scale * (shape[name] - centre) / width
+                 for name, centre, width in self.prior if name in shape]
+        return np.concatenate([r.ravel(), np.asarray(extra, dtype=np.float64)]), a
+
+    @property
+    def n_data(self) -> int:
+        return int(self.y.size)
+
     def cost(self, r: np.ndarray) -> float:
-        """``least_squares``' cost: ``0.5 sum f_scale**2 rho((r / f_scale)**2)``."""
-        z = (r / self.f_scale) ** 2
-        return float(0.5 * self.f_scale ** 2 * np.sum(_rho(self.loss, z)))
+        """``least_squares``' cost of a residual vector: ``0.5 sum f_scale**2 rho((r /
+        f_scale)**2)`` over the data residuals plus ``0.5 sum r**2`` over the priors."""
+        r = np.asarray(r).ravel()
+        z = (r[:self.n_data] / self.f_scale) ** 2
+        return float(0.5 * self.f_scale ** 2 * np.sum(_rho(self.loss, z))
+                     + 0.5 * np.sum(r[self.n_data:] ** 2))
+
+    def least_squares_loss(self):
+        """The ``loss`` argument of ``least_squares`` matching :meth:`cost`."""
+        if not self.prior or self.loss == "linear":
+            return self.loss
+        return _partly_robust_loss(self.loss, self.n_data)
 
 
 def _fit_shape(problem: _Problem, free: Sequence[tuple[str, float, float, tuple[float, ...]]],
@@ -384,8 +442,9 @@ def _fit_shape(problem: _Problem, free: Sequence[tuple[str, float, float, tuple[
     best_x, best_cost = candidates[order[0]], costs[order[0]]
     for start in starts:
         x0 = np.clip(start, lo + 1e-9, hi - 1e-9)
-        sol = least_squares(lambda x: evaluate(x)[0].ravel(), x0, bounds=(lo, hi),
-                            loss=problem.loss, f_scale=problem.f_scale, method="trf",
+        sol = least_squares(lambda x: evaluate(x)[0], x0, bounds=(lo, hi),
+                            loss=problem.least_squares_loss(), f_scale=problem.f_scale,
+                            method="trf",
                             x_scale=hi - lo, diff_step=1e-4, xtol=1e-8, ftol=1e-10, gtol=1e-10,
                             max_nfev=100)
         c = problem.cost(evaluate(sol.x)[0])
@@ -486,6 +545,7 @@ def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str =
                  outlier_threshold: float = 2.0,
                  weights: str = "sem", std_floor: float = 0.02, min_cells: int = DEFAULT_MIN_CELLS,
                  layer: str = "mean", fixed: Mapping[str, float] | None = None,
+                 metallic: str = "binary", f0_prior: tuple[float, float] | None = (0.04, 0.02),
                  n_starts: int = 2, irls_iterations: int = 15,
                  source: str | os.PathLike | None = None) -> FitResult:
     """Fit an analytic BRDF model to one material's measured table.
@@ -520,6 +580,16 @@ def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str =
         Which cell mean to fit (``trimmed_mean`` with ``trimmed_std`` and ``trimmed_count``).
     fixed : mapping, optional
         Shape parameters held at a given value, e.g. ``{"metallic": 0.0}``.
+    metallic : {"binary", "continuous"}
+        For ``diffuse_ggx``: fit a dielectric (metallic 0) and a metal (metallic 1) and keep
+        the better (default; Principled materials are one or the other, and a partly metallic
+        fit mostly trades specular_f0 against the diffuse lobe where the table lacks the
+        mirror lobe), or search metallic in [0, 1].
+    f0_prior : (centre, width) or None
+        For a dielectric ``diffuse_ggx``: a Gaussian prior on specular_f0 (default 0.04 +-
+        0.02, IOR 1.5, Blender's default), weighted like one cell of data; it settles f0 only
+        when the cells cannot (the f0 / roughness trade-off away from the mirror lobe). None:
+        no prior.
     n_starts : int
         Best grid points refined with ``least_squares``.
     irls_iterations : int
@@ -551,6 +621,9 @@ def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str =
                                  f"{', '.join(_WEIGHTS)})")
     if layer not in ("mean", "trimmed_mean"):
         raise InputError(source, f"unknown layer {layer!r} (expected mean or trimmed_mean)")
+    if metallic not in ("binary", "continuous"):
+        raise InputError(source, f"unknown metallic search {metallic!r} (expected binary or "
+                                 "continuous)")
     _check_table(brdf_table, source)
     if layer == "trimmed_mean" and "trimmed_mean" not in brdf_table:
         raise InputError(source, "has no trimmed_mean layer to fit")
@@ -592,25 +665,58 @@ def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str =
                        w=_residual_weights(weights, c, y, std[use], std_floor), loss="linear",
                        f_scale=1.0, albedo_max=_ALBEDO_MAX[model],
                        irls_iterations=int(irls_iterations))
+    # The candidate families: for diffuse_ggx with metallic free and metallic="binary", a
+    # dielectric (metallic 0) and a metal (metallic 1, whose f0 is its albedo so that
+    # specular_f0 plays no part and is held at 0.04); the lower robust cost wins.
+    variants = [fixed]
+    if model == "diffuse_ggx" and "metallic" not in fixed and metallic == "binary":
+        variants = [{**fixed, "metallic": 0.0},
+                    {**fixed, "metallic": 1.0, "specular_f0": fixed.get("specular_f0", 0.04)}]
     evaluations = 0
-    starts: list[dict] = []
-    if loss != "linear" and f_scale is None:
+    starts: list[list[dict]] = [[] for _ in variants]
+    prior = ()
+    if model == "diffuse_ggx" and "specular_f0" not in fixed and f0_prior is not None:
+        prior = (("specular_f0", float(f0_prior[0]), float(f0_prior[1])),)
+    sigma = None if f_scale is None else float(f_scale) / outlier_threshold
+    if sigma is None and (loss != "linear" or prior):
         # Robust scale from a plain least-squares fit: 1.4826 times the median absolute
         # weighted residual estimates a Gaussian sigma, and residuals beyond
         # outlier_threshold sigma count as outliers. It adapts to the misfit every real table
         # has (cell-centre geometry, normal errors) which a fixed scale in standard errors
-        # would treat as outliers, down-weighting the best-sampled cells.
-        shape0, _, evaluations = _fit_shape(problem, free, fixed, 1)
-        r0, _ = problem.residuals(shape0)
-        sigma = 1.4826 * float(np.median(np.abs(r0)))
-        f_scale = outlier_threshold * sigma if sigma > 0 else 1.0
-        starts.append(shape0)
-    f_scale = 1.0 if f_scale is None else float(f_scale)
-    if not f_scale > 0:
-        raise InputError(source, f"f_scale must be > 0, got {f_scale}")
-    if loss != "linear":
-        problem = replace(problem, loss=loss, f_scale=f_scale)
-    shape, albedo, n_eval = _fit_shape(problem, free, fixed, n_starts, starts)
+        # would treat as outliers, down-weighting the best-sampled cells. One scale for all
+        # variants (the smallest), so that their costs compare.
+        sigmas = []
+        for v, fx in enumerate(variants):
+            free_v = [p for p in params if p[0] not in fx]
+            shape0, _, n_eval = _fit_shape(problem, free_v, fx, 1)
+            evaluations += n_eval
+            r0, _ = problem.data_residuals(shape0)
+            sigmas.append(1.4826 * float(np.median(np.abs(r0))))
+            starts[v].append(shape0)
+        sigma = min(sigmas)
+    f_scale = 1.0 if sigma is None or not sigma > 0 else outlier_threshold * sigma
+    if loss != "linear" or prior:
+        # The prior on specular_f0 is a Gaussian of the given width: one width away costs as
+        # much as every band of one cell one sigma off (the bands of a cell are strongly
+        # correlated: about one independent observation per cell), so it decides only
+        # where the cells do not (no sample near the mirror lobe).
+        problem = replace(problem, loss=loss, f_scale=f_scale, prior=prior,
+                          prior_scale=(sigma or 0.0) * np.sqrt(y.shape[1]))
+    best = None
+    variant_costs = []
+    for v, fx in enumerate(variants):
+        free_v = [p for p in params if p[0] not in fx]
+        shape_v, albedo_v, n_eval = _fit_shape(problem, free_v, fx, n_starts, starts[v])
+        evaluations += n_eval
+        cost_v = problem.cost(problem.residuals(shape_v)[0])
+        variant_costs.append(cost_v)
+        if best is None or cost_v < best[0]:
+            best = (cost_v, shape_v, albedo_v)
+    cost, shape, albedo = best
+    extra["cost"] = cost
+    if len(variants) > 1:
+        extra["cost_by_metallic"] = {str(fx["metallic"]): cv
+                                     for fx, cv in zip(variants, variant_costs)}
     fitted = _MODEL_CLASSES[model](albedo=albedo, **shape)
     q = _quality(fitted.evaluate(w_i, w_o, problem.n), y, c)
     return FitResult(model_name=model, requested_model=model, model=fitted, wavelengths_nm=wl,
@@ -618,7 +724,7 @@ def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str =
                      r2_overall=q["r2_overall"], median_relative_error=q["median_relative_error"],
                      cells_used=n_use, samples_used=int(c.sum()), fallback=False, reason="",
                      weights=weights, loss=loss, f_scale=f_scale, angles=angles,
-                     n_evaluations=evaluations + n_eval, extra=extra)
+                     n_evaluations=evaluations, extra=extra)
 
 
 # --------------------------------------------------------------------------------------------

@@ -39,8 +39,8 @@ from scipy.spatial import cKDTree
 from .errors import InputError
 
 __all__ = [
-    "ColumnGrid",
     "NeighbourIndex",
+    "VoxelGrid",
     "build_neighbour_index",
     "estimate_normals",
     "morton_order",
@@ -57,7 +57,8 @@ _CELL_PERCENTILE = 70.0
 _CHUNK_QUERIES = 2048  # queries per grid batch: its float32 arrays stay in a core's L2 cache
 _BATCH_ELEMENTS = 1 << 19  # cap on queries x candidates per batch (memory ~ 4 bytes x 4 x this)
 _MAX_CANDIDATES = 8192  # a block with more candidates goes to the k-d tree
-_MAX_BLOCK_WIDTH = 64  # w beyond this (a (2w+1)^2-column block): the k-d tree
+_TREE_CANDIDATES = 1024  # a wider block expected to hold more: the k-d tree instead
+_MAX_BLOCK_WIDTH = 16  # w beyond this (a (2w+1)^3-voxel block): the k-d tree
 _F32_ROUNDING = 2.0**-22  # 4 x float32's unit round-off, the margin of every float32 decision
 
 
@@ -126,31 +127,34 @@ def morton_order(xyz: np.ndarray, lo=None, size=None) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class ColumnGrid:
-    """The cloud sorted into square vertical columns of a uniform ``(x, y)`` grid.
+class VoxelGrid:
+    """The cloud sorted into the cubic cells (voxels) of a uniform 3-D grid.
 
-    Column ``(ix, iy)`` covers ``lo + [ix, ix + 1) * cell_m`` in x and the same in y, every z.
-    Its key is ``ix * ny + iy``; only occupied columns are stored (sorted keys, a hash by
-    ``np.searchsorted``), so a 2.5-D cloud costs memory in proportion to its points.
+    Voxel ``(ix, iy, iz)`` covers ``lo + [i, i + 1) * cell_m`` along each axis. Its key is
+    ``(ix * ny + iy) * nz + iz``, so the voxels of one vertical column follow each other and a
+    run of them is one contiguous slice of the sorted cloud. Only occupied voxels are stored
+    (sorted keys, looked up by ``np.searchsorted``): a 2.5-D cloud, whose voxels are mostly
+    empty, costs memory in proportion to its points.
 
     Attributes
     ----------
-    cell_m : column edge length (local frame units)
-    lo : (2,) float64 grid corner in the local frame
-    nx, ny : grid size in columns
-    keys : (V,) int64 occupied column keys, ascending
+    cell_m : voxel edge length (local frame units)
+    lo : (3,) float64 grid corner in the local frame
+    nx, ny, nz : grid size in voxels
+    keys : (V,) int64 occupied voxel keys, ascending
     offsets : (V + 1,) int64, the points of ``keys[i]`` are grid rows ``offsets[i]:offsets[i+1]``
-    coords : (3, N + 1) float64 x, y, z of the grid rows (column order), then a sentinel point at
+    coords : (3, N + 1) float64 x, y, z of the grid rows (voxel order), then a sentinel point at
         infinity that pads candidate lists
     rows : (N,) intp or None, the ``NeighbourIndex.points_local`` row of each grid row (None:
         the same order)
-    knn_scale_m : the k-th neighbour distance the cell was sized for, and ``k`` its ``k``
+    knn_scale_m, k : the k-th neighbour distance the cell was sized for, and that ``k``
     """
 
     cell_m: float
     lo: np.ndarray
     nx: int
     ny: int
+    nz: int
     keys: np.ndarray
     offsets: np.ndarray
     coords: np.ndarray
@@ -170,15 +174,15 @@ class NeighbourIndex:
     Attributes
     ----------
     origin : (3,) float64, the local origin subtracted from every coordinate
-    points_local : (N, 3) float64, the cloud relative to ``origin``, sorted by grid column
+    points_local : (N, 3) float64, the cloud relative to ``origin``, sorted by voxel
         (``morton_sort=True``) or in the caller's order
     tree : scipy.spatial.cKDTree over ``points_local`` (for the queries the grid leaves over)
     grid_lo, grid_size : the cloud's bounding cube (local frame), for :func:`morton_order`
     order : (N,) intp or None, the caller's index of each sorted row (None: not sorted)
     columns : (3, N) float64, ``points_local`` transposed (contiguous x, y, z for gathers)
     path : the cloud's file, for error messages, or None
-    search_radius : dict, k -> estimated k-th neighbour distance, filled on first use
-    grid : :class:`ColumnGrid` or None (None: every query is searched in the k-d tree)
+    search_radius : dict, k -> estimated k-th neighbour distance
+    grid : :class:`VoxelGrid` or None (None: every query is searched in the k-d tree)
     """
 
     origin: np.ndarray
@@ -190,7 +194,7 @@ class NeighbourIndex:
     columns: np.ndarray | None = None
     path: str | None = None
     search_radius: dict = field(default_factory=dict, repr=False)
-    grid: ColumnGrid | None = None
+    grid: VoxelGrid | None = None
 
     @property
     def n_points(self) -> int:
@@ -215,29 +219,29 @@ def _knn_scale(local: np.ndarray, k: int) -> float:
     return float(np.percentile(dist, _CELL_PERCENTILE) * np.sqrt(k / (k_sub * stride)))
 
 
-def _column_cell(local: np.ndarray, scale_m: float) -> float:
-    """A positive column size near ``scale_m`` that keeps the grid's key in int64."""
-    extent = float(np.ptp(local[:, :2], axis=0).max()) if local.shape[0] else 0.0
+def _voxel_cell(local: np.ndarray, scale_m: float) -> float:
+    """A positive voxel size near ``scale_m`` that keeps the voxel keys in int64."""
+    extent = float(np.ptp(local, axis=0).max()) if local.shape[0] else 0.0
     cell = scale_m
-    if not np.isfinite(cell) or cell <= 0.0:
+    if not np.isfinite(cell) or cell <= 0.0:  # e.g. more than k copies of most points
         cell = extent / 1000.0 if extent > 0 else 1.0
-    # At most 2^26 columns along an axis (keys < 2^52) and never below the coordinates' grain.
-    return max(cell, extent / 2.0**26, 1e-9 * max(extent, 1.0))
+    # At most 2^20 voxels along an axis (keys < 2^60), never below the coordinates' grain.
+    return max(cell, extent / 2.0**20, 1e-9 * max(extent, 1.0))
 
 
 def _build_grid(local: np.ndarray, scale_m: float, k: int):
-    """Sort the cloud into columns. Returns ``(order, ColumnGrid without coords, keys)``."""
-    cell = _column_cell(local, scale_m)
-    lo = local[:, :2].min(axis=0)
-    ij = np.floor((local[:, :2] - lo) / cell).astype(np.int64)
-    nx, ny = (int(v) + 1 for v in ij.max(axis=0))
-    key = ij[:, 0] * ny + ij[:, 1]
+    """Sort the cloud into voxels. Returns ``(permutation, VoxelGrid fields but coords)``."""
+    cell = _voxel_cell(local, scale_m)
+    lo = local.min(axis=0)
+    ijk = np.floor((local - lo) / cell).astype(np.int64)
+    nx, ny, nz = (int(v) + 1 for v in ijk.max(axis=0))
+    key = (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2]
     order = np.argsort(key, kind="stable")
     key = key[order]
     starts = np.flatnonzero(np.diff(key)) + 1
     keys = key[np.concatenate([[0], starts])]
     offsets = np.concatenate([[0], starts, [key.shape[0]]]).astype(np.int64)
-    return order, dict(cell_m=cell, lo=lo, nx=nx, ny=ny, keys=keys, offsets=offsets,
+    return order, dict(cell_m=cell, lo=lo, nx=nx, ny=ny, nz=nz, keys=keys, offsets=offsets,
                        knn_scale_m=float(scale_m), k=int(k))
 
 
@@ -249,10 +253,11 @@ def build_neighbour_index(
     Parameters
     ----------
     points : PointCloud or (N, 3) array
-    morton_sort : sort the cloud by grid column (the name is historical; it was a Z-order
-        sort): gathers from the cloud then read contiguous memory
+    morton_sort : sort the cloud by voxel (the name is historical: it was a Z-order sort), so
+        gathers from the cloud read nearby memory; False keeps the caller's order in
+        ``points_local`` (the grid then holds its own sorted copy)
     leafsize : cKDTree leaf size
-    k : the neighbour count the grid is sized for (any ``k`` works, this one fastest)
+    k : the neighbour count the voxels are sized for (any ``k`` works, this one fastest)
 
     Raises
     ------
@@ -281,7 +286,7 @@ def build_neighbour_index(
         order, rows, columns = perm, None, coords[:, :n]
     else:
         order, rows, columns = None, perm, np.ascontiguousarray(local.T)
-    grid = ColumnGrid(coords=coords, rows=rows, **spec)
+    grid = VoxelGrid(coords=coords, rows=rows, **spec)
     tree = cKDTree(local, leafsize=leafsize, balanced_tree=False, compact_nodes=False)
     index = NeighbourIndex(origin, local, tree, grid_lo, grid_size, order, columns, path,
                            grid=grid)
@@ -380,80 +385,101 @@ def smallest_eigenvector_sym3(a00, a01, a02, a11, a12, a22):
 # --- the exact k-NN search -----------------------------------------------------------------
 
 
-def _columns_of(grid: ColumnGrid, q: np.ndarray):
-    """Column indices ``(ix, iy)`` (int64, may lie outside the grid) and the position inside
-    the column as fractions ``(fx, fy)`` of the cell, for query rows ``q`` (local frame)."""
-    t = (q[:, :2] - grid.lo) / grid.cell_m
+def _cells_of(grid: VoxelGrid, q: np.ndarray):
+    """Voxel indices (int64, (3, M), may lie outside the grid) of query rows ``q`` (local
+    frame), and the position inside the voxel as fractions of the cell (3, M)."""
+    t = ((q - grid.lo) / grid.cell_m).T
     np.clip(t, -2.0**30, 2.0**30, out=t)  # a query 2^30 cells away is as far as any
     cell = np.floor(t)
-    frac = t - cell
-    cell = cell.astype(np.int64)
-    return cell[:, 0], cell[:, 1], frac[:, 0], frac[:, 1]
+    return cell.astype(np.int64), t - cell
 
 
-def _block_ranges(grid: ColumnGrid, gx: np.ndarray, gy: np.ndarray, w: int):
-    """Grid-row ranges ``[start, stop)`` of the ``2w + 1`` column rows of each group's block.
-
-    Rows of columns outside the grid are empty; a row of ``2w + 1`` columns ``ix + dx,
-    iy - w .. iy + w`` (clipped to the grid) is one contiguous slice of the sorted cloud.
-    """
-    y0 = np.clip(gy - w, 0, grid.ny - 1)
-    y1 = np.clip(gy + w, 0, grid.ny - 1)
-    y_ok = (gy + w >= 0) & (gy - w <= grid.ny - 1)
-    start = np.zeros((gx.shape[0], 2 * w + 1), dtype=np.int64)
-    stop = np.zeros_like(start)
-    for j, dx in enumerate(range(-w, w + 1)):
-        x = gx + dx
-        ok = y_ok & (x >= 0) & (x < grid.nx)
-        base = np.where(ok, x, 0) * grid.ny
-        a = grid.offsets[np.searchsorted(grid.keys, base + y0, side="left")]
-        b = grid.offsets[np.searchsorted(grid.keys, base + y1, side="right")]
-        start[:, j] = np.where(ok, a, 0)
-        stop[:, j] = np.where(ok, b, 0)
-    return start, stop
+def _sort_key(grid: VoxelGrid, ijk: np.ndarray) -> np.ndarray:
+    """Voxel keys for ordering queries like the cloud; off-grid cells are clipped to one cell
+    beyond the border (such queries only form more, smaller groups)."""
+    i, j, k = (np.clip(v, -1, n) + 1 for v, n in zip(ijk, (grid.nx, grid.ny, grid.nz)))
+    return (i * (grid.ny + 2) + j) * (grid.nz + 2) + k
 
 
-def _groups(ix: np.ndarray, iy: np.ndarray):
-    """Runs of equal columns in column-sorted queries: first row of each run, run of each row."""
-    change = (ix[1:] != ix[:-1]) | (iy[1:] != iy[:-1])
+def _groups(ijk: np.ndarray):
+    """Runs of equal voxels in voxel-sorted queries: first row of each run, run of each row."""
+    change = np.any(ijk[:, 1:] != ijk[:, :-1], axis=0)
     first = np.concatenate([[0], np.flatnonzero(change) + 1])
-    sizes = np.diff(np.append(first, ix.shape[0]))
+    sizes = np.diff(np.append(first, ijk.shape[1]))
     return first, np.repeat(np.arange(first.shape[0]), sizes)
 
 
-def _safe_radius2(grid: ColumnGrid, ix, iy, fx, fy, w: int) -> np.ndarray:
-    """Squared horizontal distance from each query to the edge of its block, where the grid
-    goes on beyond that edge (no point lies farther than the grid, so edges at the grid's
-    border do not limit it): every point outside the block is at least this far."""
+def _block_ranges(grid: VoxelGrid, g: np.ndarray, w: int):
+    """Grid-row ranges ``[start, stop)`` of the block of each group (voxel ``g``, (3, U)).
+
+    The block is the ``(2w + 1)^3`` voxels around ``g``; in each of its ``(2w + 1)^2`` columns
+    the ``2w + 1`` voxels (clipped to the grid) are one contiguous slice of the sorted cloud.
+    Columns outside the grid give empty ranges. Returns two (U, (2w + 1)^2) arrays.
+    """
+    d = np.arange(-w, w + 1)
+    cx = g[0][:, None, None] + d[None, :, None]
+    cy = g[1][:, None, None] + d[None, None, :]
+    z0 = np.clip(g[2] - w, 0, grid.nz - 1)[:, None, None]
+    z1 = np.clip(g[2] + w, 0, grid.nz - 1)[:, None, None]
+    ok = ((cx >= 0) & (cx < grid.nx) & (cy >= 0) & (cy < grid.ny)
+          & ((g[2] + w >= 0) & (g[2] - w <= grid.nz - 1))[:, None, None])
+    column = (np.where(ok, cx, 0) * grid.ny + np.where(ok, cy, 0)) * grid.nz
+    start = grid.offsets[np.searchsorted(grid.keys, (column + z0).ravel(), side="left")]
+    stop = grid.offsets[np.searchsorted(grid.keys, (column + z1).ravel(), side="right")]
+    ok = ok.ravel()
+    shape = (g.shape[1], (2 * w + 1) ** 2)
+    return np.where(ok, start, 0).reshape(shape), np.where(ok, stop, 0).reshape(shape)
+
+
+def _safe_radius2(grid: VoxelGrid, ijk: np.ndarray, frac: np.ndarray, w: int) -> np.ndarray:
+    """Squared distance from each query to the nearest face of its block beyond which the grid
+    goes on (no point lies outside the grid, so faces on its border do not count): every point
+    outside the block is at least this far."""
     h = grid.cell_m
-    inf = np.inf
-    r = np.minimum.reduce([
-        np.where(ix - w > 0, (fx + w) * h, inf),
-        np.where(ix + w < grid.nx - 1, (1.0 - fx + w) * h, inf),
-        np.where(iy - w > 0, (fy + w) * h, inf),
-        np.where(iy + w < grid.ny - 1, (1.0 - fy + w) * h, inf),
-    ])
+    faces = []
+    for i, f, n in zip(ijk, frac, (grid.nx, grid.ny, grid.nz)):
+        faces.append(np.where(i - w > 0, (f + w) * h, np.inf))
+        faces.append(np.where(i + w < n - 1, (1.0 - f + w) * h, np.inf))
+    r = np.minimum.reduce(faces)
     return r * r
 
 
+def _candidate_rows(start: np.ndarray, stop: np.ndarray, width: int, sentinel: int):
+    """The block slices of each group laid end to end in a row of ``width`` grid rows, padded
+    with ``sentinel`` (the point at infinity)."""
+    n_groups = start.shape[0]
+    length = (stop - start).ravel()
+    count = (stop - start).sum(axis=1)
+    total = int(length.sum())
+    run = np.arange(total)
+    src = np.repeat(start.ravel() - (np.cumsum(length) - length), length) + run
+    dst = np.repeat(np.arange(n_groups) * width - (np.cumsum(count) - count), count) + run
+    cand = np.full(n_groups * width, sentinel, dtype=np.int64)
+    cand[dst] = src
+    return cand.reshape(n_groups, width)
+
+
 def _next_width(w: int, k: int, count: np.ndarray, kth2: np.ndarray, cell_m: float):
-    """Block half-width for a query that the width-``w`` block could not settle (0: the tree).
+    """Block half-width for queries a width-``w`` block could not settle (0: the k-d tree).
 
     With at least ``k`` candidates, the k-th candidate distance bounds the true k-th distance,
-    so a block reaching that far horizontally is certain to settle it. With fewer, double.
+    so a block reaching that far is certain to settle the query. With fewer, double (+1).
     """
     with np.errstate(invalid="ignore", over="ignore"):
         reach = np.floor(np.sqrt(kth2) / cell_m) + 1.0
-    nxt = np.where(count >= k, np.maximum(reach, w + 1), 2 * w + 1)
-    nxt = np.where(np.isfinite(nxt), nxt, 2 * w + 1)
-    # The candidates grow with the block's area: past the caps the k-d tree is cheaper.
-    grown = count * ((2.0 * nxt + 1.0) / (2.0 * w + 1.0)) ** 2
-    nxt = np.where((nxt > _MAX_BLOCK_WIDTH) | (grown > _MAX_CANDIDATES), 0, nxt)
-    return nxt.astype(np.int64)
+        nxt = np.where(count >= k, np.maximum(reach, w + 1), 2 * w + 1)
+        nxt = np.where(np.isfinite(nxt), nxt, np.inf)
+        # A surface's candidates grow with the block's area: past this the tree is cheaper.
+        grown = count * ((2.0 * nxt + 1.0) / (2.0 * w + 1.0)) ** 2
+        tree = (nxt > _MAX_BLOCK_WIDTH) | (grown > _TREE_CANDIDATES)
+    return np.where(tree, 0, np.minimum(nxt, _MAX_BLOCK_WIDTH)).astype(np.int64)
 
 
-def _grid_batch(grid: ColumnGrid, q: np.ndarray, w: int, k: int):
-    """Exact k nearest neighbours of column-sorted queries ``q`` from width-``w`` blocks.
+def _grid_batch(grid: VoxelGrid, q, ijk, frac, start, stop, inv, w: int, k: int):
+    """Exact k nearest neighbours of voxel-sorted queries from their width-``w`` blocks.
+
+    ``q`` (B, 3) local; ``ijk``, ``frac`` (3, B) their voxels; ``start``, ``stop`` (U, R) the
+    block ranges of the U groups; ``inv`` (B,) the group of each query.
 
     Returns
     -------
@@ -463,49 +489,22 @@ def _grid_batch(grid: ColumnGrid, q: np.ndarray, w: int, k: int):
     next_w : (m,) int64 the block half-width to try next for them (0: the k-d tree)
     """
     n_pts = grid.n_points
-    ix, iy, fx, fy = _columns_of(grid, q)
-    first, inv = _groups(ix, iy)
-    gx, gy = ix[first], iy[first]
-    start, stop = _block_ranges(grid, gx, gy, w)
-    cum = np.cumsum(stop - start, axis=1)
-    count_g = cum[:, -1]
+    count_g = (stop - start).sum(axis=1)
     count = count_g[inv]
-    rs2 = _safe_radius2(grid, ix, iy, fx, fy, w)
-
-    # Too many candidates (a dense clump): straight to the tree.
-    big = count > _MAX_CANDIDATES
-    if big.any():
-        keep = np.flatnonzero(~big)
-        done, nb, left, next_w = _grid_batch(grid, q[keep], w, k) if keep.size else (
-            np.zeros(0, np.intp), np.zeros((0, k), np.intp), np.zeros(0, np.intp),
-            np.zeros(0, np.int64))
-        left = np.concatenate([keep[left], np.flatnonzero(big)])
-        return keep[done], nb, left, np.concatenate([next_w, np.zeros(int(big.sum()), np.int64)])
-
-    # Candidate grid rows of each group, the block's row slices one after the other, padded with
-    # the sentinel point at infinity.
+    rs2 = _safe_radius2(grid, ijk, frac, w)
     width = max(int(count_g.max()), k + 1)
-    col = np.arange(width)
-    cand = col + start[:, :1]
-    for j in range(1, start.shape[1]):
-        c0 = cum[:, j - 1 : j]
-        cand = np.where(col >= c0, col + (start[:, j : j + 1] - c0), cand)
-    cand[col >= count_g[:, None]] = n_pts
+    cand = _candidate_rows(start, stop, width, n_pts)
 
-    # float32 distances relative to a reference point per group (its column's centre, the
-    # first candidate's height), so the float32 numbers are of the size of the block.
+    # float32 coordinates relative to each group's voxel centre: numbers of the block's size.
     h = grid.cell_m
-    ref = [grid.lo[0] + (gx + 0.5) * h, grid.lo[1] + (gy + 0.5) * h,
-           np.where(count_g > 0, grid.coords[2][cand[:, 0]], 0.0)]
+    g = ijk[:, np.concatenate([[0], np.flatnonzero(np.diff(inv)) + 1])]
     cand32, q32 = [], []
     for axis in range(3):
-        cand32.append((np.take(grid.coords[axis], cand) - ref[axis][:, None]).astype(np.float32))
-        q32.append((q[:, axis] - ref[axis][inv]).astype(np.float32))
-    # Largest coordinate magnitude of each group's candidates and queries, for the error bound.
-    reach_z = np.maximum.reduce(np.abs(cand32[2]), axis=1, where=col < count_g[:, None],
-                                initial=0.0)
-    span = np.maximum((w + 0.5) * h, reach_z.astype(np.float64))[inv] + np.maximum.reduce(
-        [np.abs(v) for v in q32]).astype(np.float64)
+        ref = grid.lo[axis] + (g[axis] + 0.5) * h
+        cand32.append((np.take(grid.coords[axis], cand) - ref[:, None]).astype(np.float32))
+        q32.append((q[:, axis] - ref[inv]).astype(np.float32))
+    # Largest coordinate magnitude of candidate plus query, for the rounding bound below.
+    span = (w + 0.5) * h * 1.001 + np.maximum.reduce([np.abs(v) for v in q32]).astype(np.float64)
 
     d2 = np.take(cand32[0], inv, axis=0)
     d2 -= q32[0][:, None]
@@ -517,18 +516,18 @@ def _grid_batch(grid: ColumnGrid, q: np.ndarray, w: int, k: int):
         buf *= buf
         d2 += buf
 
-    # One sort finds the k nearest and their columns: each distance's low mantissa bits are
-    # replaced by its column (as bits, non-negative floats order like integers), so a row sorts
-    # by (truncated distance, column). The truncation is part of the error bound below.
+    # One sort finds the k nearest and their columns: the low mantissa bits of each distance
+    # are replaced by its column (non-negative floats order like their bit patterns), so a row
+    # sorts by (truncated distance, column). The truncation enters the bounds below.
     nbits = np.frexp(np.maximum(count_g - 1, 1).astype(np.float64))[1].astype(np.int32)
     low = ((np.int32(1) << nbits) - 1)[inv]
     packed = d2.view(np.int32)
     packed &= ~low[:, None]
-    packed |= col.astype(np.int32)
+    packed |= np.arange(width, dtype=np.int32)
     packed.sort(axis=1)
 
     # Bounds on the exact (float64) squared distances of the k-th and (k+1)-th candidates: the
-    # float32 rounding of coordinates and arithmetic is below _F32_ROUNDING * (8 d span + 4 d^2).
+    # float32 rounding of coordinates and arithmetic stays below _F32_ROUNDING (8 d span + 4 d^2).
     f32_inf = np.int32(0x7F800000)
     kth, after = packed[:, k - 1], packed[:, k]
     with np.errstate(invalid="ignore", over="ignore"):
@@ -556,8 +555,8 @@ def _grid_batch(grid: ColumnGrid, q: np.ndarray, w: int, k: int):
 
     kth2 = kth_up
     if unsure.any():
-        # Near ties, or a k-th distance at the edge: decide in float64, with the arithmetic of
-        # scipy's k-d tree (coordinate differences to the query, squared and summed).
+        # Near ties, or a k-th distance at the block's edge: decide in float64, with the
+        # arithmetic of scipy's k-d tree (coordinate differences to the query, squared, summed).
         u = np.flatnonzero(unsure)
         rows = cand[inv[u]]
         d64 = np.zeros(rows.shape)
@@ -568,41 +567,49 @@ def _grid_batch(grid: ColumnGrid, q: np.ndarray, w: int, k: int):
         kth64 = np.take_along_axis(d64, nearest[:, k - 1 : k], axis=1)[:, 0]
         ok = whole[u] | (kth64 < rs2[u])
         done = np.concatenate([done, u[ok]])
-        nb = np.concatenate([nb, np.sort(np.take_along_axis(rows[ok], nearest[ok], axis=1), axis=1)])
+        nb = np.concatenate([nb, np.sort(np.take_along_axis(rows[ok], nearest[ok], axis=1),
+                                         axis=1)])
         kth2 = kth2.copy()
         kth2[u] = kth64
         out[u[~ok]] = True
     left = np.flatnonzero(out)
-    next_w = _next_width(w, k, count[left], kth2[left], h)
-    return done, nb, left, next_w
+    return done, nb, left, _next_width(w, k, count[left], kth2[left], h)
 
 
-def _batches(grid: ColumnGrid, q: np.ndarray, rows: np.ndarray, w: int, chunk: int):
-    """Split column-sorted query rows into batches of similar candidate counts.
+def _plan(grid: VoxelGrid, q: np.ndarray, rows: np.ndarray, w: int, chunk: int):
+    """Batches of the voxel-sorted query rows ``rows`` for a width-``w`` pass, and the rows
+    whose block is too crowded for the grid (they go to the k-d tree).
 
-    Queries are ordered by the (geometric) size class of their block's candidate count, then by
-    column, so a batch's padded candidate matrix wastes little; each batch holds at most
+    Queries are ordered by the (geometric) size class of their block's candidate count, then
+    by voxel, so a batch's padded candidate matrix wastes little; a batch holds at most
     ``chunk`` queries and ``_BATCH_ELEMENTS`` query-candidate pairs.
     """
-    ix, iy, _, _ = _columns_of(grid, q[rows])
-    first, inv = _groups(ix, iy)
-    start, stop = _block_ranges(grid, ix[first], iy[first], w)
+    ijk, frac = _cells_of(grid, q[rows])
+    first, inv = _groups(ijk)
+    start, stop = _block_ranges(grid, ijk[:, first], w)
     count = (stop - start).sum(axis=1)
-    size_class = np.floor(np.log2(np.maximum(count, 1)) * 3.0).astype(np.int16)[inv]
-    rows = rows[np.argsort(size_class, kind="stable")]
-    per_class = np.bincount(size_class - size_class.min()) if rows.size else np.zeros(0, int)
-    top = np.maximum(np.exp2((np.arange(per_class.shape[0]) + size_class.min() + 1) / 3.0), 1)
-    out, pos = [], 0
-    for n_class, widest in zip(per_class, top):
+    crowded = count[inv] > _MAX_CANDIDATES
+    size_class = np.floor(np.log2(np.maximum(count, 1)) * 3.0).astype(np.int64)
+    size_class[count > _MAX_CANDIDATES] = -1
+    by_class = np.argsort(size_class[inv], kind="stable")
+    classes = size_class[inv][by_class]
+    bounds = np.flatnonzero(np.diff(classes)) + 1
+    batches = []
+    for lo_, hi_ in zip(np.concatenate([[0], bounds]), np.append(bounds, classes.shape[0])):
+        if classes[lo_] < 0:
+            continue
+        widest = max(2.0 ** ((classes[lo_] + 1) / 3.0), 1.0)
         step = int(max(1, min(chunk, _BATCH_ELEMENTS // widest)))
-        for s in range(pos, pos + int(n_class), step):
-            out.append(rows[s : min(s + step, pos + int(n_class))])
-        pos += int(n_class)
-    return out
+        for s in range(int(lo_), int(hi_), step):
+            sel = by_class[s : min(s + step, int(hi_))]
+            groups, local = np.unique(inv[sel], return_inverse=True)
+            batches.append((rows[sel], ijk[:, sel], frac[:, sel], start[groups], stop[groups],
+                            local))
+    return batches, rows[crowded]
 
 
 def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk: int, handle):
-    """Exact k nearest cloud points of every row of ``q`` (local frame, column-sorted).
+    """Exact k nearest cloud points of every row of ``q`` (local frame, voxel-sorted).
 
     ``handle(rows, nb)`` receives rows of ``q`` and their neighbours as ``(n, k)`` grid rows in
     ascending order (from several threads at once; the rows never overlap).
@@ -612,7 +619,16 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
     pool = ThreadPoolExecutor(n_threads) if n_threads > 1 else None
 
     def run_all(fn, jobs):
-        return list(pool.map(fn, jobs)) if pool is not None and len(jobs) > 1 else list(map(fn, jobs))
+        if pool is not None and len(jobs) > 1:
+            return list(pool.map(fn, jobs))
+        return [fn(job) for job in jobs]
+
+    def grid_job(item):
+        w, (rows, ijk, frac, start, stop, inv) = item
+        done, nb, left, next_w = _grid_batch(grid, q[rows], ijk, frac, start, stop, inv, w, k)
+        if done.size:
+            handle(rows[done], nb)
+        return rows[left], next_w
 
     to_tree = [np.zeros(0, np.intp)]
     try:
@@ -624,21 +640,17 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
             while pending.size:
                 jobs = []
                 for w in np.unique(width):
-                    sel = pending[width == w]
-                    jobs += [(int(w), b) for b in _batches(grid, q, sel, int(w), chunk)]
-
-                def job(item):
-                    w, rows = item
-                    done, nb, left, next_w = _grid_batch(grid, q[rows], w, k)
-                    if done.size:
-                        handle(rows[done], nb)
-                    return rows[left], next_w
-
-                results = run_all(job, jobs)
-                pending = np.concatenate([r for r, _ in results])
-                width = np.concatenate([w for _, w in results])
+                    batches, crowded = _plan(grid, q, pending[width == w], int(w), chunk)
+                    jobs += [(int(w), b) for b in batches]
+                    to_tree.append(crowded)
+                results = run_all(grid_job, jobs)
+                pending = np.concatenate([np.zeros(0, np.intp)] + [r for r, _ in results])
+                width = np.concatenate([np.zeros(0, np.int64)] + [w for _, w in results])
                 to_tree.append(pending[width == 0])
                 pending, width = pending[width > 0], width[width > 0]
+                if pending.size:
+                    by_row = np.argsort(pending)  # back to voxel order
+                    pending, width = pending[by_row], width[by_row]
         else:
             to_tree.append(np.arange(m))
         rest = np.concatenate(to_tree)
@@ -715,8 +727,7 @@ def _prepare(points, query, k: int, morton_sort: bool, workers: int, chunk_size:
             q_local = q_local[finite]
         caller = None
     if index.grid is not None and q_local.shape[0] > 1:
-        ix, iy, _, _ = _columns_of(index.grid, q_local)
-        key = (ix - ix.min()) * (int(iy.max() - iy.min()) + 1) + (iy - iy.min())
+        key = _sort_key(index.grid, _cells_of(index.grid, q_local)[0])
         if np.any(key[1:] < key[:-1]):
             perm = np.argsort(key)
             q_local = q_local[perm]

@@ -95,6 +95,12 @@ class PipelineOptions:
     rough_variation : float
         A sample whose (refined) neighbourhood has a surface variation above ``rough_variation
         + 2 x`` the cloud's planar noise floor is discarded as ``rough_geometry``.
+    refine_ratio : float
+        A shifted neighbourhood replaces the centred one only if its variation in excess of
+        the noise floor is at most this fraction of the centred one's.
+    refine_accept_variation : float
+        ... and its variation at most this plus twice the noise floor (nearly planar: 1e-3 is
+        ~7 mm rms off the plane over a 0.3 m neighbourhood).
     height_step_m : float or None
         A sample whose DSM cell and its 8 neighbours differ by more than this stands at a
         wall: its height (and so its neighbourhood) may be the other surface's; discarded as
@@ -111,9 +117,8 @@ class PipelineOptions:
     refine_normals: bool = True
     refine_shift_m: float | None = None
     rough_variation: float = 0.02
-    refine_ratio: float = 1.0 / 3.0
-    refine_accept_factor: float = 2.0
-    refine_accept_abs: float = 1e-5
+    refine_ratio: float = 0.1
+    refine_accept_variation: float = 1e-3
     height_step_m: float | None = 0.5
 
 
@@ -142,12 +147,13 @@ class GeometryRules:
     knn_radius_m : float
         ``sqrt(knn / (pi density))``, density = points / area of the cloud's bounding box.
     variation_floor : float
-        Median surface variation at the cloud's points.
+        Median surface variation at the cloud's points (the planar noise floor).
     refine_trigger : float
-        Neighbourhoods rougher than this are candidates for refinement.
+        Neighbourhoods rougher than this (``2 floor + 1e-4``) are candidates for refinement.
     refine_accept : float
         A shifted neighbourhood replaces the centred one only if its variation is at most this
-        (and at most a third of the centred one's).
+        (``2 floor + refine_accept_variation``) and its excess over the floor at most
+        ``refine_ratio`` times the centred one's.
     refine_tolerance_m : float
         ... and if its plane, drawn through the sample, meets the DSM at the shifted position
         within this height.
@@ -155,6 +161,7 @@ class GeometryRules:
         Shift of the refinement neighbourhoods.
     rough_max : float
         Samples rougher than this after refinement are discarded (``rough_geometry``).
+    refine_ratio : float
     """
 
     knn: int
@@ -165,7 +172,7 @@ class GeometryRules:
     refine_tolerance_m: float
     shift_m: float
     rough_max: float
-    refine_ratio: float = 1.0 / 3.0
+    refine_ratio: float = 0.1
 
     def to_dict(self) -> dict:
         return {k: (float(v) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
@@ -190,7 +197,8 @@ def geometry_rules(index, n_points: int, area_m2: float, knn: int,
     sigma = radius * math.sqrt(max(floor, 0.0) / 2.0)
     return GeometryRules(
         knn=int(knn), knn_radius_m=float(radius), variation_floor=floor,
-        refine_trigger=3.0 * floor + 1e-4, refine_accept=opt.refine_accept_factor * floor + opt.refine_accept_abs,
+        refine_trigger=2.0 * floor + 1e-4,
+        refine_accept=2.0 * floor + float(opt.refine_accept_variation),
         refine_tolerance_m=max(0.02, 3.0 * sigma),
         shift_m=float(opt.refine_shift_m) if opt.refine_shift_m else float(radius),
         rough_max=float(opt.rough_variation) + 2.0 * floor, refine_ratio=float(opt.refine_ratio))
@@ -204,8 +212,8 @@ def refine_normals(index, dsm_grid, dsm_transform, positions, normals0, variatio
     a plane tilted between them. For every sample rougher than ``rules.refine_trigger``, two
     neighbourhoods shifted by ``rules.shift_m`` along the horizontal direction of its normal's
     tilt (one toward the edge, one away from it) are fitted too. A shifted fit replaces the
-    centred one when (a) it is planar (variation <= ``refine_accept`` and <= a third of the
-    centred one) and (b) its plane, drawn through the sample, meets the DSM at the shifted
+    centred one when (a) it is planar (variation <= ``refine_accept``, and its excess over the
+    noise floor at most ``refine_ratio`` of the centred one's) and (b) its plane, drawn through the sample, meets the DSM at the shifted
     position within ``refine_tolerance_m`` — the shifted neighbourhood lies on the sample's own
     surface, not on the other side of the edge. Of two such fits the flatter wins. Smooth
     curved surfaces (crowns, bumpy terrain) rarely pass (a), so their normals are kept.
@@ -242,8 +250,10 @@ def refine_normals(index, dsm_grid, dsm_transform, positions, normals0, variatio
         z_plane = np.concatenate([pos[:, 2], pos[:, 2]]) - (
             cand[:, 0] * offsets[:, 0] + cand[:, 1] * offsets[:, 1]) / cand[:, 2]
     sv_c = np.concatenate([sv[todo], sv[todo]])
+    floor = rules.variation_floor
     ok = (np.isfinite(z) & (np.abs(z - z_plane) <= rules.refine_tolerance_m)
-          & (cand_sv <= rules.refine_accept) & (cand_sv <= rules.refine_ratio * sv_c))
+          & (cand_sv <= rules.refine_accept)
+          & (cand_sv - floor <= rules.refine_ratio * (sv_c - floor)))
     m = todo.size
     score = np.where(ok, cand_sv, np.inf).reshape(2, m)
     pick = np.argmin(score, axis=0)

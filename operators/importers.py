@@ -30,6 +30,7 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from . import mesh_data, node_groups
+from ..blender_properties import object_metadata
 
 POINT_CLOUD_SUFFIXES = (".las", ".laz", ".ply", ".xyz", ".csv", ".txt", ".pts")
 SWATH_SUFFIXES = (".hdr", ".tif", ".tiff", ".gtif", ".img", ".raw", ".bil", ".bsq", ".bip", ".dat")
@@ -428,7 +429,7 @@ def _cloud_height_m(scene, origin) -> float:
     """Mean world height of the scene's point clouds (the first found), else the origin's z."""
     for ob in scene.objects:
         if ob.spectral_brdf.kind == "POINT_CLOUD":
-            mean = ob.spectral_brdf.metadata().get("mean_m")
+            mean = object_metadata(ob).get("mean_m")
             if mean:
                 return float(mean[2])
     return float(origin[2])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import bpy
 
+from ..blender_properties import scene_summary
 from ..operators.demo import SPECTRAL_BRDF_OT_generate_demo
 
 _SPACE, _REGION, _CATEGORY = "VIEW_3D", "UI", "Spectral BRDF"
@@ -223,7 +224,7 @@ class SPECTRAL_BRDF_PT_brdf(_Sub, bpy.types.Panel):
         row.prop(props, "phi_o_bins")
         col.prop(props, "report_band_nm")
         layout.operator("spectral_brdf.compute_brdf", icon="PLAY")
-        summary = props.summary()
+        summary = scene_summary(context.scene)
         if not summary.get("materials"):
             return
         titles, rows = coverage_rows(summary)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from spectral_brdf.core.io.pointcloud import PointCloud, read_point_cloud, write_ply
+from spectral_brdf.blender_properties import object_metadata
 
 AUTZEN = "autzen-lidar-rgb/autzen_trim.laz"
 AUTZEN_SUBSET = "autzen-lidar-rgb/simple.las"
@@ -52,7 +53,7 @@ def test_autzen_laz_vertices_colours_classes_and_origin(addon, shared_data):
     assert sorted(np.unique(cls).tolist()) == [1, 2]
     assert "normal_est" not in ob.data.attributes  # Autzen has no normals
 
-    meta = ob.spectral_brdf.metadata()
+    meta = object_metadata(ob)
     assert meta["points"] == 110_000 and meta["origin_m"] == [636001.0, 848935.0, 406.0]
     assert meta["mean_m"] == pytest.approx(world.xyz.mean(axis=0).tolist(), abs=1e-3)
 
@@ -64,7 +65,7 @@ def test_points_modifier_makes_a_coloured_point_cloud(addon, shared_data):
     [ob] = _clouds()
     [mod] = ob.modifiers
     assert mod.type == "NODES" and mod.node_group.name == "Spectral BRDF Points"
-    meta = ob.spectral_brdf.metadata()
+    meta = object_metadata(ob)
     lo, hi = np.array(meta["bounds_min_m"]), np.array(meta["bounds_max_m"])
     spacing_m = math.sqrt((hi[0] - lo[0]) * (hi[1] - lo[1]) / 110_000)
     radius = mod[node_groups.input_identifier(mod.node_group, "Radius")]

@@ -16,6 +16,7 @@ import tomli_w
 from spectral_brdf.core.io.cube import open_cube
 from spectral_brdf.core.io.pointcloud import read_point_cloud
 from spectral_brdf.core.io.survey import load_survey
+from spectral_brdf.blender_properties import object_metadata
 
 STEP_M = 0.02  # importers.SWATH_STACK_STEP_M: each further swath plane 2 cm higher
 
@@ -94,7 +95,7 @@ def test_sun_lamp_points_along_the_survey_sun(addon, demo):
     shines = np.array(sun.matrix_world.to_3x3() @ __import__("mathutils").Vector((0, 0, -1)))
     assert np.allclose(shines, -w_i, atol=1e-6)
     assert shines[2] < 0 and shines[0] < 0 and shines[1] > 0  # sun in the south-east, light to the north-west
-    meta = sun.spectral_brdf.metadata()
+    meta = object_metadata(sun)
     assert meta["elevation_deg"] == 54.62 and meta["azimuth_deg"] == 137.51
     assert np.allclose(meta["w_i"], w_i, atol=1e-12)
 
@@ -132,7 +133,7 @@ def test_a_trajectory_becomes_a_curve_through_its_positions(addon, demo, tmp_pat
     ob = bpy.data.objects["Flight line swath-1"]
     world = mesh_data.curve_points(ob.data).astype(np.float64) + origin
     assert world.shape == (200, 3) and np.abs(world - track[:, 1:]).max() < 0.01
-    assert ob.spectral_brdf.metadata()["trajectory"] == str(csv)
+    assert object_metadata(ob)["trajectory"] == str(csv)
 
 
 def test_swath_planes_match_their_map_transforms(addon, demo):
@@ -149,7 +150,7 @@ def test_swath_planes_match_their_map_transforms(addon, demo):
         got = {(round(a, 2), round(b, 2)) for a, b in world[:, :2]}
         assert got == {(round(float(a), 2), round(float(b), 2)) for a, b in zip(x, y)}
         assert np.allclose(world[:, 2], mean_z + i * STEP_M, atol=1e-3)
-        meta = ob.spectral_brdf.metadata()
+        meta = object_metadata(ob)
         assert meta["transform"] == list(cube.transform.to_gdal())
         assert (meta["lines"], meta["samples"], meta["bands"]) == (200, 640, 200)
         assert meta["wavelength_range_nm"] == [440.0, 900.0]
@@ -270,5 +271,5 @@ def test_saved_blend_holds_no_cube(addon, demo, tmp_path):
     bpy.ops.wm.open_mainfile(filepath=str(whole))
     sw = bpy.data.objects["swath-1"]
     assert sw.spectral_brdf.kind == "SWATH" and sw.spectral_brdf.source_path == str(survey.swaths[0].path)
-    assert sw.spectral_brdf.metadata()["lines"] == 200
+    assert object_metadata(sw)["lines"] == 200
     assert bpy.data.images["swath-1 preview"].packed_file is not None

@@ -13,6 +13,7 @@ import pytest
 from spectral_brdf.core import preview as pv
 from spectral_brdf.core.io.cube import open_cube
 from spectral_brdf.core.io.pointcloud import PointCloud, write_ply
+from spectral_brdf.blender_properties import object_metadata
 
 TILES = "enmap-potsdam-geotiff/images"
 CORN = "corn-kernel-envi-bil/corn-kernel-hyperspectral.hdr"
@@ -105,7 +106,7 @@ def test_plane_at_the_clouds_mean_height_or_a_given_height(addon, shared_data, t
     assert _import(path) == {"FINISHED"}
     [ob] = _swaths()
     assert _world_corners(ob)[:, 2] == pytest.approx(np.full(4, xyz[:, 2].mean()), abs=1e-4)
-    assert ob.spectral_brdf.metadata()["height_m"] == pytest.approx(xyz[:, 2].mean())
+    assert object_metadata(ob)["height_m"] == pytest.approx(xyz[:, 2].mean())
     assert _import(path, use_height=True, height_m=123.5) == {"FINISHED"}
     [ob] = _swaths()
     assert _world_corners(ob)[:, 2] == pytest.approx(np.full(4, 123.5), abs=1e-4)

@@ -16,6 +16,7 @@ import pytest
 from PIL import Image
 
 from spectral_brdf.core.io.cube import open_cube
+from spectral_brdf.blender_properties import object_metadata
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
 RES_X, RES_Y = 256, 80  # 64 m x 20 m at 0.25 m per render pixel (2.5 swath pixels)
@@ -34,7 +35,7 @@ def demo(tmp_path_factory) -> Path:
 
 def _render_top_view(swath_ob, path: Path) -> np.ndarray:
     scene = bpy.context.scene
-    meta = swath_ob.spectral_brdf.metadata()
+    meta = object_metadata(swath_ob)
     width_m = meta["samples"] * meta["pixel_size_m"][0]
     cam_data = bpy.data.cameras.new("top")
     cam_data.type = "ORTHO"
@@ -63,7 +64,7 @@ def _render_top_view(swath_ob, path: Path) -> np.ndarray:
 def _ground_positions(swath_ob):
     """Map (x, y) of every render pixel centre, (RES_Y, RES_X) each, row 0 at the top (north)."""
     origin = np.array(bpy.context.scene.spectral_brdf.origin_m, dtype=np.float64)
-    meta = swath_ob.spectral_brdf.metadata()
+    meta = object_metadata(swath_ob)
     width_m = meta["samples"] * meta["pixel_size_m"][0]
     px = width_m / RES_X
     u = (np.arange(RES_X) + 0.5) * px - width_m / 2

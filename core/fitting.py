@@ -73,7 +73,6 @@ FIT_VERSION = 1
 DEFAULT_MIN_CELLS = 12
 MODEL_NAMES = ("diffuse_ggx", "rpv", "lambertian")
 _MODEL_CLASSES = {"diffuse_ggx": DiffuseGGX, "rpv": RPV, "lambertian": Lambertian}
-_CLASS_TO_NAME = {"DiffuseGGX": "diffuse_ggx", "RPV": "rpv", "Lambertian": "lambertian"}
 _LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
 _WEIGHTS = ("sem", "count", "uniform")
 
@@ -136,6 +135,10 @@ class FitResult:
         ``"cell_centre"`` or ``"cell_mean"`` (the table carried mean sample angles).
     n_evaluations : int
         Model evaluations spent (grid search plus refinement).
+    extra : mapping
+        Details: ``min_cell_samples``, ``min_cells``, ``layer``, ``fixed``, the final robust
+        ``cost`` and, for a metallic choice, ``cost_by_metallic`` (stored as fit.json's
+        ``details``).
     """
 
     model_name: str
@@ -200,6 +203,7 @@ class FitResult:
             "f_scale": float(self.f_scale),
             "angles": self.angles,
             "n_evaluations": int(self.n_evaluations),
+            "details": _json_ready(dict(self.extra)),
             "units": {"rmse": "1/sr", "brdf": "1/sr"},
         }
 
@@ -895,7 +899,7 @@ def _fit_from_dict(d: Mapping[str, Any], source: Path) -> FitResult:
             cells_used=int(d["cells_used"]), samples_used=int(d["samples_used"]),
             fallback=bool(d["fallback"]), reason=str(d["reason"]), weights=str(d["weights"]),
             loss=str(d["loss"]), f_scale=_nan_if_none(d["f_scale"]), angles=str(d["angles"]),
-            n_evaluations=int(d["n_evaluations"]))
+            n_evaluations=int(d["n_evaluations"]), extra=dict(d.get("details") or {}))
     except KeyError as exc:
         raise InputError(source, f"is not a fit.json of this version: missing {exc.args[0]}") from None
     except (TypeError, ValueError) as exc:

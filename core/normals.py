@@ -264,6 +264,13 @@ def build_neighbour_index(
     InputError
         If the cloud has fewer than 3 points or non-finite coordinates.
     """
+    return _build_index(points, morton_sort, k, leafsize=leafsize, with_tree=True)
+
+
+def _build_index(points, morton_sort: bool, k: int, leafsize: int = 16,
+                 with_tree: bool = True) -> NeighbourIndex:
+    """:func:`build_neighbour_index`; without the tree (``tree=None``) for an index used by a
+    single call, which builds a tree only if some query needs one."""
     xyz, path = world_points(points)
     n = xyz.shape[0]
     if n < 3:
@@ -287,7 +294,9 @@ def build_neighbour_index(
     else:
         order, rows, columns = None, perm, np.ascontiguousarray(local.T)
     grid = VoxelGrid(coords=coords, rows=rows, **spec)
-    tree = cKDTree(local, leafsize=leafsize, balanced_tree=False, compact_nodes=False)
+    tree = None
+    if with_tree:
+        tree = cKDTree(local, leafsize=leafsize, balanced_tree=False, compact_nodes=False)
     index = NeighbourIndex(origin, local, tree, grid_lo, grid_size, order, columns, path,
                            grid=grid)
     index.search_radius[k] = scale
@@ -475,11 +484,12 @@ def _next_width(w: int, k: int, count: np.ndarray, kth2: np.ndarray, cell_m: flo
     return np.where(tree, 0, np.minimum(nxt, _MAX_BLOCK_WIDTH)).astype(np.int64)
 
 
-def _grid_batch(grid: VoxelGrid, q, ijk, frac, start, stop, inv, w: int, k: int):
+def _grid_batch(grid: VoxelGrid, q, ijk, frac, start, stop, crowded, inv, w: int, k: int):
     """Exact k nearest neighbours of voxel-sorted queries from their width-``w`` blocks.
 
     ``q`` (B, 3) local; ``ijk``, ``frac`` (3, B) their voxels; ``start``, ``stop`` (U, R) the
-    block ranges of the U groups; ``inv`` (B,) the group of each query.
+    block ranges of the U groups, ``crowded`` (U,) groups left to the tree; ``inv`` (B,) the
+    group of each query.
 
     Returns
     -------
@@ -573,46 +583,61 @@ def _grid_batch(grid: VoxelGrid, q, ijk, frac, start, stop, inv, w: int, k: int)
         kth2[u] = kth64
         out[u[~ok]] = True
     left = np.flatnonzero(out)
-    return done, nb, left, _next_width(w, k, count[left], kth2[left], h)
+    next_w = _next_width(w, k, count[left], kth2[left], h)
+    next_w[crowded[inv[left]]] = 0
+    return done, nb, left, next_w
 
 
-def _plan(grid: VoxelGrid, q: np.ndarray, rows: np.ndarray, w: int, chunk: int):
-    """Batches of the voxel-sorted query rows ``rows`` for a width-``w`` pass, and the rows
-    whose block is too crowded for the grid (they go to the k-d tree).
+def _plan(grid: VoxelGrid, q: np.ndarray, rows: np.ndarray, w: int, chunk: int, cells=None):
+    """Batches of the voxel-sorted query rows ``rows`` for a width-``w`` pass.
 
     Queries are ordered by the (geometric) size class of their block's candidate count, then
-    by voxel, so a batch's padded candidate matrix wastes little; a batch holds at most
-    ``chunk`` queries and ``_BATCH_ELEMENTS`` query-candidate pairs.
+    by voxel, and cut into runs of at most ``chunk`` queries and, where blocks are crowded,
+    fewer, so that queries x padded candidates stays within ``_BATCH_ELEMENTS``.
+    ``cells``: the rows' ``_cells_of``, if already known.
     """
-    ijk, frac = _cells_of(grid, q[rows])
+    ijk, frac = cells if cells is not None else _cells_of(grid, q[rows])
     first, inv = _groups(ijk)
     start, stop = _block_ranges(grid, ijk[:, first], w)
     count = (stop - start).sum(axis=1)
-    crowded = count[inv] > _MAX_CANDIDATES
-    size_class = np.floor(np.log2(np.maximum(count, 1)) * 3.0).astype(np.int64)
-    size_class[count > _MAX_CANDIDATES] = -1
-    by_class = np.argsort(size_class[inv], kind="stable")
-    classes = size_class[inv][by_class]
-    bounds = np.flatnonzero(np.diff(classes)) + 1
+    crowded = count > _MAX_CANDIDATES  # these go to the k-d tree; no candidates kept
+    if crowded.any():
+        stop[crowded] = start[crowded]
+        count[crowded] = 0
+    # Groups in order of the size class of their candidate count (steps of 2^(1/3)), each
+    # class in voxel order: a batch's rows are then padded to a similar width.
+    size_class = np.log2(np.maximum(count, 1)) * 3.0
+    by_class = np.argsort(size_class.astype(np.int16), kind="stable")
+    if np.any(by_class[1:] < by_class[:-1]):
+        sizes = np.diff(np.append(first, inv.shape[0]))[by_class]
+        run = np.arange(inv.shape[0]) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+        perm = np.repeat(first[by_class], sizes) + run
+        rows, ijk, frac = rows[perm], ijk[:, perm], frac[:, perm]
+        start, stop, count, crowded = (v[by_class] for v in (start, stop, count, crowded))
+        inv = np.repeat(np.arange(by_class.shape[0]), sizes)
     batches = []
-    for lo_, hi_ in zip(np.concatenate([[0], bounds]), np.append(bounds, classes.shape[0])):
-        if classes[lo_] < 0:
-            continue
-        widest = max(2.0 ** ((classes[lo_] + 1) / 3.0), 1.0)
-        step = int(max(1, min(chunk, _BATCH_ELEMENTS // widest)))
-        for s in range(int(lo_), int(hi_), step):
-            sel = by_class[s : min(s + step, int(hi_))]
-            groups, local = np.unique(inv[sel], return_inverse=True)
-            batches.append((rows[sel], ijk[:, sel], frac[:, sel], start[groups], stop[groups],
-                            local))
-    return batches, rows[crowded]
+    m = rows.shape[0]
+    s = 0
+    while s < m:
+        e = min(s + chunk, m)
+        g0, g1 = inv[s], inv[e - 1] + 1
+        fit = max(1, _BATCH_ELEMENTS // max(int(count[g0:g1].max()), 1))
+        if fit < e - s:
+            e = s + fit
+            g1 = inv[e - 1] + 1
+        batches.append((rows[s:e], ijk[:, s:e], frac[:, s:e], start[g0:g1], stop[g0:g1],
+                        crowded[g0:g1], inv[s:e] - g0))
+        s = e
+    return batches
 
 
-def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk: int, handle):
+def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk: int, handle,
+            cells=None):
     """Exact k nearest cloud points of every row of ``q`` (local frame, voxel-sorted).
 
     ``handle(rows, nb)`` receives rows of ``q`` and their neighbours as ``(n, k)`` grid rows in
-    ascending order (from several threads at once; the rows never overlap).
+    ascending order (from several threads at once; the rows never overlap). ``cells``: the
+    queries' ``_cells_of``, if already known.
     """
     grid = index.grid
     m = q.shape[0]
@@ -624,8 +649,9 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
         return [fn(job) for job in jobs]
 
     def grid_job(item):
-        w, (rows, ijk, frac, start, stop, inv) = item
-        done, nb, left, next_w = _grid_batch(grid, q[rows], ijk, frac, start, stop, inv, w, k)
+        w, (rows, ijk, frac, start, stop, crowded, inv) = item
+        done, nb, left, next_w = _grid_batch(grid, q[rows], ijk, frac, start, stop, crowded,
+                                             inv, w, k)
         if done.size:
             handle(rows[done], nb)
         return rows[left], next_w
@@ -640,9 +666,9 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
             while pending.size:
                 jobs = []
                 for w in np.unique(width):
-                    batches, crowded = _plan(grid, q, pending[width == w], int(w), chunk)
-                    jobs += [(int(w), b) for b in batches]
-                    to_tree.append(crowded)
+                    sel = pending[width == w]
+                    known = cells if sel.shape[0] == m else None
+                    jobs += [(int(w), b) for b in _plan(grid, q, sel, int(w), chunk, known)]
                 results = run_all(grid_job, jobs)
                 pending = np.concatenate([np.zeros(0, np.intp)] + [r for r, _ in results])
                 width = np.concatenate([np.zeros(0, np.int64)] + [w for _, w in results])
@@ -655,7 +681,10 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
             to_tree.append(np.arange(m))
         rest = np.concatenate(to_tree)
         if rest.size:
-            _, idx = index.tree.query(q[rest], k=k, workers=n_threads)
+            tree = index.tree
+            if tree is None:  # an index made for one call: the tree only when needed
+                tree = cKDTree(index.points_local, balanced_tree=False, compact_nodes=False)
+            _, idx = tree.query(q[rest], k=k, workers=n_threads)
             idx = idx.reshape(rest.shape[0], k)
             if grid is not None and grid.rows is not None:
                 rank = np.empty_like(grid.rows)
@@ -709,7 +738,7 @@ def _prepare(points, query, k: int, morton_sort: bool, workers: int, chunk_size:
     if isinstance(points, NeighbourIndex):
         index = points
     else:
-        index = build_neighbour_index(points, morton_sort=morton_sort, k=max(int(k), 1))
+        index = _build_index(points, morton_sort, max(int(k), 1), with_tree=False)
     k = min(int(k), index.n_points)
     finite = None
     if query is None:
@@ -726,14 +755,21 @@ def _prepare(points, query, k: int, morton_sort: bool, workers: int, chunk_size:
         else:
             q_local = q_local[finite]
         caller = None
-    if index.grid is not None and q_local.shape[0] > 1:
-        key = _sort_key(index.grid, _cells_of(index.grid, q_local)[0])
-        if np.any(key[1:] < key[:-1]):
-            perm = np.argsort(key)
-            q_local = q_local[perm]
-            caller = perm if caller is None else caller[perm]
+    cells = None
+    grid = index.grid
+    if grid is not None and q_local.shape[0] > 1:
+        # The cloud itself is in voxel order when it was sorted; anything else is sorted here.
+        if not (query is None and grid.rows is None):
+            cells = _cells_of(grid, q_local)
+            key = _sort_key(grid, cells[0])
+            if np.any(key[1:] < key[:-1]):
+                perm = np.argsort(key)
+                q_local = q_local[perm]
+                cells = (cells[0][:, perm], cells[1][:, perm])
+                caller = perm if caller is None else caller[perm]
     n_threads = (os.cpu_count() or 1) if workers == -1 else max(1, int(workers))
-    return index, k, q_local, caller, finite, n_threads, min(int(chunk_size), _CHUNK_QUERIES)
+    chunk = min(int(chunk_size), _CHUNK_QUERIES)
+    return index, k, q_local, caller, finite, n_threads, chunk, cells
 
 
 def _unsort(values: np.ndarray, caller, finite, fill):
@@ -770,7 +806,7 @@ def nearest_neighbours(
     """
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
-    index, k, q_local, caller, finite, n_threads, chunk = _prepare(
+    index, k, q_local, caller, finite, n_threads, chunk, cells = _prepare(
         points, query, k, morton_sort, workers, chunk_size)
     out = np.empty((q_local.shape[0], k), dtype=np.intp)
     grid = index.grid
@@ -782,7 +818,7 @@ def nearest_neighbours(
     def handle(rows, nb):
         out[rows] = nb if to_cloud is None else np.sort(to_cloud[nb], axis=1)
 
-    _search(index, q_local, k, n_threads, chunk, handle)
+    _search(index, q_local, k, n_threads, chunk, handle, cells)
     return _unsort(out, caller, finite, -1)
 
 
@@ -828,7 +864,7 @@ def estimate_normals(
     """
     if k < 3:
         raise ValueError(f"k must be at least 3, got {k}")
-    index, k, q_local, caller, finite, n_threads, chunk = _prepare(
+    index, k, q_local, caller, finite, n_threads, chunk, cells = _prepare(
         points, query, k, morton_sort, workers, chunk_size)
     m = q_local.shape[0]
     normals = np.empty((m, 3), dtype=np.float32)
@@ -840,7 +876,7 @@ def estimate_normals(
         normals[rows] = vec
         variation[rows] = var
 
-    _search(index, q_local, k, n_threads, chunk, handle)
+    _search(index, q_local, k, n_threads, chunk, handle, cells)
     normals = _unsort(normals, caller, finite, np.nan)
     variation = _unsort(variation, caller, finite, np.nan)
     return (normals, variation) if return_quality else normals

@@ -678,7 +678,7 @@ def segment_survey(survey: Survey | str | Path, *, progress: ProgressFn | None =
 def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
                progress: ProgressFn | None = None, cancel: Callable[[], bool] | None = None,
                options: PipelineOptions = PipelineOptions(), log=None,
-               accumulators_out=None) -> dict:
+               accumulators_out=None, sample_hook=None) -> dict:
     """Run the whole pipeline on a survey and write its results folder atomically.
 
     Parameters
@@ -698,6 +698,11 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
         Also save each material's :class:`.binning.BrdfAccumulator` (float64 sums) as
         ``<slug>.npz`` in this folder (created), for merging runs of single swaths
         (:meth:`.binning.BrdfAccumulator.combine_files`). Not part of the results layout.
+    sample_hook : callable(swath_name, samples), optional
+        Called for every chunk with the samples that reached the grid: a dict of arrays
+        ``row``, ``col`` (swath pixel), ``label``, ``theta_i_deg``, ``theta_o_deg``,
+        ``phi_o_deg``, ``cell`` (flat grid index), ``normal``, ``w_o`` (world, ENU) and
+        ``brdf`` (N, B) 1/sr. For inspection and tests; the arrays are the caller's to keep.
 
     Returns
     -------
@@ -719,7 +724,7 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
     writer.open()
     scratch = Path(tempfile.mkdtemp(prefix=".spectral-brdf-samples-", dir=writer.path.parent))
     try:
-        summary, states = _run(survey, writer, scratch, options, report, say)
+        summary, states = _run(survey, writer, scratch, options, report, say, sample_hook)
         summary["timing_s"] = round(time.perf_counter() - t_start, 3)
         writer.write_summary(summary)
         writer.write_report(report_markdown(summary))
@@ -775,7 +780,7 @@ def _preflight(survey: Survey, cubes: dict, cloud_bounds_world) -> tuple[list, l
 
 
 def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOptions, report,
-         say) -> tuple[dict, list]:
+         say, sample_hook=None) -> tuple[dict, list]:
     brdf = survey.brdf
     report(0.0, "reading the point cloud")
     cloud = read_point_cloud(survey.point_cloud.path, origin="auto")
@@ -852,7 +857,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             shadow_grid=shadow_grid, step_grid=step_grid, rules=rules, options=opt, w_i=w_i, cos_sun=cos_sun,
             cos_grazing=cos_grazing, sensor_spec=swath.sensor,
             trajectory=None if job.trajectory is None else job.trajectory - origin,
-            grid=grid, truth=truth, band_idx=job.band_idx, where=where)
+            grid=grid, truth=truth, band_idx=job.band_idx, where=where, swath_name=swath.name,
+            sample_hook=sample_hook)
         for row0, block in cube.iter_row_chunks(opt.rows_per_chunk, bands=job.band_idx):
             rows = block.shape[0]
             lab = seg.labels[row0:row0 + rows]
@@ -955,6 +961,8 @@ class _ChunkContext:
     truth: _Truth | None
     band_idx: np.ndarray
     where: str
+    swath_name: str = ""
+    sample_hook: Callable | None = None
 
 
 def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance,
@@ -1028,6 +1036,11 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
         f[ok] = radiometry.brdf_from_reflectance(reflectance[ok], ctx.cos_sun, cos_i[ok])
     mark(~np.isfinite(f).all(axis=1), "nan")
     used = reason < 0
+    if ctx.sample_hook is not None and used.any():
+        ctx.sample_hook(ctx.swath_name, {
+            "row": rows_abs[used], "col": cc[used], "label": labels[used],
+            "theta_i_deg": ti[used], "theta_o_deg": to[used], "phi_o_deg": po[used],
+            "cell": cell[used], "normal": n[used], "w_o": w_o[used], "brdf": f[used]})
 
     for st in states:
         mine = labels == st.label

@@ -4,8 +4,9 @@
 Runs in a subprocess with a temporary BLENDER_USER_RESOURCES, so the user's Blender
 configuration is never touched and the extension is imported as
 ``bl_ext.user_default.spectral_brdf`` with its bundled wheels extracted by Blender itself. Done
-twice from the same zip: in bpy 5.0 (CPython 3.11, numpy 1.26: the cp311 wheels) and in bpy 5.1
-(CPython 3.13, numpy 2: the cp313 wheels), which shows the two sets coexist in one package.
+three times from the same zip: in bpy 4.2 (the oldest supported Blender), in bpy 5.0 (CPython
+3.11, numpy 1.26: the cp311 wheels) and in bpy 5.1 (CPython 3.13, numpy 2: the cp313 wheels),
+which shows the two wheel sets coexist in one package.
 """
 
 from __future__ import annotations
@@ -112,6 +113,14 @@ INSTALL_SCRIPT = textwrap.dedent(
     out["demo"] = sorted(bpy.ops.spectral_brdf.generate_demo(directory=demo_dir, size="tiny"))
     out["demo_survey"] = os.path.isfile(os.path.join(demo_dir, "survey.toml"))
     out["core_from_extension"] = sys.modules[module + ".core.synthetic.generate"].__file__.startswith(user_dir)
+    # ...and imported by the installed importer: point cloud, swaths, sun, flight lines.
+    out["import_survey"] = sorted(bpy.ops.spectral_brdf.import_survey(
+        filepath=os.path.join(demo_dir, "survey.toml")))
+    out["imported_kinds"] = sorted(ob.spectral_brdf.kind for ob in bpy.data.objects
+                                   if ob.spectral_brdf.kind != "NONE")
+    cloud = [ob for ob in bpy.data.objects if ob.spectral_brdf.kind == "POINT_CLOUD"]
+    out["cloud_vertices"] = len(cloud[0].data.vertices) if cloud else 0
+    out["cloud_points_in_file"] = int(laspy.read(os.path.join(demo_dir, "cloud.laz")).header.point_count)
 
     bpy.ops.preferences.addon_disable(module=module)
     out["after_disable_operator"] = hasattr(bpy.types, "SPECTRAL_BRDF_OT_generate_demo")
@@ -128,6 +137,7 @@ def linux_zip(extension_zips) -> Path:
 
 # (interpreter, expected Blender series, CPython tag, numpy major.minor prefix)
 BLENDERS = {
+    "bpy42-cp311": (REPO_ROOT / ".venv-bpy42" / "bin" / "python", (4, 2), "cp311", "1.26."),
     "bpy50-cp311": (Path(sys.executable), (5, 0), "cp311", "1.26."),
     "bpy51-cp313": (REPO_ROOT / ".venv-bpy51" / "bin" / "python", (5, 1), "cp313", "2."),
 }
@@ -197,3 +207,10 @@ def test_installed_operator_generates_the_demo_survey(installed):
     assert installed["demo"] == ["FINISHED"]
     assert installed["demo_survey"]
     assert installed["core_from_extension"]
+
+
+def test_installed_extension_imports_the_demo_survey(installed):
+    assert installed["import_survey"] == ["FINISHED"]
+    assert installed["imported_kinds"] == ["FLIGHT_LINE", "FLIGHT_LINE", "POINT_CLOUD", "SUN",
+                                           "SWATH", "SWATH"]
+    assert installed["cloud_vertices"] == installed["cloud_points_in_file"] > 10000

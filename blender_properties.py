@@ -35,6 +35,14 @@ OBJECT_KINDS = (
 )
 
 
+# Update callbacks are module functions too (see the note on helpers below).
+def _normals_colour_changed(props, _context) -> None:
+    """Update of ``show_normals_colour``: recolour the point clouds of the property's scene."""
+    from .operators.pipeline_ops import show_normal_colours_in_scene
+
+    show_normal_colours_in_scene(props.id_data, props.show_normals_colour)
+
+
 class SPECTRAL_BRDF_PG_material(bpy.types.PropertyGroup):
     """One material to segment and measure (a ``[[material]]`` of the survey)."""
 
@@ -82,7 +90,10 @@ class SPECTRAL_BRDF_PG_scene(bpy.types.PropertyGroup):
     # Geometry
     knn: IntProperty(name="Neighbours (k)", default=30, min=3, max=500,
                      description="Neighbours per normal (kNN PCA on the point cloud)")
-    show_normals_colour: BoolProperty(name="Colour by normal", default=False)
+    show_normals_colour: BoolProperty(
+        name="Colour by normal", default=False, update=_normals_colour_changed,
+        description="Show the point clouds coloured by their estimated normals instead of their "
+                    "own colours")
 
     # BRDF grid
     theta_i_edges_deg: StringProperty(name="Incident zenith edges", default="0, 20, 40, 60, 80",
@@ -113,6 +124,13 @@ class SPECTRAL_BRDF_PG_object(bpy.types.PropertyGroup):
 # Blender 4.2 Python module at interpreter exit (seen with bpy 4.2.23), and 4.2 is supported.
 
 
+def _json_dict(text: str) -> dict:
+    try:
+        return json.loads(text) if text else {}
+    except ValueError:
+        return {}
+
+
 def scene_origin(scene) -> tuple[float, float, float]:
     """The scene's local origin as floats (world = local + origin)."""
     return tuple(float(v) for v in scene.spectral_brdf.origin_m)
@@ -120,20 +138,12 @@ def scene_origin(scene) -> tuple[float, float, float]:
 
 def scene_summary(scene) -> dict:
     """The last pipeline run's summary.json as a dict ({} when there is none)."""
-    text = scene.spectral_brdf.summary_json
-    try:
-        return json.loads(text) if text else {}
-    except ValueError:
-        return {}
+    return _json_dict(scene.spectral_brdf.summary_json)
 
 
 def object_metadata(ob) -> dict:
     """An add-on object's metadata (dimensions, bands, map transform, ...) as a dict."""
-    text = ob.spectral_brdf.metadata_json
-    try:
-        return json.loads(text) if text else {}
-    except ValueError:
-        return {}
+    return _json_dict(ob.spectral_brdf.metadata_json)
 
 
 CLASSES = (SPECTRAL_BRDF_PG_material, SPECTRAL_BRDF_PG_scene, SPECTRAL_BRDF_PG_object)

@@ -83,15 +83,32 @@ def cli_command(argv: list[str]) -> int:
 
 
 def register() -> None:
+    """Register the classes, the scene/object properties and the CLI command.
+
+    All or nothing: if a step fails, the steps already done are undone before the error
+    propagates, so enabling the add-on again is not refused with "already registered".
+    """
     global _cli_handle
     _register_classes()
-    blender_properties.register_pointers()
-    # bpy.utils.register_cli_command exists since Blender 4.2, the oldest the manifest allows.
-    _cli_handle = bpy.utils.register_cli_command(CLI_COMMAND, cli_command)
+    try:
+        blender_properties.register_pointers()
+        try:
+            # bpy.utils.register_cli_command exists since Blender 4.2, the oldest the manifest
+            # allows.
+            _cli_handle = bpy.utils.register_cli_command(CLI_COMMAND, cli_command)
+        except BaseException:
+            blender_properties.unregister_pointers()
+            raise
+    except BaseException:
+        _unregister_classes()
+        raise
 
 
 def unregister() -> None:
     global _cli_handle
+    # Blender frees running modal operators of unregistered classes without their cancel():
+    # stop the jobs (worker, timer, progress) and the picker first.
+    pipeline_ops.stop_all_modal(bpy.context)
     if _cli_handle is not None:
         bpy.utils.unregister_cli_command(_cli_handle)
         _cli_handle = None

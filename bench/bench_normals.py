@@ -1,21 +1,24 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Benchmark: kNN-30 PCA normals on 1,000,000 points, ours against Open3D, in one run.
 
-Both get the SAME points in the SAME order. Our time counts everything (local origin, Morton
-sort, tree build, queries, covariance, eigen-solve, putting results back in the caller's order).
-Open3D's ``estimate_normals(KDTreeSearchParamKNN(30))`` is also run on Morton-sorted input for
-reference (the sort's time printed separately). Accuracy: angular error against the analytic
-normal of a synthetic terrain with gabled roofs, sign folded for both (Open3D does not orient).
-Optionally (``--autzen``) the real Autzen LiDAR, tiled to 1e6 points, where the two are compared
-with each other. No assertions: it prints throughputs and ratios.
+Both get the SAME points in the SAME order. Our time counts everything (local origin, voxel
+sort, the grid search and its k-d tree fallback, covariance, eigen-solve, putting results back
+in the caller's order). Open3D's ``estimate_normals(KDTreeSearchParamKNN(30))`` is also run on
+Morton-sorted input for reference (the sort's time printed separately), and our own k-d-tree-only
+search (the previous implementation's search: every query through scipy's cKDTree) is timed as
+the in-run baseline of the grid search. Accuracy: angular error against the analytic normal of a
+synthetic terrain with gabled roofs, sign folded for both (Open3D does not orient); on the real
+Autzen LiDAR, tiled to 1e6 points, the two are compared with each other, and the grid search
+with the k-d tree (they must agree exactly). No assertions: it prints throughputs and ratios.
 
-Run: ``.venv/bin/python bench/bench_normals.py [--repeats 2] [--autzen]`` (needs the ``bench``
-extra: open3d; on Linux its wheel also needs the system library libusb-1.0).
+Run: ``.venv/bin/python bench/bench_normals.py [--repeats 3] [--skip-autzen]`` (needs the
+``bench`` extra: open3d; on Linux its wheel also needs the system library libusb-1.0).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 import types
@@ -23,7 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-from spectral_brdf.core.normals import estimate_normals, morton_order, smallest_eigenvector_sym3
+from spectral_brdf.core.normals import (
+    build_neighbour_index,
+    estimate_normals,
+    morton_order,
+    smallest_eigenvector_sym3,
+)
 
 N_POINTS = 1_000_000
 K = 30
@@ -139,6 +147,12 @@ def report_accuracy(label, normals, truth, mask):
     )
 
 
+def run_tree_only(pts):
+    """Our normals with every query searched in the k-d tree (the grid switched off)."""
+    index = dataclasses.replace(build_neighbour_index(pts, k=K), grid=None)
+    return estimate_normals(index, k=K)
+
+
 def bench_dataset(o3d, name, pts, repeats, truth=None, mask=None):
     n = len(pts)
     print(f"\n== {name}: {n:,} points, kNN {K}, best of {repeats} interleaved runs")
@@ -149,6 +163,7 @@ def bench_dataset(o3d, name, pts, repeats, truth=None, mask=None):
         "o3d": lambda: run_open3d(o3d, pts),
         "sort": lambda: morton_order(pts),
         "o3d_sorted": lambda: run_open3d(o3d, sorted_pts),
+        "tree": lambda: run_tree_only(pts),
     }
     # Interleaved repeats, best wall time of each: the cores are shared, so load comes and goes.
     best, outs = {}, {}
@@ -157,7 +172,8 @@ def bench_dataset(o3d, name, pts, repeats, truth=None, mask=None):
             t, outs[key] = best_time(fn, 1)
             if key not in best or t[0] < best[key][0]:
                 best[key] = t
-    t_ours, t_o3d, t_sort, t_o3d_sorted = (best[k] for k in ("ours", "o3d", "sort", "o3d_sorted"))
+    t_ours, t_o3d, t_sort, t_o3d_sorted, t_tree = (
+        best[k] for k in ("ours", "o3d", "sort", "o3d_sorted", "tree"))
     ours, o3d_n, o3d_sorted = outs["ours"], outs["o3d"], outs["o3d_sorted"]
     o3d_sorted_back = np.empty_like(o3d_sorted)
     o3d_sorted_back[order] = o3d_sorted
@@ -167,17 +183,24 @@ def bench_dataset(o3d, name, pts, repeats, truth=None, mask=None):
 
     rows = [
         ("ours (all included)", t_ours),
+        ("ours, k-d tree only", t_tree),
         ("Open3D, same order", t_o3d),
         ("Open3D, Morton-sorted", t_o3d_sorted),
         ("  + its sort", tuple(a + b for a, b in zip(t_o3d_sorted, t_sort))),
     ]
     for label, (wall, cpu) in rows:
         print(f"  {label:<24} wall {wall:6.2f} s  {n / wall / 1e6:6.3f} M points/s   CPU {cpu:6.2f} s")
-    sorted_plus = rows[3][1]
+    sorted_plus = rows[4][1]
     print(f"  ratio ours/Open3D throughput, same input:  wall {t_o3d[0] / t_ours[0]:5.2f}x   "
           f"CPU {t_o3d[1] / t_ours[1]:5.2f}x")
     print(f"  ratio ours/Open3D on sorted input + sort:  wall {sorted_plus[0] / t_ours[0]:5.2f}x   "
           f"CPU {sorted_plus[1] / t_ours[1]:5.2f}x")
+    print(f"  ratio grid search / k-d tree only:         wall {t_tree[0] / t_ours[0]:5.2f}x   "
+          f"CPU {t_tree[1] / t_ours[1]:5.2f}x")
+    tree_n = outs["tree"]
+    same = angle_folded_deg(ours.astype(np.float64), tree_n.astype(np.float64))
+    print(f"  grid vs k-d tree normals: {100 * np.mean((ours == tree_n).all(axis=1)):.4f} % "
+          f"bit-identical, max difference {same.max():.2e} deg")
     if truth is not None:
         report_accuracy("ours", ours, truth, mask)
         report_accuracy("Open3D", o3d_n, truth, mask)
@@ -207,7 +230,7 @@ def bench_eigensolver(repeats):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--autzen", action="store_true", help="also the tiled real Autzen LAZ")
+    parser.add_argument("--skip-autzen", action="store_true", help="not the tiled real Autzen LAZ")
     parser.add_argument(
         "--shared-data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data"
     )
@@ -216,7 +239,7 @@ def main(argv=None):
     print(f"open3d {o3d.__version__}, numpy {np.__version__}")
     pts, truth, mask = terrain_with_roofs(N_POINTS)
     bench_dataset(o3d, "synthetic terrain + gabled roofs (noise 2 cm)", pts, args.repeats, truth, mask)
-    if args.autzen:
+    if not args.skip_autzen:
         pts = autzen_tiled(N_POINTS, args.shared_data / "autzen-lidar-rgb" / "autzen_trim.laz")
         bench_dataset(o3d, "Autzen LiDAR tiled 10x (ft)", pts, args.repeats)
     bench_eigensolver(args.repeats)

@@ -148,11 +148,12 @@ def _fill_holes(dsm: np.ndarray, empty: np.ndarray, fill: str) -> np.ndarray:
     out = dsm.copy()
     if fill == "linear" and (~empty).sum() >= 3:
         from scipy.interpolate import LinearNDInterpolator
+        from scipy.spatial import QhullError
 
         rr, cc = np.nonzero(~empty)
         try:
             interp = LinearNDInterpolator(np.column_stack([rr, cc]), dsm[rr, cc])
-        except Exception:  # collinear cell centres (a one-row cloud): Qhull cannot triangulate
+        except QhullError:  # collinear cell centres (a one-row cloud): no triangulation
             interp = None
         if interp is not None:
             hr, hc = np.nonzero(empty)

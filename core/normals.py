@@ -53,12 +53,13 @@ _MORTON_BITS = 21  # 3 x 21 bits fit one uint64 code
 
 # Column edge = this percentile of the (estimated) k-th neighbour distance over a sample of the
 # cloud: ~80 % of the queries then resolve in the first 3 x 3-column pass (bench_normals.py).
-_CELL_PERCENTILE = 70.0
+_CELL_PERCENTILE = 85.0
 _CHUNK_QUERIES = 2048  # queries per grid batch: its float32 arrays stay in a core's L2 cache
 _BATCH_ELEMENTS = 1 << 19  # cap on queries x candidates per batch (memory ~ 4 bytes x 4 x this)
 _MAX_CANDIDATES = 8192  # a block with more candidates goes to the k-d tree
 _TREE_CANDIDATES = 1024  # a wider block expected to hold more: the k-d tree instead
 _MAX_BLOCK_WIDTH = 16  # w beyond this (a (2w+1)^3-voxel block): the k-d tree
+_FAR = 1e18  # the sentinel point's coordinates: far from anything, finite when squared in float32
 _F32_ROUNDING = 2.0**-22  # 4 x float32's unit round-off, the margin of every float32 decision
 
 
@@ -143,8 +144,8 @@ class VoxelGrid:
     nx, ny, nz : grid size in voxels
     keys : (V,) int64 occupied voxel keys, ascending
     offsets : (V + 1,) int64, the points of ``keys[i]`` are grid rows ``offsets[i]:offsets[i+1]``
-    coords : (3, N + 1) float64 x, y, z of the grid rows (voxel order), then a sentinel point at
-        infinity that pads candidate lists
+    coords : (3, N + 1) float64 x, y, z of the grid rows (voxel order), then a sentinel point
+        far away (1e18) that pads candidate lists
     rows : (N,) intp or None, the ``NeighbourIndex.points_local`` row of each grid row (None:
         the same order)
     knn_scale_m, k : the k-th neighbour distance the cell was sized for, and that ``k``
@@ -233,9 +234,10 @@ def _build_grid(local: np.ndarray, scale_m: float, k: int):
     """Sort the cloud into voxels. Returns ``(permutation, VoxelGrid fields but coords)``."""
     cell = _voxel_cell(local, scale_m)
     lo = local.min(axis=0)
-    ijk = np.floor((local - lo) / cell).astype(np.int64)
-    nx, ny, nz = (int(v) + 1 for v in ijk.max(axis=0))
-    key = (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2]
+    # The arithmetic of _scaled, so the cloud and the queries agree on every voxel.
+    ijk = np.floor((local.T - lo[:, None]) * (1.0 / cell)).astype(np.int64)
+    nx, ny, nz = (int(v) + 1 for v in ijk.max(axis=1))
+    key = (ijk[0] * ny + ijk[1]) * nz + ijk[2]
     order = np.argsort(key, kind="stable")
     key = key[order]
     starts = np.flatnonzero(np.diff(key)) + 1
@@ -287,7 +289,7 @@ def _build_index(points, morton_sort: bool, k: int, leafsize: int = 16,
     perm, spec = _build_grid(local, scale, k)
     coords = np.empty((3, n + 1))
     coords[:, :n] = local[perm].T
-    coords[:, n] = np.inf
+    coords[:, n] = _FAR
     if morton_sort:
         local = np.ascontiguousarray(coords[:, :n].T)
         order, rows, columns = perm, None, coords[:, :n]
@@ -394,13 +396,32 @@ def smallest_eigenvector_sym3(a00, a01, a02, a11, a12, a22):
 # --- the exact k-NN search -----------------------------------------------------------------
 
 
-def _cells_of(grid: VoxelGrid, q: np.ndarray):
-    """Voxel indices (int64, (3, M), may lie outside the grid) of query rows ``q`` (local
-    frame), and the position inside the voxel as fractions of the cell (3, M)."""
-    t = ((q - grid.lo) / grid.cell_m).T
-    np.clip(t, -2.0**30, 2.0**30, out=t)  # a query 2^30 cells away is as far as any
-    cell = np.floor(t)
-    return cell.astype(np.int64), t - cell
+def _scaled(grid: VoxelGrid, q: np.ndarray) -> np.ndarray:
+    """Query rows ``q`` (local frame) in cell units from the grid corner, (3, M) float64."""
+    t = q.T - grid.lo[:, None]
+    t *= 1.0 / grid.cell_m
+    return np.clip(t, -2.0**30, 2.0**30, out=t)  # a query 2^30 cells away is as far as any
+
+
+def _cells_of(grid: VoxelGrid, q: np.ndarray) -> np.ndarray:
+    """Voxel indices (int64, (3, M), may lie outside the grid) of query rows ``q``."""
+    return np.floor(_scaled(grid, q)).astype(np.int64)
+
+
+def _query_groups(grid: VoxelGrid, rows: np.ndarray, ijk: np.ndarray):
+    """Queries ``rows`` (voxel-sorted, voxels ``ijk``) as runs of one voxel: ``(rows, voxel
+    of each run (3, U), first position of each run, run lengths)``."""
+    change = np.any(ijk[:, 1:] != ijk[:, :-1], axis=0)
+    first = np.concatenate([[0], np.flatnonzero(change) + 1])
+    return rows, ijk[:, first], first, np.diff(np.append(first, ijk.shape[1]))
+
+
+def _cloud_groups(grid: VoxelGrid):
+    """The voxel-sorted cloud as its own queries, grouped by the grid's voxels."""
+    iz = grid.keys % grid.nz
+    column = grid.keys // grid.nz
+    ijk = np.stack([column // grid.ny, column % grid.ny, iz])
+    return np.arange(grid.n_points), ijk, grid.offsets[:-1], np.diff(grid.offsets)
 
 
 def _sort_key(grid: VoxelGrid, ijk: np.ndarray) -> np.ndarray:
@@ -408,14 +429,6 @@ def _sort_key(grid: VoxelGrid, ijk: np.ndarray) -> np.ndarray:
     beyond the border (such queries only form more, smaller groups)."""
     i, j, k = (np.clip(v, -1, n) + 1 for v, n in zip(ijk, (grid.nx, grid.ny, grid.nz)))
     return (i * (grid.ny + 2) + j) * (grid.nz + 2) + k
-
-
-def _groups(ijk: np.ndarray):
-    """Runs of equal voxels in voxel-sorted queries: first row of each run, run of each row."""
-    change = np.any(ijk[:, 1:] != ijk[:, :-1], axis=0)
-    first = np.concatenate([[0], np.flatnonzero(change) + 1])
-    sizes = np.diff(np.append(first, ijk.shape[1]))
-    return first, np.repeat(np.arange(first.shape[0]), sizes)
 
 
 def _block_ranges(grid: VoxelGrid, g: np.ndarray, w: int):
@@ -455,7 +468,7 @@ def _safe_radius2(grid: VoxelGrid, ijk: np.ndarray, frac: np.ndarray, w: int) ->
 
 def _candidate_rows(start: np.ndarray, stop: np.ndarray, width: int, sentinel: int):
     """The block slices of each group laid end to end in a row of ``width`` grid rows, padded
-    with ``sentinel`` (the point at infinity)."""
+    with ``sentinel`` (the far-away point)."""
     n_groups = start.shape[0]
     length = (stop - start).ravel()
     count = (stop - start).sum(axis=1)
@@ -484,12 +497,12 @@ def _next_width(w: int, k: int, count: np.ndarray, kth2: np.ndarray, cell_m: flo
     return np.where(tree, 0, np.minimum(nxt, _MAX_BLOCK_WIDTH)).astype(np.int64)
 
 
-def _grid_batch(grid: VoxelGrid, q, ijk, frac, start, stop, crowded, inv, w: int, k: int):
+def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, k: int):
     """Exact k nearest neighbours of voxel-sorted queries from their width-``w`` blocks.
 
-    ``q`` (B, 3) local; ``ijk``, ``frac`` (3, B) their voxels; ``start``, ``stop`` (U, R) the
-    block ranges of the U groups, ``crowded`` (U,) groups left to the tree; ``inv`` (B,) the
-    group of each query.
+    ``q`` (B, 3) local, in runs of one voxel each: ``sizes`` (U,) queries per run, ``g_ijk``
+    (3, U) the voxels, ``start``, ``stop`` (U, R) their block ranges, ``crowded`` (U,) runs left
+    to the tree.
 
     Returns
     -------
@@ -499,59 +512,65 @@ def _grid_batch(grid: VoxelGrid, q, ijk, frac, start, stop, crowded, inv, w: int
     next_w : (m,) int64 the block half-width to try next for them (0: the k-d tree)
     """
     n_pts = grid.n_points
+    n_groups = sizes.shape[0]
+    inv = np.repeat(np.arange(n_groups), sizes)
+    slot = np.arange(q.shape[0]) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    m_max = int(sizes.max())
     count_g = (stop - start).sum(axis=1)
     count = count_g[inv]
-    rs2 = _safe_radius2(grid, ijk, frac, w)
+    ijk = g_ijk[:, inv]
+    rs2 = _safe_radius2(grid, ijk, _scaled(grid, q) - ijk, w)
     width = max(int(count_g.max()), k + 1)
     cand = _candidate_rows(start, stop, width, n_pts)
 
-    # float32 coordinates relative to each group's voxel centre: numbers of the block's size.
+    # float32 coordinates relative to each group's voxel centre (numbers of the block's size),
+    # candidates as (U, 3, width), queries as (U, m_max, 3) with unused slots at the centre.
     h = grid.cell_m
-    g = ijk[:, np.concatenate([[0], np.flatnonzero(np.diff(inv)) + 1])]
-    cand32, q32 = [], []
+    ref = grid.lo[:, None] + (g_ijk + 0.5) * h
+    c32 = np.empty((n_groups, 3, width), dtype=np.float32)
     for axis in range(3):
-        ref = grid.lo[axis] + (g[axis] + 0.5) * h
-        cand32.append((np.take(grid.coords[axis], cand) - ref[:, None]).astype(np.float32))
-        q32.append((q[:, axis] - ref[inv]).astype(np.float32))
-    # Largest coordinate magnitude of candidate plus query, for the rounding bound below.
-    span = (w + 0.5) * h * 1.001 + np.maximum.reduce([np.abs(v) for v in q32]).astype(np.float64)
-
-    d2 = np.take(cand32[0], inv, axis=0)
-    d2 -= q32[0][:, None]
-    d2 *= d2
-    buf = np.empty_like(d2)
-    for axis in (1, 2):
-        np.take(cand32[axis], inv, axis=0, out=buf)
-        buf -= q32[axis][:, None]
-        buf *= buf
-        d2 += buf
+        np.subtract(np.take(grid.coords[axis], cand), ref[axis][:, None], out=c32[:, axis],
+                    casting="same_kind")
+    q32 = (q - ref[:, inv].T).astype(np.float32)
+    qs = np.zeros((n_groups, m_max, 3), dtype=np.float32)
+    qs[inv, slot] = q32
+    # Squared distances as |c|^2 + |q|^2 - 2 q.c, the dot products by one BLAS call per group.
+    d2 = np.matmul(qs, c32)
+    d2 *= -2.0
+    d2 += np.einsum("uaw,uaw->uw", c32, c32)[:, None, :]
+    d2 += np.einsum("uma,uma->um", qs, qs)[:, :, None]
+    np.maximum(d2, 0.0, out=d2)  # rounding can take a tiny distance below zero
 
     # One sort finds the k nearest and their columns: the low mantissa bits of each distance
     # are replaced by its column (non-negative floats order like their bit patterns), so a row
     # sorts by (truncated distance, column). The truncation enters the bounds below.
     nbits = np.frexp(np.maximum(count_g - 1, 1).astype(np.float64))[1].astype(np.int32)
-    low = ((np.int32(1) << nbits) - 1)[inv]
+    low_g = (np.int32(1) << nbits) - 1
     packed = d2.view(np.int32)
-    packed &= ~low[:, None]
+    packed &= ~low_g[:, None, None]
     packed |= np.arange(width, dtype=np.int32)
+    packed = packed.reshape(n_groups * m_max, width)
     packed.sort(axis=1)
+    row = inv * m_max + slot  # each query's row of ``packed``
+    low = low_g[inv]
 
-    # Bounds on the exact (float64) squared distances of the k-th and (k+1)-th candidates: the
-    # float32 rounding of coordinates and arithmetic stays below _F32_ROUNDING (8 d span + 4 d^2).
+    # Bounds on the exact (float64) squared distances of the k-th and (k+1)-th candidates. With
+    # |c|, |q| <= s, the float32 rounding of the coordinates and of the expanded square stays
+    # below 4 u (2 d s + 5 s^2), u the unit round-off; _F32_ROUNDING is 4 u.
+    s_max = np.sqrt(3.0) * (w + 0.5) * h * 1.001 + np.linalg.norm(q32, axis=1).astype(np.float64)
     f32_inf = np.int32(0x7F800000)
-    kth, after = packed[:, k - 1], packed[:, k]
+    kth, after = packed[row, k - 1], packed[row, k]
     with np.errstate(invalid="ignore", over="ignore"):
         kth_lo = (kth & ~low).view(np.float32).astype(np.float64)
         kth_hi = np.where(kth < f32_inf, kth | low, f32_inf).view(np.float32).astype(np.float64)
-        after_lo = np.where(after < f32_inf, after & ~low, f32_inf).view(np.float32)
-        after_lo = after_lo.astype(np.float64)
+        after_lo = (after & ~low).view(np.float32).astype(np.float64)
 
         def err(v):
-            return _F32_ROUNDING * (8.0 * np.sqrt(v) * span + 4.0 * v)
+            return _F32_ROUNDING * (2.0 * np.sqrt(v) * s_max + 5.0 * s_max * s_max)
 
         kth_up = kth_hi + err(kth_hi)
         kth_down = kth_lo - err(kth_lo)
-        apart = (after >= f32_inf) | (after_lo - err(after_lo) > kth_up)
+        apart = after_lo - err(after_lo) > kth_up
     enough = count >= k
     whole = count == n_pts  # the block holds the whole cloud: nothing outside to miss
     inside = whole | (kth_up < rs2 * (1.0 - 1e-12))
@@ -560,7 +579,7 @@ def _grid_batch(grid: VoxelGrid, q, ijk, frac, start, stop, crowded, inv, w: int
     unsure = ~sure & ~out
 
     done = np.flatnonzero(sure)
-    cols = np.sort(packed[done, :k] & low[done, None], axis=1)
+    cols = np.sort(packed[row[done], :k] & low[done, None], axis=1)
     nb = np.take(cand.ravel(), (inv[done] * width)[:, None] + cols)
 
     kth2 = kth_up
@@ -588,56 +607,61 @@ def _grid_batch(grid: VoxelGrid, q, ijk, frac, start, stop, crowded, inv, w: int
     return done, nb, left, next_w
 
 
-def _plan(grid: VoxelGrid, q: np.ndarray, rows: np.ndarray, w: int, chunk: int, cells=None):
-    """Batches of the voxel-sorted query rows ``rows`` for a width-``w`` pass.
+def _plan(grid: VoxelGrid, groups, w: int, chunk: int):
+    """Batches of voxel-sorted queries, given as ``groups`` (:func:`_query_groups`), for a
+    width-``w`` pass.
 
-    Queries are ordered by the (geometric) size class of their block's candidate count, then
-    by voxel, and cut into runs of at most ``chunk`` queries and, where blocks are crowded,
-    fewer, so that queries x padded candidates stays within ``_BATCH_ELEMENTS``.
-    ``cells``: the rows' ``_cells_of``, if already known.
+    Runs of queries in one voxel are ordered by the (geometric) size class of their block's
+    candidate count, then by their length, then by voxel, so that a batch's padded arrays waste
+    little; a batch holds whole runs (longer ones are split), at most ``chunk`` queries and at
+    most ``_BATCH_ELEMENTS`` query-candidate pairs.
     """
-    ijk, frac = cells if cells is not None else _cells_of(grid, q[rows])
-    first, inv = _groups(ijk)
-    start, stop = _block_ranges(grid, ijk[:, first], w)
+    rows, g_ijk, first, sizes = groups
+    if np.any(sizes > chunk):  # split long runs into runs of at most ``chunk`` queries
+        parts = -(-sizes // chunk)
+        part = np.arange(parts.sum()) - np.repeat(np.cumsum(parts) - parts, parts)
+        first = np.repeat(first, parts) + part * chunk
+        sizes = np.minimum(np.repeat(sizes, parts) - part * chunk, chunk)
+        g_ijk = np.repeat(g_ijk, parts, axis=1)
+    start, stop = _block_ranges(grid, g_ijk, w)
     count = (stop - start).sum(axis=1)
     crowded = count > _MAX_CANDIDATES  # these go to the k-d tree; no candidates kept
     if crowded.any():
         stop[crowded] = start[crowded]
         count[crowded] = 0
-    # Groups in order of the size class of their candidate count (steps of 2^(1/3)), each
-    # class in voxel order: a batch's rows are then padded to a similar width.
-    size_class = np.log2(np.maximum(count, 1)) * 3.0
-    by_class = np.argsort(size_class.astype(np.int16), kind="stable")
-    if np.any(by_class[1:] < by_class[:-1]):
-        sizes = np.diff(np.append(first, inv.shape[0]))[by_class]
-        run = np.arange(inv.shape[0]) - np.repeat(np.cumsum(sizes) - sizes, sizes)
-        perm = np.repeat(first[by_class], sizes) + run
-        rows, ijk, frac = rows[perm], ijk[:, perm], frac[:, perm]
-        start, stop, count, crowded = (v[by_class] for v in (start, stop, count, crowded))
-        inv = np.repeat(np.arange(by_class.shape[0]), sizes)
+    size_class = (np.log2(np.maximum(count, 1)) * 3.0).astype(np.int64)
+    order = np.argsort(size_class * (chunk + 1) + sizes, kind="stable")
+    if np.any(order[1:] < order[:-1]):
+        sizes = sizes[order]
+        run = np.arange(rows.shape[0]) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+        rows = rows[np.repeat(first[order], sizes) + run]
+        g_ijk = g_ijk[:, order]
+        start, stop, count, crowded = (v[order] for v in (start, stop, count, crowded))
+    ends = np.cumsum(sizes)
     batches = []
-    m = rows.shape[0]
-    s = 0
-    while s < m:
-        e = min(s + chunk, m)
-        g0, g1 = inv[s], inv[e - 1] + 1
-        fit = max(1, _BATCH_ELEMENTS // max(int(count[g0:g1].max()), 1))
-        if fit < e - s:
-            e = s + fit
-            g1 = inv[e - 1] + 1
-        batches.append((rows[s:e], ijk[:, s:e], frac[:, s:e], start[g0:g1], stop[g0:g1],
-                        crowded[g0:g1], inv[s:e] - g0))
-        s = e
+    g0 = 0
+    n_groups = sizes.shape[0]
+    while g0 < n_groups:
+        # Whole runs while the queries fit ``chunk`` and the padded arrays _BATCH_ELEMENTS.
+        base = ends[g0] - sizes[g0]
+        g1 = int(np.searchsorted(ends, base + chunk, side="right"))
+        g1 = max(g1, g0 + 1)
+        span = np.maximum.accumulate(count[g0:g1]) * np.maximum.accumulate(sizes[g0:g1])
+        fits = np.arange(1, g1 - g0 + 1) * span <= _BATCH_ELEMENTS
+        g1 = g0 + max(1, int(np.flatnonzero(fits)[-1]) + 1 if fits.any() else 1)
+        batches.append((rows[base : ends[g1 - 1]], g_ijk[:, g0:g1], start[g0:g1], stop[g0:g1],
+                        crowded[g0:g1], sizes[g0:g1]))
+        g0 = g1
     return batches
 
 
 def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk: int, handle,
-            cells=None):
+            groups=None):
     """Exact k nearest cloud points of every row of ``q`` (local frame, voxel-sorted).
 
     ``handle(rows, nb)`` receives rows of ``q`` and their neighbours as ``(n, k)`` grid rows in
-    ascending order (from several threads at once; the rows never overlap). ``cells``: the
-    queries' ``_cells_of``, if already known.
+    ascending order (from several threads at once; the rows never overlap). ``groups``: the
+    queries' :func:`_query_groups`, if already known.
     """
     grid = index.grid
     m = q.shape[0]
@@ -649,9 +673,9 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
         return [fn(job) for job in jobs]
 
     def grid_job(item):
-        w, (rows, ijk, frac, start, stop, crowded, inv) = item
-        done, nb, left, next_w = _grid_batch(grid, q[rows], ijk, frac, start, stop, crowded,
-                                             inv, w, k)
+        w, (rows, g_ijk, start, stop, crowded, sizes) = item
+        done, nb, left, next_w = _grid_batch(grid, q[rows], g_ijk, start, stop, crowded, sizes,
+                                             w, k)
         if done.size:
             handle(rows[done], nb)
         return rows[left], next_w
@@ -667,8 +691,10 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
                 jobs = []
                 for w in np.unique(width):
                     sel = pending[width == w]
-                    known = cells if sel.shape[0] == m else None
-                    jobs += [(int(w), b) for b in _plan(grid, q, sel, int(w), chunk, known)]
+                    if groups is None or sel.shape[0] < m:
+                        groups = _query_groups(grid, sel, _cells_of(grid, q[sel]))
+                    jobs += [(int(w), b) for b in _plan(grid, groups, int(w), chunk)]
+                    groups = None
                 results = run_all(grid_job, jobs)
                 pending = np.concatenate([np.zeros(0, np.intp)] + [r for r, _ in results])
                 width = np.concatenate([np.zeros(0, np.int64)] + [w for _, w in results])
@@ -755,21 +781,23 @@ def _prepare(points, query, k: int, morton_sort: bool, workers: int, chunk_size:
         else:
             q_local = q_local[finite]
         caller = None
-    cells = None
+    groups = None
     grid = index.grid
-    if grid is not None and q_local.shape[0] > 1:
-        # The cloud itself is in voxel order when it was sorted; anything else is sorted here.
-        if not (query is None and grid.rows is None):
-            cells = _cells_of(grid, q_local)
-            key = _sort_key(grid, cells[0])
+    if grid is not None and q_local.shape[0] > 0:
+        if query is None and grid.rows is None:
+            groups = _cloud_groups(grid)  # the cloud itself, already in voxel order
+        else:
+            ijk = _cells_of(grid, q_local)
+            key = _sort_key(grid, ijk)
             if np.any(key[1:] < key[:-1]):
                 perm = np.argsort(key)
                 q_local = q_local[perm]
-                cells = (cells[0][:, perm], cells[1][:, perm])
+                ijk = ijk[:, perm]
                 caller = perm if caller is None else caller[perm]
+            groups = _query_groups(grid, np.arange(q_local.shape[0]), ijk)
     n_threads = (os.cpu_count() or 1) if workers == -1 else max(1, int(workers))
     chunk = min(int(chunk_size), _CHUNK_QUERIES)
-    return index, k, q_local, caller, finite, n_threads, chunk, cells
+    return index, k, q_local, caller, finite, n_threads, chunk, groups
 
 
 def _unsort(values: np.ndarray, caller, finite, fill):
@@ -806,7 +834,7 @@ def nearest_neighbours(
     """
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
-    index, k, q_local, caller, finite, n_threads, chunk, cells = _prepare(
+    index, k, q_local, caller, finite, n_threads, chunk, groups = _prepare(
         points, query, k, morton_sort, workers, chunk_size)
     out = np.empty((q_local.shape[0], k), dtype=np.intp)
     grid = index.grid
@@ -818,7 +846,7 @@ def nearest_neighbours(
     def handle(rows, nb):
         out[rows] = nb if to_cloud is None else np.sort(to_cloud[nb], axis=1)
 
-    _search(index, q_local, k, n_threads, chunk, handle, cells)
+    _search(index, q_local, k, n_threads, chunk, handle, groups)
     return _unsort(out, caller, finite, -1)
 
 
@@ -864,7 +892,7 @@ def estimate_normals(
     """
     if k < 3:
         raise ValueError(f"k must be at least 3, got {k}")
-    index, k, q_local, caller, finite, n_threads, chunk, cells = _prepare(
+    index, k, q_local, caller, finite, n_threads, chunk, groups = _prepare(
         points, query, k, morton_sort, workers, chunk_size)
     m = q_local.shape[0]
     normals = np.empty((m, 3), dtype=np.float32)
@@ -876,7 +904,7 @@ def estimate_normals(
         normals[rows] = vec
         variation[rows] = var
 
-    _search(index, q_local, k, n_threads, chunk, handle, cells)
+    _search(index, q_local, k, n_threads, chunk, handle, groups)
     normals = _unsort(normals, caller, finite, np.nan)
     variation = _unsort(variation, caller, finite, np.nan)
     return (normals, variation) if return_quality else normals

@@ -215,7 +215,7 @@ def refine_normals(index, dsm_grid, dsm_transform, positions, normals0, variatio
     centred one when (a) it is planar (variation <= ``refine_accept``, and its excess over the
     noise floor at most ``refine_ratio`` of the centred one's) and (b) its plane, drawn through the sample, meets the DSM at the shifted
     position within ``refine_tolerance_m`` — the shifted neighbourhood lies on the sample's own
-    surface, not on the other side of the edge. Of two such fits the flatter wins. Smooth
+    surface, not on the other side of the edge. Of two such fits the one nearer the DSM wins. Smooth
     curved surfaces (crowns, bumpy terrain) rarely pass (a), so their normals are kept.
 
     Parameters
@@ -249,13 +249,17 @@ def refine_normals(index, dsm_grid, dsm_transform, positions, normals0, variatio
         # height of the candidate's plane through the sample, at the shifted position
         z_plane = np.concatenate([pos[:, 2], pos[:, 2]]) - (
             cand[:, 0] * offsets[:, 0] + cand[:, 1] * offsets[:, 1]) / cand[:, 2]
+        # The "max" DSM reads a slope high by up to one cell x tan(slope): a plane that fits
+        # the sample's own surface may miss the DSM by that much.
+        tolerance = rules.refine_tolerance_m + float(min(dsm_transform.pixel_size_m)) * (
+            np.hypot(cand[:, 0], cand[:, 1]) / cand[:, 2])
     sv_c = np.concatenate([sv[todo], sv[todo]])
     floor = rules.variation_floor
-    ok = (np.isfinite(z) & (np.abs(z - z_plane) <= rules.refine_tolerance_m)
+    ok = (np.isfinite(z) & (np.abs(z - z_plane) <= tolerance)
           & (cand_sv <= rules.refine_accept)
           & (cand_sv - floor <= rules.refine_ratio * (sv_c - floor)))
     m = todo.size
-    score = np.where(ok, cand_sv, np.inf).reshape(2, m)
+    score = np.where(ok, np.abs(z - z_plane), np.inf).reshape(2, m)
     pick = np.argmin(score, axis=0)
     best = score[pick, np.arange(m)]
     use = np.isfinite(best)

@@ -31,6 +31,7 @@ import numpy as np
 
 from . import figures
 from .errors import InputError
+from .io.cube import atomic_output
 from .io.survey import slug as _slug
 
 LAYOUT_VERSION = 1
@@ -66,20 +67,12 @@ def _software_version() -> str:
 # Small helpers
 
 
-def _atomic_path(path: Path) -> Path:
-    """A temporary name beside ``path`` with the same suffix (numpy insists on .npz)."""
-    return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-
-
 def _replace_atomically(path: Path, write) -> None:
+    """``write(tmp)`` to a temporary name beside ``path`` (same suffix: numpy insists on
+    .npz), then rename it onto ``path``; the parent folders are created."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _atomic_path(path)
-    try:
+    with atomic_output(path) as (tmp,):
         write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _jsonable(obj: Any) -> Any:
@@ -478,9 +471,13 @@ def _read_brdf_exr(path: Path) -> dict:
     parts = list(exr.parts)
     if not parts or "spectralBrdf" not in parts[0].header:
         raise InputError(path, "is not a brdf.exr of this layout (no spectralBrdf attribute)")
-    exact = json.loads(parts[0].header["spectralBrdf"])
-    data: dict[str, Any] = {k: np.asarray(exact[k], dtype=np.float64) for k in _EDGE_KEYS}
-    data["layout_version"] = int(exact["layout_version"])
+    try:
+        exact = json.loads(parts[0].header["spectralBrdf"])
+        data: dict[str, Any] = {k: np.asarray(exact[k], dtype=np.float64) for k in _EDGE_KEYS}
+        data["layout_version"] = int(exact["layout_version"])
+    except (json.JSONDecodeError, TypeError, KeyError, ValueError) as exc:
+        raise InputError(path, f"has a damaged spectralBrdf attribute ({type(exc).__name__}: "
+                               f"{exc})") from None
     if "trim_fraction" in exact:
         data["trim_fraction"] = float(exact["trim_fraction"])
     n_i, n_t, n_p = (len(data[k]) - 1 for k in _EDGE_KEYS)

@@ -1,5 +1,9 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Operator: write the synthetic ground-truth demo survey into a folder."""
+"""Operators: write the synthetic ground-truth demo survey into a folder, or load it.
+
+Both write the survey atomically (a hidden sibling folder renamed at the end) and, from the UI,
+in the background with a progress bar and Esc to cancel (the *paper* size takes minutes).
+"""
 
 from __future__ import annotations
 
@@ -9,52 +13,76 @@ import bpy
 
 from .pipeline_ops import Job, JobOperator, import_survey
 
+_TINY = ("tiny", "Tiny", "A few seconds; the size the tests use")
+_DEMO = ("demo", "Demo", "The default demo survey")
+_PAPER = ("paper", "Paper", "Table 1 scale of Jurado et al. 2021 (slow, gigabytes)")
 
-class SPECTRAL_BRDF_OT_generate_demo(bpy.types.Operator):
+
+def _size_property(items, default: str):
+    return bpy.props.EnumProperty(name="Size", items=items, default=default)
+
+
+def _seed_property():
+    return bpy.props.IntProperty(name="Seed", default=0, min=0, description="Random seed")
+
+
+def _noise_property():
+    return bpy.props.BoolProperty(name="Noise", default=True,
+                                  description="Simulate sensor and point-cloud noise")
+
+
+class SPECTRAL_BRDF_OT_generate_demo(JobOperator, bpy.types.Operator):
     """Write the synthetic ground-truth survey (point cloud, hyperspectral swaths, survey.toml)"""
 
     bl_idname = "spectral_brdf.generate_demo"
     bl_label = "Generate Demo Survey"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER"}  # writes files, no Blender data
+    job_kind = "generate_demo"
+    busy_message = "A demo survey is already being written"
 
     directory: bpy.props.StringProperty(
         name="Folder", subtype="DIR_PATH",
-        description="Folder to write the demo survey into (created if missing)")
-    size: bpy.props.EnumProperty(
-        name="Size",
-        items=(("tiny", "Tiny", "A few seconds; the size the tests use"),
-               ("demo", "Demo", "The default demo survey"),
-               ("paper", "Paper", "Table 1 scale of Jurado et al. 2021 (slow, gigabytes)")),
-        default="demo")
-    seed: bpy.props.IntProperty(name="Seed", default=0, min=0, description="Random seed")
-    noise: bpy.props.BoolProperty(name="Noise", default=True,
-                                  description="Simulate sensor and point-cloud noise")
+        description="Folder to write the demo survey into (created if missing; an existing one "
+                    "must be empty or hold an earlier demo survey)")
+    size: _size_property((_TINY, _DEMO, _PAPER), "demo")
+    seed: _seed_property()
+    noise: _noise_property()
+
+    @classmethod
+    def poll(cls, context):
+        return cls.poll_idle()
 
     def invoke(self, context, event):
+        # After the file browser Blender calls execute(); from the UI that runs in the
+        # background like the other long steps.
+        self._from_browser = True
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        if not self.directory:
-            self.report({"ERROR"}, "Choose a folder for the demo survey")
-            return {"CANCELLED"}
-        outdir = bpy.path.abspath(self.directory)
-        if os.path.exists(outdir) and not os.path.isdir(outdir):
-            self.report({"ERROR"}, f"{outdir}: is a file, not a folder")
-            return {"CANCELLED"}
-        # Heavy (numpy, scipy) and only needed now.
+        if getattr(self, "_from_browser", False) and context.window is not None:
+            return self.start_modal(context)
+        return super().execute(context)
+
+    def make_job(self, context):
         from ..core.errors import InputError
         from ..core.synthetic.config import SurveyConfig
-        from ..core.synthetic.generate import generate_survey
 
+        if not self.directory:
+            raise InputError(None, "Choose a folder for the demo survey")
+        folder = os.path.normpath(bpy.path.abspath(self.directory))
         config = SurveyConfig.preset(self.size, seed=self.seed, noise=self.noise)
-        try:
-            generate_survey(outdir, config)
-        except InputError as err:
-            self.report({"ERROR"}, str(err))
-            return {"CANCELLED"}
-        self.report({"INFO"}, f"Demo survey ({self.size}) written to {outdir}")
-        return {"FINISHED"}
+        check_demo_target(folder)
+        size = self.size
+
+        def work(progress, cancel):
+            return generate_atomically(folder, config, progress, cancel)
+
+        def finish(_ctx, _survey_path):
+            self.report({"INFO"}, f"Demo survey ({size}) written to {folder}")
+            return {"FINISHED"}
+
+        return Job(work, "Demo survey"), finish
 
 
 def demo_folder(size: str, seed: int, noise: bool, directory: str = "") -> str:
@@ -74,23 +102,53 @@ def demo_folder(size: str, seed: int, noise: bool, directory: str = "") -> str:
     return os.path.join(tempfile.gettempdir(), "spectral_brdf_demo", leaf)
 
 
-def demo_is_current(folder: str, config) -> bool:
-    """True if ``folder`` already holds the demo survey of exactly this configuration."""
-    import dataclasses
+def _demo_generator(folder: str) -> dict | None:
+    """The ``generator`` record of a demo survey folder's truth.json, None if it is not one."""
     import json
-
-    from ..core.synthetic.generate import GENERATOR_VERSION
 
     try:
         with open(os.path.join(folder, "truth", "truth.json"), encoding="utf-8") as fh:
             generator = json.load(fh)["generator"]
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not isinstance(generator, dict) or not os.path.isfile(os.path.join(folder, "survey.toml")):
+        return None
+    return generator
+
+
+def demo_is_current(folder: str, config) -> bool:
+    """True if ``folder`` already holds the demo survey of exactly this configuration."""
+    import dataclasses
+
+    from ..core.synthetic.generate import GENERATOR_VERSION
+
+    generator = _demo_generator(folder)
+    if generator is None:
         return False
     wanted = {k: (list(v) if isinstance(v, tuple) else v)
               for k, v in dataclasses.asdict(config).items()}
-    return (os.path.isfile(os.path.join(folder, "survey.toml"))
-            and generator.get("version") == GENERATOR_VERSION
-            and generator.get("config") == wanted)
+    return generator.get("version") == GENERATOR_VERSION and generator.get("config") == wanted
+
+
+def check_demo_target(folder: str) -> None:
+    """Refuse a target the demo must not replace: a file, or a folder of other files.
+
+    Only an empty folder or an earlier demo survey (its truth.json names the generator) is
+    replaced, so a user's own survey folder is never deleted.
+
+    Raises
+    ------
+    InputError
+    """
+    from ..core.errors import InputError
+
+    if not os.path.exists(folder):
+        return
+    if not os.path.isdir(folder):
+        raise InputError(folder, "is a file, not a folder for the demo survey")
+    if os.listdir(folder) and _demo_generator(folder) is None:
+        raise InputError(folder, "holds other files (not a demo survey); refusing to replace "
+                         "them, choose an empty or new folder")
 
 
 def frame_survey(context) -> bool:
@@ -112,6 +170,8 @@ def frame_survey(context) -> bool:
 def generate_atomically(folder: str, config, progress, cancel) -> str:
     """Write the demo survey into a hidden sibling folder and rename it to ``folder`` at the
     end, so a cancel (or a failure) leaves no half-written survey. Returns survey.toml's path.
+
+    An existing ``folder`` is replaced only if :func:`check_demo_target` allows it.
     """
     import shutil
     import tempfile
@@ -120,12 +180,7 @@ def generate_atomically(folder: str, config, progress, cancel) -> str:
     from ..core.pipeline import Cancelled
     from ..core.synthetic.generate import generate_survey
 
-    if os.path.exists(folder):
-        if not os.path.isdir(folder):
-            raise InputError(folder, "is a file, not a folder for the demo survey")
-        if os.listdir(folder) and not os.path.isfile(os.path.join(folder, "survey.toml")):
-            raise InputError(folder, "exists and is not a demo survey folder; refusing to "
-                             "replace it, choose another folder")
+    check_demo_target(folder)
     parent = os.path.dirname(os.path.abspath(folder))
     try:
         os.makedirs(parent, exist_ok=True)
@@ -151,8 +206,6 @@ def generate_atomically(folder: str, config, progress, cancel) -> str:
     return os.path.join(folder, "survey.toml")
 
 
-
-
 class SPECTRAL_BRDF_OT_load_demo(JobOperator, bpy.types.Operator):
     """Generate the synthetic ground-truth survey (or reuse it) and import it into the scene.
 
@@ -166,15 +219,11 @@ class SPECTRAL_BRDF_OT_load_demo(JobOperator, bpy.types.Operator):
     bl_label = "Load Demo Survey"
     bl_options = {"REGISTER", "UNDO"}
     job_kind = "demo"
+    busy_message = "The demo survey is already loading"
 
-    size: bpy.props.EnumProperty(
-        name="Size",
-        items=(("tiny", "Tiny", "A few seconds; the size the tests use"),
-               ("demo", "Demo", "The default demo survey")),
-        default="tiny")
-    seed: bpy.props.IntProperty(name="Seed", default=0, min=0, description="Random seed")
-    noise: bpy.props.BoolProperty(name="Noise", default=True,
-                                  description="Simulate sensor and point-cloud noise")
+    size: _size_property((_TINY, _DEMO), "tiny")
+    seed: _seed_property()
+    noise: _noise_property()
     directory: bpy.props.StringProperty(
         name="Folder", subtype="DIR_PATH", default="",
         description="Parent folder of the demo survey; empty: the extension's user folder")
@@ -185,11 +234,9 @@ class SPECTRAL_BRDF_OT_load_demo(JobOperator, bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         if getattr(context.scene, "spectral_brdf", None) is None:
+            cls.poll_message_set("The Spectral BRDF scene settings are missing")
             return False
-        if not hasattr(bpy.types, "SPECTRAL_BRDF_OT_import_survey"):
-            cls.poll_message_set("The survey importer is not available")
-            return False
-        return True
+        return cls.poll_idle()
 
     def make_job(self, context):
         from ..core.synthetic.config import SurveyConfig

@@ -32,8 +32,13 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, St
 from . import mesh_data, node_groups
 from ..blender_properties import object_metadata
 
+# What each importer reads, and the part of it offered by the file browser and taken by a drop
+# onto the viewport: a swath is picked by its header (or GeoTIFF), and the generic text
+# suffix .txt is left to other importers.
 POINT_CLOUD_SUFFIXES = (".las", ".laz", ".ply", ".xyz", ".csv", ".txt", ".pts")
+POINT_CLOUD_DROP_SUFFIXES = (".las", ".laz", ".ply", ".xyz", ".csv", ".pts")
 SWATH_SUFFIXES = (".hdr", ".tif", ".tiff", ".gtif", ".img", ".raw", ".bil", ".bsq", ".bip", ".dat")
+SWATH_DROP_SUFFIXES = (".hdr", ".tif", ".tiff")
 SURVEY_SUFFIXES = (".toml",)
 #: Beyond this distance from the origin (2^17 m) a float32 coordinate's step exceeds 7.8 mm.
 FLOAT32_CM_LIMIT_M = 131072.0
@@ -425,6 +430,25 @@ def _replacement_collection(context, old):
     return _target_collection(context)
 
 
+def replace_import(context, kind: str, path, build):
+    """Build the object of one file in place of the one imported from it before.
+
+    Removes the objects tagged ``kind`` from ``path``, then returns ``build(collection,
+    built)``, where ``collection`` is the replaced object's collection (else the active one)
+    and ``built`` a :class:`_Built`; if the build fails (a bug), what it made is removed.
+    """
+    _deselect_all(context)
+    old = tagged_objects(kind, path)
+    collection = _replacement_collection(context, old)
+    remove_objects(old)
+    built = _Built()
+    try:
+        return build(collection, built)
+    except BaseException:
+        built.undo()
+        raise
+
+
 def _cloud_height_m(scene, origin) -> float:
     """Mean world height of the scene's point clouds (the first found), else the origin's z."""
     for ob in scene.objects:
@@ -487,6 +511,11 @@ def survey_collections(name: str) -> list:
 # Operators
 
 
+def _glob(suffixes) -> str:
+    """The file browser's filter ("*.las;*.laz")."""
+    return ";".join("*" + s for s in suffixes)
+
+
 class _ImportOperator:
     """Shared invoke: a path given (drag and drop, scripts) imports at once; else the browser."""
 
@@ -499,6 +528,10 @@ class _ImportOperator:
         return {"RUNNING_MODAL"}
 
     def _path(self) -> Path:
+        from ..core.errors import InputError
+
+        if not self.filepath:
+            raise InputError(self.bl_label, "no file given: set filepath")
         return Path(bpy.path.abspath(self.filepath))
 
 
@@ -509,7 +542,7 @@ class SPECTRAL_BRDF_OT_import_point_cloud(_ImportOperator, bpy.types.Operator):
     bl_label = "Import Point Cloud"
     bl_options = {"REGISTER", "UNDO"}
 
-    filter_glob: StringProperty(default="*.las;*.laz;*.ply;*.xyz;*.csv;*.txt;*.pts", options={"HIDDEN"})
+    filter_glob: StringProperty(default=_glob(POINT_CLOUD_SUFFIXES), options={"HIDDEN"})
     radius_m: FloatProperty(name="Point radius", default=0.0, min=0.0, soft_max=10.0, unit="LENGTH",
                             description="Radius of the displayed points, metres (0: half the mean "
                                         "point spacing)")
@@ -517,23 +550,15 @@ class SPECTRAL_BRDF_OT_import_point_cloud(_ImportOperator, bpy.types.Operator):
     def execute(self, context):
         from ..core.errors import InputError
 
-        path = self._path()
         scene = context.scene
         try:
+            path = self._path()
             cloud = read_cloud(path, scene_origin(scene))
         except InputError as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
-        _deselect_all(context)
-        old = tagged_objects("POINT_CLOUD", path)
-        collection = _replacement_collection(context, old)
-        remove_objects(old)
-        built = _Built()
-        try:
-            ob, stats = build_cloud_object(cloud, collection, built, path.stem, self.radius_m)
-        except BaseException:
-            built.undo()
-            raise
+        ob, stats = replace_import(context, "POINT_CLOUD", path, lambda coll, built: (
+            build_cloud_object(cloud, coll, built, path.stem, self.radius_m)))
         fix_origin(scene, cloud.origin)
         _make_active(context, ob)
         _precision_warning(self, path, _stats_far(stats))
@@ -549,7 +574,7 @@ class SPECTRAL_BRDF_OT_import_swath(_ImportOperator, bpy.types.Operator):
     bl_label = "Import Swath"
     bl_options = {"REGISTER", "UNDO"}
 
-    filter_glob: StringProperty(default="*.hdr;*.tif;*.tiff", options={"HIDDEN"})
+    filter_glob: StringProperty(default=_glob(SWATH_DROP_SUFFIXES), options={"HIDDEN"})
     preview: EnumProperty(name="Preview", items=PREVIEW_MODES, default="TRUE")
     max_preview_px: IntProperty(name="Preview size", default=1024, min=16, max=8192,
                                 description="Longest side of the preview image, pixels")
@@ -562,9 +587,9 @@ class SPECTRAL_BRDF_OT_import_swath(_ImportOperator, bpy.types.Operator):
     def execute(self, context):
         from ..core.errors import InputError
 
-        path = self._path()
         scene = context.scene
         try:
+            path = self._path()
             data = read_swath(path, None, self.preview.lower(), self.max_preview_px)
         except InputError as err:
             self.report({"ERROR"}, str(err))
@@ -573,18 +598,11 @@ class SPECTRAL_BRDF_OT_import_swath(_ImportOperator, bpy.types.Operator):
         if origin is None:
             origin = np.array([*np.floor(data.corners_xy.min(axis=0)), 0.0])
         height = self.height_m if self.use_height else _cloud_height_m(scene, origin)
-        _deselect_all(context)
-        old = tagged_objects("SWATH", path)
-        height += SWATH_STACK_STEP_M * (len([o for o in scene.objects
-                                             if o.spectral_brdf.kind == "SWATH"]) - len(old))
-        collection = _replacement_collection(context, old)
-        remove_objects(old)
-        built = _Built()
-        try:
-            ob = build_swath_object(data, origin, height, collection, built)
-        except BaseException:
-            built.undo()
-            raise
+        others = [o for o in scene.objects if o.spectral_brdf.kind == "SWATH"
+                  and not _same_file(o.spectral_brdf.source_path, path)]
+        height += SWATH_STACK_STEP_M * len(others)
+        ob = replace_import(context, "SWATH", path, lambda coll, built: (
+            build_swath_object(data, origin, height, coll, built)))
         fix_origin(scene, origin)
         _make_active(context, ob)
         _precision_warning(self, path, _far_from_origin(data.corners_xy - origin[:2]))
@@ -601,7 +619,7 @@ class SPECTRAL_BRDF_OT_import_survey(_ImportOperator, bpy.types.Operator):
     bl_label = "Import Survey"
     bl_options = {"REGISTER", "UNDO"}
 
-    filter_glob: StringProperty(default="*.toml", options={"HIDDEN"})
+    filter_glob: StringProperty(default=_glob(SURVEY_SUFFIXES), options={"HIDDEN"})
     preview: EnumProperty(name="Preview", items=PREVIEW_MODES, default="TRUE")
     max_preview_px: IntProperty(name="Preview size", default=1024, min=16, max=8192,
                                 description="Longest side of each swath preview, pixels")
@@ -609,10 +627,10 @@ class SPECTRAL_BRDF_OT_import_survey(_ImportOperator, bpy.types.Operator):
     def execute(self, context):
         from ..core.errors import InputError
 
-        path = self._path()
         scene = context.scene
         try:
-            data = read_survey(path, scene_origin(scene), self.preview.lower(), self.max_preview_px)
+            data = read_survey(self._path(), scene_origin(scene), self.preview.lower(),
+                               self.max_preview_px)
         except InputError as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
@@ -649,6 +667,9 @@ class SPECTRAL_BRDF_OT_import_survey(_ImportOperator, bpy.types.Operator):
                 coll.objects.link(ob)
         except BaseException:
             built.undo()
+            for ob in kept:  # the user's objects of the old collection stay in the scene
+                if not ob.users_collection:
+                    scene.collection.objects.link(ob)
             raise
         fix_origin(scene, origin)
         fill_scene_settings(scene, survey)
@@ -663,42 +684,34 @@ class SPECTRAL_BRDF_OT_import_survey(_ImportOperator, bpy.types.Operator):
 # Drag and drop (Blender 4.1+) and File > Import
 
 
-def _poll_view3d(context) -> bool:
-    area = getattr(context, "area", None)
-    return area is not None and area.type == "VIEW_3D"
+class _DropOnViewport:
+    """FileHandler mixin: files dropped onto a 3D Viewport go to ``bl_import_operator``."""
+
+    @classmethod
+    def poll_drop(cls, context):
+        area = getattr(context, "area", None)
+        return area is not None and area.type == "VIEW_3D"
 
 
-class SPECTRAL_BRDF_FH_point_cloud(bpy.types.FileHandler):
+class SPECTRAL_BRDF_FH_point_cloud(_DropOnViewport, bpy.types.FileHandler):
     bl_idname = "SPECTRAL_BRDF_FH_point_cloud"
     bl_label = "Spectral BRDF point cloud"
     bl_import_operator = SPECTRAL_BRDF_OT_import_point_cloud.bl_idname
-    bl_file_extensions = ".las;.laz;.ply;.xyz;.csv;.pts"
-
-    @classmethod
-    def poll_drop(cls, context):
-        return _poll_view3d(context)
+    bl_file_extensions = ";".join(POINT_CLOUD_DROP_SUFFIXES)
 
 
-class SPECTRAL_BRDF_FH_swath(bpy.types.FileHandler):
+class SPECTRAL_BRDF_FH_swath(_DropOnViewport, bpy.types.FileHandler):
     bl_idname = "SPECTRAL_BRDF_FH_swath"
     bl_label = "Spectral BRDF swath"
     bl_import_operator = SPECTRAL_BRDF_OT_import_swath.bl_idname
-    bl_file_extensions = ".hdr;.tif;.tiff"
-
-    @classmethod
-    def poll_drop(cls, context):
-        return _poll_view3d(context)
+    bl_file_extensions = ";".join(SWATH_DROP_SUFFIXES)
 
 
-class SPECTRAL_BRDF_FH_survey(bpy.types.FileHandler):
+class SPECTRAL_BRDF_FH_survey(_DropOnViewport, bpy.types.FileHandler):
     bl_idname = "SPECTRAL_BRDF_FH_survey"
     bl_label = "Spectral BRDF survey"
     bl_import_operator = SPECTRAL_BRDF_OT_import_survey.bl_idname
-    bl_file_extensions = ".toml"
-
-    @classmethod
-    def poll_drop(cls, context):
-        return _poll_view3d(context)
+    bl_file_extensions = ";".join(SURVEY_SUFFIXES)
 
 
 IMPORT_MENU_ENTRIES = (

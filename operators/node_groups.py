@@ -30,6 +30,18 @@ def _claim(collection, name: str, wanted_type: str | None = None):
     return block, block is not None and block.get(_VERSION_KEY) == _VERSION
 
 
+def material_nodes(mat: bpy.types.Material) -> bpy.types.ShaderNodeTree:
+    """The node tree of ``mat``, with node shading switched on.
+
+    Blender 4.x gives a new material no node tree and renders an existing one's only while
+    ``use_nodes`` is on; Blender 5.0 always uses nodes and deprecates the switch (even reading
+    it warns), so it is touched only before 5.0.
+    """
+    if bpy.app.version < (5, 0, 0) and not mat.use_nodes:
+        mat.use_nodes = True
+    return mat.node_tree
+
+
 def point_colour_material() -> bpy.types.Material:
     """The material of point clouds: diffuse, coloured by the ``Col`` point attribute."""
     from .mesh_data import COLOUR_ATTRIBUTE
@@ -39,9 +51,8 @@ def point_colour_material() -> bpy.types.Material:
         return mat
     if mat is None:
         mat = bpy.data.materials.new(POINT_MATERIAL)
-    if mat.node_tree is None:  # Blender < 5 (5.0 deprecates use_nodes: always on)
-        mat.use_nodes = True
-    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    tree = material_nodes(mat)
+    nodes, links = tree.nodes, tree.links
     nodes.clear()
     attr = nodes.new("ShaderNodeAttribute")
     attr.attribute_type = "GEOMETRY"
@@ -124,9 +135,8 @@ def swath_material(name: str, image: bpy.types.Image) -> bpy.types.Material:
     Reused by name (re-import): its nodes are rebuilt and point to ``image``.
     """
     mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
-    if mat.node_tree is None:  # Blender < 5 (5.0 deprecates use_nodes: always on)
-        mat.use_nodes = True
-    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    tree = material_nodes(mat)
+    nodes, links = tree.nodes, tree.links
     nodes.clear()
     tex = nodes.new("ShaderNodeTexImage")
     tex.image = image

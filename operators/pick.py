@@ -136,17 +136,69 @@ def apply_pick(context, pick: Pick) -> str:
             f"(radius {item.radius_px} px), spectrum mean {mean:.4f} over {bands} bands")
 
 
+def viewport_region_at(area, x: int, y: int):
+    """The 3D Viewport region under a window position: ``(region, region_3d, (x, y) in it)``.
+
+    A modal operator started from a sidebar button keeps the sidebar as its context region, so
+    the main region (one of four in quad view) is looked up from the mouse position. None when
+    the mouse is over the header, a toolbar, the sidebar (drawn over the main region when
+    regions overlap) or outside the area. Hidden regions are one pixel wide and count as absent.
+    """
+    if area is None or area.type != "VIEW_3D":
+        return None
+
+    def inside(region):
+        return region.x <= x < region.x + region.width and region.y <= y < region.y + region.height
+
+    main = None
+    for region in area.regions:
+        if not inside(region):
+            continue
+        if region.type != "WINDOW":
+            if region.width > 1 and region.height > 1:
+                return None
+        elif main is None:
+            main = region
+    if main is None or main.data is None:
+        return None
+    return main, main.data, (x - main.x, y - main.y)
+
+
 class PickSession:
     """The modal part of *pick_reference*, free of the operator so it can be driven directly.
 
     ``handle(context, event_type, event_value, region, region_3d, (x, y))`` returns the
-    operator result set; ``report`` receives the messages.
+    operator result set (``region`` None: the mouse is not over the viewport); ``report``
+    receives the messages. ``start``/``stop`` set and restore the eyedropper cursor and the
+    area's header text.
     """
+
+    kind = "pick"
 
     def __init__(self, report):
         self.report = report
         self.cache: dict = {}
         self.last: Pick | None = None
+        self._window = None
+        self._area = None
+
+    def start(self, context) -> None:
+        self._window, self._area = context.window, context.area
+        if self._window is not None:
+            self._window.cursor_modal_set("EYEDROPPER")
+        if self._area is not None:
+            self._area.header_text_set("Click a swath pixel (Esc cancels)")
+
+    def stop(self, context) -> None:
+        """Restore the cursor and the header (idempotent; safe after the area was closed)."""
+        window, area, self._window, self._area = self._window, self._area, None, None
+        wm = context.window_manager
+        live = [w for w in wm.windows if window is not None and w == window] if wm else []
+        for w in live:
+            w.cursor_modal_restore()
+            for a in w.screen.areas:  # only an area that still exists
+                if area is not None and a == area:
+                    a.header_text_set(None)
 
     def ray(self, region, region_3d, xy):
         from bpy_extras import view3d_utils
@@ -159,28 +211,34 @@ class PickSession:
         if event_type in {"ESC", "RIGHTMOUSE"} and event_value == "PRESS":
             self.report({"INFO"}, "Pick reference: cancelled")
             return {"CANCELLED"}
-        if event_type == "MOUSEMOVE":
+        picking = event_type == "LEFTMOUSE" and event_value == "PRESS"
+        if event_type != "MOUSEMOVE" and not picking:
+            return {"PASS_THROUGH"}  # navigation keeps working while picking
+        if region is None:  # over the header or the sidebar: their buttons keep working
+            return {"RUNNING_MODAL"} if event_type == "MOUSEMOVE" else {"PASS_THROUGH"}
+        try:
             pick = pick_from_ray(context, *self.ray(region, region_3d, xy), self.cache)
+        except InputError as err:  # a swath's cube moved away or lost its map info
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        if not picking:
             area = context.area
             if area is not None:
                 area.header_text_set(
                     f"{pick.swath}: row {pick.row}, col {pick.col} (click to pick, Esc cancels)"
                     if pick else "Click a swath pixel (Esc cancels)")
             return {"RUNNING_MODAL"}
-        if event_type == "LEFTMOUSE" and event_value == "PRESS":
-            pick = pick_from_ray(context, *self.ray(region, region_3d, xy), self.cache)
-            if pick is None:
-                self.report({"WARNING"}, "No swath under the cursor: click on a swath plane")
-                return {"RUNNING_MODAL"}
-            try:
-                message = apply_pick(context, pick)
-            except InputError as err:
-                self.report({"ERROR"}, str(err))
-                return {"RUNNING_MODAL"}
-            self.last = pick
-            self.report({"INFO"}, message)
-            return {"FINISHED"}
-        return {"PASS_THROUGH"}  # navigation keeps working while picking
+        if pick is None:
+            self.report({"WARNING"}, "No swath under the cursor: click on a swath plane")
+            return {"RUNNING_MODAL"}
+        try:
+            message = apply_pick(context, pick)
+        except InputError as err:  # e.g. only masked pixels there: another click may do
+            self.report({"ERROR"}, str(err))
+            return {"RUNNING_MODAL"}
+        self.last = pick
+        self.report({"INFO"}, message)
+        return {"FINISHED"}
 
 
 class SPECTRAL_BRDF_OT_pick_reference(bpy.types.Operator):
@@ -202,12 +260,17 @@ class SPECTRAL_BRDF_OT_pick_reference(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
+        from .pipeline_ops import modal_running
+
         props = getattr(context.scene, "spectral_brdf", None)
         if props is None or not len(props.materials):
             cls.poll_message_set("Import a survey (or add a material) first")
             return False
         if not any(ob.spectral_brdf.kind == "SWATH" for ob in context.scene.objects):
             cls.poll_message_set("Import a swath first")
+            return False
+        if modal_running(PickSession.kind):
+            cls.poll_message_set("Already picking: click a swath pixel, or Esc")
             return False
         return True
 
@@ -225,20 +288,21 @@ class SPECTRAL_BRDF_OT_pick_reference(bpy.types.Operator):
         return {"FINISHED"}
 
     def invoke(self, context, event):
+        from .pipeline_ops import begin_modal
+
         if context.area is None or context.area.type != "VIEW_3D":
             self.report({"ERROR"}, "Pick Reference runs in a 3D Viewport")
             return {"CANCELLED"}
         self._session = PickSession(self.report)
-        context.window.cursor_modal_set("EYEDROPPER")
-        context.area.header_text_set("Click a swath pixel (Esc cancels)")
+        begin_modal(context, PickSession.kind, self._session)
         context.window_manager.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
     def modal(self, context, event):
-        region, rv3d = context.region, context.region_data
+        region, rv3d, xy = viewport_region_at(context.area, event.mouse_x, event.mouse_y) or \
+            (None, None, None)
         try:
-            result = self._session.handle(context, event.type, event.value, region, rv3d,
-                                          (event.mouse_region_x, event.mouse_region_y))
+            result = self._session.handle(context, event.type, event.value, region, rv3d, xy)
         except BaseException:
             self._end(context)
             raise
@@ -247,9 +311,10 @@ class SPECTRAL_BRDF_OT_pick_reference(bpy.types.Operator):
         return result
 
     def _end(self, context):
-        context.window.cursor_modal_restore()
-        if context.area is not None:
-            context.area.header_text_set(None)
+        from .pipeline_ops import end_modal
+
+        self._session.stop(context)
+        end_modal(PickSession.kind, self._session)
 
     def cancel(self, context):
         self._end(context)

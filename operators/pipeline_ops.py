@@ -28,7 +28,7 @@ import bpy
 import numpy as np
 
 from ..core.errors import InputError
-from . import mesh_data
+from . import mesh_data, node_groups
 
 
 def _cancelled():
@@ -159,15 +159,20 @@ class ModalDriver:
         self.job.start()
 
     def stop(self, context) -> None:
-        if not self._started:
-            return
+        """Remove the timer, end the progress, clear the status text (idempotent)."""
         wm = context.window_manager
         if self._timer is not None:
             wm.event_timer_remove(self._timer)
             self._timer = None
-        wm.progress_end()
-        _status(context, None)
-        self._started = False
+        if self._started:
+            wm.progress_end()
+            _status(context, None)
+            self._started = False
+
+    @property
+    def running(self) -> bool:
+        """True between start() and stop() (a timer or the progress indicator is live)."""
+        return self._started or self._timer is not None
 
     def handle(self, context, event_type: str, event_value: str = "PRESS") -> set:
         if event_type == "ESC" and event_value == "PRESS":
@@ -191,19 +196,97 @@ def _status(context, text) -> None:
         workspace.status_text_set(text)
 
 
-# Jobs currently running, by kind: a second start of the same kind is refused by poll().
-_RUNNING: dict[str, Job] = {}
+# The modal sessions now running (job drivers by kind, the reference picker): what no property
+# can hold (threads, timers, a modal cursor). poll() refuses a second job of a kind, and
+# unregister() stops them all: Blender frees a modal operator whose class is unregistered
+# without calling its cancel() (WM_operator_handlers_clear), which would leave its timer, the
+# progress indicator and the worker thread behind. Nothing here outlives a session: a reload
+# unregisters first, and a .blend holds none of it.
+_ACTIVE: dict[str, object] = {}
+#: How long unregister() waits for a cancelled worker to clean up (its results folder is atomic).
+STOP_WAIT_S = 10.0
+
+
+def begin_modal(context, kind: str, session) -> None:
+    """Start ``session`` (an object with ``start(context)`` and ``stop(context)``) as ``kind``.
+
+    If the start fails half-way, whatever it set up is stopped again before the error
+    propagates.
+    """
+    _ACTIVE[kind] = session
+    try:
+        session.start(context)
+    except BaseException:
+        _ACTIVE.pop(kind, None)
+        session.stop(context)
+        raise
+
+
+def end_modal(kind: str, session) -> None:
+    """Forget ``session`` (after it stopped itself)."""
+    if _ACTIVE.get(kind) is session:
+        del _ACTIVE[kind]
+
+
+def stop_all_modal(context, wait_s: float = STOP_WAIT_S) -> list[str]:
+    """Cancel every running job and stop every modal session (unregister, reload, quit).
+
+    Waits up to ``wait_s`` for each cancelled worker to return, so its core step can remove
+    what it had started writing. Returns the kinds that were running.
+    """
+    kinds = list(_ACTIVE)
+    for kind in kinds:
+        session = _ACTIVE.pop(kind)
+        job = getattr(session, "job", None)
+        if job is not None:
+            job.cancel()
+        session.stop(context)
+        if job is not None:
+            job.wait(wait_s)
+    return kinds
+
+
+def job_running(kind: str) -> bool:
+    """True while a modal job of this kind is still working."""
+    driver = _ACTIVE.get(kind)
+    job = getattr(driver, "job", None)
+    return job is not None and not job.done.is_set()
+
+
+def modal_running(kind: str) -> bool:
+    """True while a modal session of this kind (a job or the picker) is running."""
+    if kind not in _ACTIVE:
+        return False
+    return job_running(kind) if hasattr(_ACTIVE[kind], "job") else True
+
+
+def poll_survey(cls, context) -> bool:
+    """poll() of the operators that need an imported survey (explains itself when not)."""
+    props = getattr(context.scene, "spectral_brdf", None)
+    if props is None or not props.survey_path:
+        cls.poll_message_set("Import a survey (or load the demo) first")
+        return False
+    return True
 
 
 class JobOperator:
     """Mixin: ``execute`` runs the job synchronously, ``invoke`` runs it modally.
 
-    Subclasses define ``job_kind`` and ``make_job(context) -> (Job, finish)``, where ``make_job``
-    reads everything it needs from the scene (main thread) and ``finish(context, result)``
-    builds the Blender data and returns the operator's result set.
+    Subclasses define ``job_kind``, ``busy_message`` and ``make_job(context) -> (Job, finish)``,
+    where ``make_job`` reads everything it needs from the scene (main thread) and
+    ``finish(context, result)`` builds the Blender data and returns the operator's result set.
     """
 
     job_kind = ""
+    busy_message = "Already running"
+
+    @classmethod
+    def poll_idle(cls) -> bool:
+        """False (with the poll message) while a job of this kind is running."""
+        if job_running(cls.job_kind):
+            cls.poll_message_set(cls.busy_message)
+            return False
+        return True
 
     def make_job(self, context):
         raise NotImplementedError
@@ -225,13 +308,16 @@ class JobOperator:
     def invoke(self, context, event):
         if context.window is None:
             return self.execute(context)
+        return self.start_modal(context)
+
+    def start_modal(self, context) -> set:
+        """Run the job in a worker thread, driven by this operator's modal()."""
         prepared = self._prepare(context)
         if prepared is None:
             return {"CANCELLED"}
         job, finish = prepared
         self._driver = ModalDriver(job, finish, self.report)
-        _RUNNING[self.job_kind] = job
-        self._driver.start(context)
+        begin_modal(context, self.job_kind, self._driver)
         context.window_manager.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
@@ -240,10 +326,10 @@ class JobOperator:
             result = self._driver.handle(context, event.type, event.value)
         except BaseException:
             self._driver.stop(context)
-            _RUNNING.pop(self.job_kind, None)
+            end_modal(self.job_kind, self._driver)
             raise
         if "RUNNING_MODAL" not in result and "PASS_THROUGH" not in result:
-            _RUNNING.pop(self.job_kind, None)
+            end_modal(self.job_kind, self._driver)
         return result
 
     def cancel(self, context):
@@ -252,13 +338,7 @@ class JobOperator:
         if driver is not None:
             driver.job.cancel()
             driver.stop(context)
-        _RUNNING.pop(self.job_kind, None)
-
-
-def job_running(kind: str) -> bool:
-    """True while a modal job of this kind is still working."""
-    job = _RUNNING.get(kind)
-    return job is not None and not job.done.is_set()
+            end_modal(self.job_kind, driver)
 
 
 # --------------------------------------------------------------------------------------------
@@ -494,8 +574,7 @@ def _material_for_swath(ob):
             ob.material_slots[ob.active_material_index].material = mat
         else:
             ob.data.materials.append(mat)
-    if mat.node_tree is None:  # Blender 4.x: new materials have no node tree
-        mat.use_nodes = True
+    node_groups.material_nodes(mat)
     return mat
 
 
@@ -615,17 +694,11 @@ class SPECTRAL_BRDF_OT_segment(JobOperator, bpy.types.Operator):
     bl_label = "Segment Swaths"
     bl_options = {"REGISTER", "UNDO"}
     job_kind = "segment"
+    busy_message = "Segmentation is already running"
 
     @classmethod
     def poll(cls, context):
-        props = getattr(context.scene, "spectral_brdf", None)
-        if props is None or not props.survey_path:
-            cls.poll_message_set("Import a survey (or load the demo) first")
-            return False
-        if job_running(cls.job_kind):
-            cls.poll_message_set("Segmentation is already running")
-            return False
-        return True
+        return poll_survey(cls, context) and cls.poll_idle()
 
     def make_job(self, context):
         job, finish = segment_job(context)
@@ -736,10 +809,23 @@ def set_normal_colour_view(ob, enabled: bool) -> None:
                 node.layer_name = chosen
 
 
+def show_normal_colours_in_scene(scene, enabled: bool) -> list[str]:
+    """:func:`set_normal_colour_view` on every point cloud of ``scene`` that has normals.
+
+    What the *Colour by normal* checkbox does when it changes. Returns the objects' names.
+    """
+    done = []
+    for ob in objects_of_kind(scene, "POINT_CLOUD"):
+        if ob.type == "MESH" and NORMAL_COLOUR_ATTRIBUTE in ob.data.color_attributes:
+            set_normal_colour_view(ob, enabled)
+            done.append(ob.name)
+    return done
+
+
 class SPECTRAL_BRDF_OT_compute_normals(JobOperator, bpy.types.Operator):
     """Estimate a normal per point of the point cloud (kNN PCA, oriented up).
 
-    Writes the point attributes "sbrdf_normal" (FLOAT_VECTOR, object space) and
+    Writes the point attributes "normal_est" (FLOAT_VECTOR, object space) and
     "sbrdf_normal_colour" (normal mapped to RGB); with "Colour by normal" the points show it.
     Esc cancels
     """
@@ -751,6 +837,7 @@ class SPECTRAL_BRDF_OT_compute_normals(JobOperator, bpy.types.Operator):
     bl_label = "Compute Normals"
     bl_options = {"REGISTER", "UNDO"}
     job_kind = "normals"
+    busy_message = "Normals are already being computed"
 
     k: bpy.props.IntProperty(name="Neighbours (k)", default=0, min=0, max=500,
                              description="Neighbours per normal; 0 uses the Geometry panel's k")
@@ -761,10 +848,7 @@ class SPECTRAL_BRDF_OT_compute_normals(JobOperator, bpy.types.Operator):
                 point_cloud_object(context) is None:
             cls.poll_message_set("Import a survey or a point cloud first")
             return False
-        if job_running(cls.job_kind):
-            cls.poll_message_set("Normals are already being computed")
-            return False
-        return True
+        return cls.poll_idle()
 
     def make_job(self, context):
         job, finish = normals_job(context, self.k)
@@ -796,8 +880,8 @@ class SPECTRAL_BRDF_OT_show_normal_colours(bpy.types.Operator):
         return True
 
     def execute(self, context):
+        # The checkbox's update callback recolours every point cloud with normals.
         scene_settings(context).show_normals_colour = self.enable
-        set_normal_colour_view(point_cloud_object(context), self.enable)
         _tag_redraw(context)
         return {"FINISHED"}
 
@@ -922,6 +1006,7 @@ class SPECTRAL_BRDF_OT_compute_brdf(JobOperator, bpy.types.Operator):
     bl_label = "Measure BRDFs"
     bl_options = {"REGISTER", "UNDO"}
     job_kind = "brdf"
+    busy_message = "The BRDF measurement is already running"
 
     directory: bpy.props.StringProperty(
         name="Results folder", subtype="DIR_PATH", default="",
@@ -936,14 +1021,7 @@ class SPECTRAL_BRDF_OT_compute_brdf(JobOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        props = getattr(context.scene, "spectral_brdf", None)
-        if props is None or not props.survey_path:
-            cls.poll_message_set("Import a survey (or load the demo) first")
-            return False
-        if job_running(cls.job_kind):
-            cls.poll_message_set("The BRDF measurement is already running")
-            return False
-        return True
+        return poll_survey(cls, context) and cls.poll_idle()
 
     def make_job(self, context):
         job, finish, out = brdf_job(context, self.directory, self.overwrite, self.pack_images)
@@ -1025,11 +1103,7 @@ class SPECTRAL_BRDF_OT_propose_materials(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        props = getattr(context.scene, "spectral_brdf", None)
-        if props is None or not props.survey_path:
-            cls.poll_message_set("Import a survey (or load the demo) first")
-            return False
-        return True
+        return poll_survey(cls, context)
 
     def execute(self, context):
         try:
@@ -1067,7 +1141,7 @@ class SPECTRAL_BRDF_OT_open_report(bpy.types.Operator):
 
     bl_idname = "spectral_brdf.open_report"
     bl_label = "Open Report"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}  # makes or replaces the text datablock
 
     external: bpy.props.BoolProperty(name="External", default=False,
                                      description="Open with the system's application instead")
@@ -1119,7 +1193,10 @@ class SPECTRAL_BRDF_OT_material_add(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return getattr(context.scene, "spectral_brdf", None) is not None
+        if getattr(context.scene, "spectral_brdf", None) is None:
+            cls.poll_message_set("The Spectral BRDF scene settings are missing")
+            return False
+        return True
 
     def execute(self, context):
         props = scene_settings(context)
@@ -1144,7 +1221,10 @@ class SPECTRAL_BRDF_OT_material_remove(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         props = getattr(context.scene, "spectral_brdf", None)
-        return props is not None and 0 <= props.active_material_index < len(props.materials)
+        if props is None or not 0 <= props.active_material_index < len(props.materials):
+            cls.poll_message_set("Select a material in the list first")
+            return False
+        return True
 
     def execute(self, context):
         props = scene_settings(context)

@@ -2,8 +2,9 @@
 """The "Spectral BRDF" tab of the 3D Viewport sidebar (N panel).
 
 One parent panel and one sub-panel per step, top to bottom in the order of the work: Survey,
-Materials, Segmentation, Geometry, BRDF, Shading (a later issue), Export. Panels only draw;
-every button is an operator of ``bpy.ops.spectral_brdf`` usable from scripts too.
+Materials, Segmentation, Geometry, BRDF, Shading (:mod:`.shading`), Export. Panels only draw;
+every button is an operator of ``bpy.ops.spectral_brdf`` usable from scripts too, and a button
+whose inputs are missing is greyed out by its operator's poll(), with the reason as its tooltip.
 """
 
 from __future__ import annotations
@@ -12,14 +13,9 @@ import bpy
 
 from ..blender_properties import scene_summary
 from ..operators.demo import SPECTRAL_BRDF_OT_generate_demo
+from ..operators.pipeline_ops import NORMAL_COLOUR_ATTRIBUTE, point_cloud_object
 
 _SPACE, _REGION, _CATEGORY = "VIEW_3D", "UI", "Spectral BRDF"
-
-
-def _operator_available(idname: str) -> bool:
-    """True if ``spectral_brdf.<name>`` is registered (the importers are another module)."""
-    module, _, name = idname.partition(".")
-    return hasattr(bpy.types, f"{module.upper()}_OT_{name}")
 
 
 def _props(context):
@@ -62,10 +58,16 @@ class SPECTRAL_BRDF_UL_materials(bpy.types.UIList):
 
 
 class _Sub:
+    """A sub-panel of the tab; drawn only while the scene has the add-on's settings."""
+
     bl_space_type = _SPACE
     bl_region_type = _REGION
     bl_category = _CATEGORY
     bl_parent_id = "SPECTRAL_BRDF_PT_main"
+
+    @classmethod
+    def poll(cls, context):
+        return _props(context) is not None
 
 
 class SPECTRAL_BRDF_PT_main(bpy.types.Panel):
@@ -99,18 +101,13 @@ class SPECTRAL_BRDF_PT_survey(_Sub, bpy.types.Panel):
         props = _props(context)
         layout = self.layout
         col = layout.column(align=True)
-        if _operator_available("spectral_brdf.import_survey"):
-            col.operator("spectral_brdf.import_survey", text="Import Survey", icon="IMPORT")
-        else:
-            col.label(text="Survey importer not available", icon="ERROR")
+        col.operator("spectral_brdf.import_survey", text="Import Survey", icon="IMPORT")
         row = col.row(align=True)
         op = row.operator("spectral_brdf.load_demo", text="Load Demo (tiny)", icon="SCENE_DATA")
         op.size = "tiny"
         op = row.operator("spectral_brdf.load_demo", text="Demo", icon="SCENE_DATA")
         op.size = "demo"
         col.operator(SPECTRAL_BRDF_OT_generate_demo.bl_idname, icon="FILE_NEW")
-        if props is None:
-            return
         layout.prop(props, "survey_path")
         box = layout.box()
         box.label(text="Local origin (world = scene + origin), m")
@@ -128,8 +125,6 @@ class SPECTRAL_BRDF_PT_materials(_Sub, bpy.types.Panel):
     def draw(self, context):
         props = _props(context)
         layout = self.layout
-        if props is None:
-            return
         row = layout.row()
         row.template_list("SPECTRAL_BRDF_UL_materials", "", props, "materials", props,
                           "active_material_index", rows=4)
@@ -172,8 +167,6 @@ class SPECTRAL_BRDF_PT_segmentation(_Sub, bpy.types.Panel):
     def draw(self, context):
         props = _props(context)
         layout = self.layout
-        if props is None:
-            return
         row = layout.row(align=True)
         row.prop(props, "band_min_nm")
         row.prop(props, "band_max_nm")
@@ -194,16 +187,14 @@ class SPECTRAL_BRDF_PT_geometry(_Sub, bpy.types.Panel):
     def draw(self, context):
         props = _props(context)
         layout = self.layout
-        if props is None:
-            return
         layout.prop(props, "knn")
         layout.operator("spectral_brdf.compute_normals", icon="NORMALS_VERTEX")
-        layout.prop(props, "show_normals_colour")
-        row = layout.row(align=True)
-        op = row.operator("spectral_brdf.show_normal_colours", text="Normal Colours")
-        op.enable = True
-        op = row.operator("spectral_brdf.show_normal_colours", text="Point Colours")
-        op.enable = False
+        # The checkbox switches the view at once (its update callback); greyed, but still
+        # settable for the next Compute Normals, while the point cloud has no normals.
+        cloud = point_cloud_object(context)
+        row = layout.row()
+        row.active = cloud is not None and NORMAL_COLOUR_ATTRIBUTE in cloud.data.color_attributes
+        row.prop(props, "show_normals_colour")
 
 
 class SPECTRAL_BRDF_PT_brdf(_Sub, bpy.types.Panel):
@@ -215,8 +206,6 @@ class SPECTRAL_BRDF_PT_brdf(_Sub, bpy.types.Panel):
     def draw(self, context):
         props = _props(context)
         layout = self.layout
-        if props is None:
-            return
         col = layout.column(align=True)
         col.prop(props, "theta_i_edges_deg")
         row = col.row(align=True)
@@ -241,19 +230,6 @@ class SPECTRAL_BRDF_PT_brdf(_Sub, bpy.types.Panel):
                 grid.label(text=cell)
 
 
-class SPECTRAL_BRDF_PT_shading(_Sub, bpy.types.Panel):
-    """Shading with the measured BRDFs (a later issue)."""
-
-    bl_idname = "SPECTRAL_BRDF_PT_shading"
-    bl_label = "Shading"
-    bl_options = {"DEFAULT_CLOSED"}
-
-    def draw(self, context):
-        col = self.layout.column()
-        col.label(text="Materials from the measured BRDFs", icon="INFO")
-        col.label(text="are planned for a later version.")
-
-
 class SPECTRAL_BRDF_PT_export(_Sub, bpy.types.Panel):
     """The results folder of the last run and its report."""
 
@@ -263,8 +239,6 @@ class SPECTRAL_BRDF_PT_export(_Sub, bpy.types.Panel):
     def draw(self, context):
         props = _props(context)
         layout = self.layout
-        if props is None:
-            return
         layout.prop(props, "results_dir")
         row = layout.row(align=True)
         row.operator("spectral_brdf.open_report", icon="TEXT")

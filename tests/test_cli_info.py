@@ -169,3 +169,83 @@ def test_written_cube_is_described(tmp_path, capsys):
     assert code == 0
     assert "4 lines x 5 samples x 3 bands" in out and "byte order 1 (big-endian)" in out
     assert "ignore value: -1 (read as NaN)" in out
+
+
+# -- values a reader used to pass on silently (numbers that are not physical) --------------
+@pytest.mark.parametrize("over, words", [
+    (dict(wavelength="{500, nan}"), ["'wavelength' value 2 is 'nan', not a finite number"]),
+    (dict(fwhm="{10, inf}"), ["'fwhm' value 2 is 'inf'"]),
+    (dict(wavelength="{500, 600}", fwhm="{10, 0}"), ["'fwhm' of band 2 is 0", "must be > 0"]),
+    (dict(wavelength="{500, 600}", fwhm="{-5, 10}"), ["'fwhm' of band 1 is -5"]),
+    (dict(bbl="{1, 0.5}"), ["'bbl' values must be 1 (good band) or 0 (bad band)"]),
+    (dict(data_gain_values="{0.5, nan}"), ["'data gain values' value 2 is 'nan'"]),
+    (dict(map_info="{UTM, 1, 1, 5, 6, 0, 0, 29, North}"), ["bad 'map info'", "no area"]),
+    (dict(map_info="{UTM, 1, 1, 5, 6, 1, 1, 29, North, rotation=nan}"),
+     ["bad 'map info'", "not finite"]),
+])
+def test_unphysical_envi_header_values(tmp_path, capsys, over, words):
+    _assert_one_line_error(capsys, _hdr(tmp_path, **over), *words)
+
+
+def test_unphysical_geotiff_georeferencing(tmp_path, capsys):
+    a = np.zeros((2, 3, 2), np.float32)
+    tie = (33922, "d", 6, (0.0, 0.0, 0.0, 100.0, 200.0, 0.0), True)
+    cases = {"zero.tif": ((33550, "d", 3, (0.0, 0.0, 0.0), True), "no area"),
+             "nan.tif": ((33550, "d", 3, (float("nan"), 1.0, 0.0), True), "not finite"),
+             # one value where three are due: used to be a TypeError traceback
+             "short.tif": ((33550, "d", 1, (1.0,), True), "ModelPixelScale tag must have 3")}
+    for name, (scale, word) in cases.items():
+        tifffile.imwrite(tmp_path / name, a, photometric="minisblack", planarconfig="contig",
+                         extratags=[scale, tie])
+        _assert_one_line_error(capsys, tmp_path / name, word)
+    xml = ('<GDALMetadata><Item name="wavelength" sample="0">500</Item>'
+           '<Item name="wavelength" sample="1">inf</Item></GDALMetadata>')
+    tifffile.imwrite(tmp_path / "w.tif", a, photometric="minisblack", planarconfig="contig",
+                     extratags=[(42112, "s", 0, xml, True)])
+    _assert_one_line_error(capsys, tmp_path / "w.tif", "'wavelength' has a value that is not finite")
+
+
+@pytest.mark.parametrize("text, words", [
+    ("wavelength,reflectance\nnan,0.1\n600,0.2\n", ["wavelength nan nm", "not a positive number"]),
+    ("wavelength,reflectance\n-500,0.1\n600,0.2\n", ["wavelength -500 nm"]),
+    ("wavelength,reflectance\n500,0.1\n", ["at least 2 wavelengths"]),
+])
+def test_unphysical_spectrum_wavelengths(tmp_path, capsys, text, words):
+    (tmp_path / "s.csv").write_text(text)
+    _assert_one_line_error(capsys, tmp_path / "s.csv", *words)
+
+
+@pytest.mark.parametrize("name, text, word", [
+    # four columns without a header are x y z classification; an intensity there used to
+    # wrap silently (300 -> 44)
+    ("i.xyz", "1 2 3 300\n4 5 6 2\n", "classification 300 is not a whole number in 0-255"),
+    ("n.xyz", "x y z class\n1 2 3 -1\n", "classification -1"),
+    ("f.ply", "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+              "property float z\nproperty float class\nend_header\n1 2 3 2.5\n4 5 6 1\n",
+     "classification 2.5"),
+    # a header and no rows: one line, without numpy's UserWarning on stderr
+    ("h.xyz", "x y z\n", "point cloud has no points"),
+])
+def test_bad_point_cloud_values(tmp_path, capsys, name, text, word):
+    (tmp_path / name).write_text(text)
+    _assert_one_line_error(capsys, tmp_path / name, word)
+
+
+def test_whole_class_codes_are_kept(tmp_path, capsys):
+    (tmp_path / "c.xyz").write_text("x y z class\n1 2 3 6\n4 5 6 2\n")
+    code, out, _ = _info(capsys, tmp_path / "c.xyz")
+    assert code == 0 and "points: 2" in out and "classes: 2 (1), 6 (1)" in out
+
+
+def test_band_per_page_tiff_is_refused_overviews_are_not(tmp_path, capsys):
+    stack = tmp_path / "stack.tif"  # 6 bands stored as 6 pages: page 0 alone would be 1 band
+    tifffile.imwrite(stack, np.arange(120, dtype=np.float32).reshape(6, 4, 5),
+                     photometric="minisblack")
+    _assert_one_line_error(capsys, stack, "has 6 images of 4 x 5 px", "a band per page")
+    ovr = tmp_path / "ovr.tif"  # a reduced-resolution page (NewSubfileType 1) is an overview
+    with tifffile.TiffWriter(ovr) as w:
+        w.write(np.ones((8, 10, 3), np.float32), photometric="minisblack", planarconfig="contig")
+        w.write(np.ones((4, 5, 3), np.float32), photometric="minisblack", planarconfig="contig",
+                subfiletype=1)
+    code, out, _ = _info(capsys, ovr)
+    assert code == 0 and "8 lines x 10 samples x 3 bands" in out

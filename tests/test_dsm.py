@@ -172,3 +172,17 @@ def test_dsm_of_real_classified_lidar(shared_data):
     assert np.median(z_at[cls == 6]) - np.median(xyz[ground, 2]) > 3.0
     # The cloud covers the DSM's own footprint.
     assert footprint_overlap(transform, dsm.shape, xyz) > 0.95
+
+
+def test_linear_fill_of_collinear_cells_falls_back_to_nearest():
+    """Filled cells on one line cannot be triangulated (Qhull's error): the holes get the
+    nearest cell's height, exactly as fill="nearest" gives them."""
+    # three points on a north-south line: one column of cells, three of them empty
+    pts = np.array([[0.25, 0.25, 1.0], [0.25, 1.75, 3.0], [0.25, 2.75, 5.0]])
+    bounds = (0.0, 0.0, 0.5, 3.0)
+    linear, t = rasterize_dsm(pts, 0.5, bounds=bounds, fill="linear")
+    nearest, _ = rasterize_dsm(pts, 0.5, bounds=bounds, fill="nearest")
+    holes, _ = rasterize_dsm(pts, 0.5, bounds=bounds, fill="none")
+    assert linear.shape == (6, 1) and np.isnan(holes).sum() == 3
+    np.testing.assert_array_equal(linear, nearest)
+    assert set(np.unique(linear).tolist()) == {1.0, 3.0, 5.0}

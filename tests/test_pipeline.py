@@ -23,10 +23,9 @@ import pytest
 import tomli_w
 
 from spectral_brdf.core import cli, pipeline
-from spectral_brdf.core.binning import BrdfAccumulator, BinGrid
+from spectral_brdf.core.binning import BrdfAccumulator
 from spectral_brdf.core.io.cube import open_cube
-from spectral_brdf.core.io.envi import read_header
-from spectral_brdf.core.io.survey import load_survey, slug
+from spectral_brdf.core.io.survey import slug
 from spectral_brdf.core.results import (LAYOUT_VERSION, check_results_layout, read_material_brdf,
                                         read_summary)
 from spectral_brdf.core.synthetic.config import SurveyConfig
@@ -204,7 +203,6 @@ def test_brdf_files_read_back(tiny_run):
 def test_label_rasters_are_the_segmentation(tiny, tiny_run):
     out, summary = tiny_run["out"], tiny_run["summary"]
     for s in summary["swaths"]:
-        hdr = read_header(out / "labels" / f"{s['name']}_labels.hdr")
         labels = open_cube(out / "labels" / f"{s['name']}_labels.hdr").read_all()[..., 0]
         assert labels.shape == (200, 640)
         counts = np.bincount(labels.astype(np.int64).ravel(), minlength=9)[1:]
@@ -212,7 +210,8 @@ def test_label_rasters_are_the_segmentation(tiny, tiny_run):
         truth = _truth_raster(tiny, s["name"], "labels")[..., 0]
         # pixels SAM labels agree with the truth almost everywhere (shadows included)
         assert np.mean(labels == truth) > 0.98
-        assert hdr is not None
+        header = (out / "labels" / f"{s['name']}_labels.hdr").read_text()
+        assert "ENVI Classification" in header and "red roof tile" in header
 
 
 # --------------------------------------------------------------------------------------------
@@ -265,7 +264,10 @@ def test_local_angles_match_the_truth_geometry(tiny, tiny_run):
             assert abs(np.median(d)) < 0.1
         assert np.percentile(np.abs(d_ti), 90) < 3.0
         assert np.percentile(np.abs(d_to), 90) < 3.0
-        assert np.percentile(np.abs(d_po), 90) < 10.0
+        # phi_o of a nearly nadir view moves ~ (normal error) / sin(theta_o): 1.6 deg of normal
+        # noise at theta_o ~ 10 deg is ~9 deg of azimuth
+        assert np.median(np.abs(d_po)) < 5.0
+        assert np.percentile(np.abs(d_po), 90) < 20.0
         # a mirrored azimuth (phi_o -> 360 - phi_o) would not match: the views cover both sides
         mirrored = (360.0 - s["phi_o_deg"][ok] - g[ok, 4] + 180.0) % 360.0 - 180.0
         assert np.median(np.abs(mirrored)) > 20.0
@@ -503,8 +505,10 @@ def test_masked_spectra_are_counted_not_fatal(tiny, tmp_path):
     raw[90, 17, 5:15] = 65535              # 10 pixels: one band NaN
     raw.flush()
     del raw
-    survey = edited_survey(tiny, tmp_path / "s", lambda doc: (
-        only_swath(0)(doc), doc["flight"][0]["swath"][0].update(path=str(folder / "swath-1.hdr"))))
+    def edit(doc):
+        only_swath(0)(doc)
+        doc["flight"][0]["swath"][0]["path"] = str(folder / "swath-1.hdr")
+    survey = edited_survey(tiny, tmp_path / "s", edit)
     out = tmp_path / "results"
     status, printed, err = _run_cli(survey, out)
     assert status == 0, err
@@ -528,11 +532,3 @@ def test_existing_results_need_overwrite(tiny, tmp_path):
     status, _, err = _run_cli(tiny / "survey.toml", out)
     assert status == 2 and "already exists" in err
     assert _leftovers(out) == ["keep.txt"]
-
-
-def test_survey_object_and_path_agree(tiny):
-    survey = load_survey(tiny / "survey.toml")
-    assert survey.name.startswith("synthetic campus (tiny")
-    grid = BinGrid(tuple(survey.brdf.theta_i_edges_deg), survey.brdf.theta_o_bins,
-                   survey.brdf.phi_o_bins)
-    assert grid.shape == (4, 16, 16)

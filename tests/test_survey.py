@@ -267,6 +267,9 @@ reference = {{ csv = "{rel(spectrum)}" }}
     ('csv = "E.csv"', 'csv = "E2.csv"', "swath 'swath-2': irradiance: csv 'E2.csv' does not exist"),
     ('trajectory = "traj.csv"', 'trajectory = "t.csv"', "sensor: trajectory 't.csv' does not exist"),
     ('path = "truth/truth.json"', 'path = "truth/none.json"', "truth: path 'truth/none.json' does not exist"),
+    # a folder where a file is meant fails here, not later in a reader
+    ('path = "swath1.hdr"', 'path = "data"', "flight 'morning': swath 'swath-1': path 'data' is a folder, not a file"),
+    ('path = "truth/truth.json"', 'path = "truth"', "truth: path 'truth' is a folder, not a file"),
     ('quantity = "reflectance"', 'quantitty = "reflectance"', "swath 1: unknown key 'quantitty' (did you mean 'quantity'?)"),
     ('quantity = "reflectance"', 'quantity = "reflektance"', "quantity 'reflektance' is not one of 'reflectance', 'radiance' (did you mean 'reflectance'?)"),
     ("[brdf]", "[brfd]", "unknown section 'brfd' (did you mean 'brdf'?)"),

@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT.parent))  # allow running without the editable install
 
 try:
+    from spectral_brdf.core.io.cube import atomic_output
     from spectral_brdf.core.io.spectra import (Spectrum, read_csv_spectrum, read_envi_library,
                                                write_csv_spectrum)
 except ImportError:  # pragma: no cover - only without the editable install
@@ -125,7 +126,8 @@ def main(argv=None) -> int:
         print(f"{'ok  ' if same else 'DIFF'} {target.name}")
         bad += not same
     else:
-        target.write_text(colours, encoding="utf-8")
+        with atomic_output(target) as (tmp,):
+            tmp.write_text(colours, encoding="utf-8")
         print(f"wrote {target.relative_to(ROOT)}")
     return 1 if bad else 0
 

@@ -33,6 +33,7 @@ __all__ = [
     "find_header",
     "find_data_file",
     "wavelength_factor",
+    "to_nanometres",
 ]
 
 #: ENVI ``data type`` code -> numpy type (byte order applied separately).
@@ -200,6 +201,9 @@ def _float_list(hdr: Path, fields: dict, key: str, count: int, what: str) -> np.
         values = np.array([float(v) for v in items], dtype=np.float64)
     except ValueError as exc:
         raise InputError(hdr, f"'{key}' has a value that is not a number ({exc})") from None
+    if not np.isfinite(values).all():
+        k = int(np.flatnonzero(~np.isfinite(values))[0])
+        raise InputError(hdr, f"'{key}' value {k + 1} is {items[k]!r}, not a finite number")
     if values.size != count:
         raise InputError(hdr, f"'{key}' has {values.size} values but the file has {count} {what}")
     return values
@@ -226,6 +230,34 @@ def wavelength_factor(units: str | None, values: np.ndarray | None) -> tuple[flo
             return 1000.0, f"{what}: values < 100 taken as micrometres"
         return 1.0, f"{what}: values >= 100 taken as nanometres"
     return None, f"units '{units}' are not wavelengths (ignored)"
+
+
+def to_nanometres(units: str | None, wavelengths_raw, fwhm_raw, source=None):
+    """Band centres and widths in nm, from values in the file's ``units`` (the rules of
+    :func:`wavelength_factor`). Shared by the ENVI and GeoTIFF readers; units that are not
+    wavelengths drop both arrays.
+
+    Returns
+    -------
+    (wavelengths_nm or None, fwhm_nm or None, rule)
+
+    Raises
+    ------
+    InputError
+        Naming ``source``: a FWHM that is not positive (a Gaussian band response needs a
+        width; a zero is not "unknown").
+    """
+    if wavelengths_raw is None and fwhm_raw is None:
+        return None, None, "no wavelengths"
+    factor, rule = wavelength_factor(units, wavelengths_raw)
+    if factor is None:
+        return None, None, rule
+    if fwhm_raw is not None and not np.all(fwhm_raw > 0):
+        k = int(np.flatnonzero(~(fwhm_raw > 0))[0])
+        raise InputError(source, f"'fwhm' of band {k + 1} is {fwhm_raw[k]:g}; band widths must "
+                                 "be > 0 (leave the key out when they are unknown)")
+    return (None if wavelengths_raw is None else wavelengths_raw * factor,
+            None if fwhm_raw is None else fwhm_raw * factor, rule)
 
 
 def read_header(path) -> EnviHeader:
@@ -278,15 +310,10 @@ def read_header(path) -> EnviHeader:
     units = f.get("wavelength units")
     units = None if units is None else str(units).strip()
     fwhm = _float_list(hdr, f, "fwhm", n_spec, what)
-    rule = "no wavelengths"
-    if wl is not None or fwhm is not None:
-        factor, rule = wavelength_factor(units, wl)
-        if factor is None:
-            wl = fwhm = None
-        else:
-            wl = None if wl is None else wl * factor
-            fwhm = None if fwhm is None else fwhm * factor
+    wl, fwhm, rule = to_nanometres(units, wl, fwhm, hdr)
     bbl = _float_list(hdr, f, "bbl", n_spec, what)
+    if bbl is not None and not np.isin(bbl, (0.0, 1.0)).all():
+        raise InputError(hdr, "'bbl' values must be 1 (good band) or 0 (bad band)")
     bad = None if bbl is None else (bbl == 0)
 
     rsf = _float_key(hdr, f, "reflectance scale factor")

@@ -22,6 +22,7 @@ __all__ = [
     "to_envi_map_info",
     "from_gdal",
     "parse_envi_map_info",
+    "check_invertible",
 ]
 
 
@@ -154,6 +155,27 @@ class Affine:
         return Affine(float(x0), self.dx_col, self.dx_row, float(y0), self.dy_col, self.dy_row)
 
 
+def check_invertible(transform: Affine) -> Affine:
+    """Return ``transform`` if its six numbers are finite and its pixels have an area.
+
+    Readers call it on every transform they build from a file, so that a zero or NaN pixel
+    size is reported where it is read instead of surfacing later as a singular matrix.
+
+    Raises
+    ------
+    ValueError
+        Non-finite numbers or a zero determinant (callers turn it into an InputError naming
+        the file).
+    """
+    gt = transform.to_gdal()
+    if not all(math.isfinite(v) for v in gt):
+        raise ValueError(f"the pixel-to-map transform {gt} has a number that is not finite")
+    if transform.determinant == 0.0:
+        sx, sy = transform.pixel_size_m
+        raise ValueError(f"the pixels have no area (pixel size {sx:g} x {sy:g} map units)")
+    return transform
+
+
 def from_gdal(geotransform: Sequence[float]) -> Affine:
     """Build an :class:`Affine` from a GDAL geotransform tuple."""
     return Affine.from_gdal(geotransform)
@@ -234,7 +256,8 @@ def from_envi_map_info(value, rotation_deg: float | None = None) -> Affine:
     Raises
     ------
     ValueError
-        If the value is malformed (callers turn this into an InputError naming the file).
+        If the value is malformed or the pixel size is zero or not finite (callers turn this
+        into an InputError naming the file).
     """
     info = parse_envi_map_info(value)
     if rotation_deg is None:
@@ -257,7 +280,7 @@ def from_envi_map_info(value, rotation_deg: float | None = None) -> Affine:
     pc, pr = info["ref_px"] - 1.0, info["ref_py"] - 1.0
     x0 = info["easting"] - (pc * dx_col + pr * dx_row)
     y0 = info["northing"] - (pc * dy_col + pr * dy_row)
-    return Affine(x0, dx_col, dx_row, y0, dy_col, dy_row)
+    return check_invertible(Affine(x0, dx_col, dx_row, y0, dy_col, dy_row))
 
 
 def to_envi_map_info(

@@ -2,7 +2,8 @@
 """Multi-band GeoTIFF cubes through tifffile, with the SpectralCube interface.
 
 * Bands: the ``SamplesPerPixel`` of the first image (GDAL's model); further pages
-  (overviews, masks) are ignored.
+  (overviews, masks) are ignored, but a second full-resolution image of the same size (a
+  band-per-page stack) is an InputError rather than silently dropped bands.
 * Band wavelengths/FWHM/bad bands, scale and offset from the GDAL metadata XML (tag 42112):
   per-band ``<Item name="wavelength" sample="i">`` with ``wavelength_units`` (as the EnMAP
   tiles have), or a dataset-level ``{a, b, ...}`` list (ENVI domain). GDAL's ``SCALE`` item
@@ -30,7 +31,7 @@ import numpy as np
 from ..errors import InputError
 from . import georef
 from .cube import SpectralCube
-from .envi import wavelength_factor
+from .envi import to_nanometres
 
 __all__ = ["GeoTiffCube", "open_geotiff", "read_gdal_metadata"]
 
@@ -102,6 +103,7 @@ class GeoTiffCube(SpectralCube):
             raise InputError(self.path, "not a readable TIFF file (it has no image)")
         page = tif.pages[0]
         self._page = page
+        self._refuse_page_stack(tif, page)
         if page.dtype is None:
             raise InputError(self.path, "TIFF sample format/bit depth is not supported")
         if getattr(page, "imagedepth", 1) > 1:
@@ -164,6 +166,21 @@ class GeoTiffCube(SpectralCube):
             self.storage = f"{kind} ({self.metadata['compression'].lower()})"
         self.metadata["storage"] = self.storage
 
+    def _refuse_page_stack(self, tif, page) -> None:
+        """A second full-resolution image of the first one's size is a band-per-page stack
+        (ImageJ, some camera software): reading the first page alone would silently drop
+        bands, so it is an error. Overviews and masks (NewSubfileType bits 0 and 2) are fine."""
+        size = (page.imagelength, page.imagewidth)
+        for other in tif.pages[1:]:
+            if int(getattr(other, "subfiletype", 0) or 0) & 0b101:
+                continue
+            if (getattr(other, "imagelength", None), getattr(other, "imagewidth", None)) != size:
+                continue
+            raise InputError(self.path, f"has {len(tif.pages)} images of {size[0]} x {size[1]} "
+                                        "px (a band per page?); only one multi-band image per "
+                                        "file is read, as GDAL does: convert it to one image "
+                                        "with all bands")
+
     # -- metadata ------------------------------------------------------------------------
     def _band_values(self, dataset: dict, per_band: dict, name: str,
                      dataset_list: bool = True) -> list[str] | None:
@@ -186,9 +203,12 @@ class GeoTiffCube(SpectralCube):
         if values is None:
             return None
         try:
-            return np.array([float(v) for v in values], dtype=np.float64)
+            out = np.array([float(v) for v in values], dtype=np.float64)
         except ValueError:
             raise InputError(self.path, f"GDAL metadata '{name}' has a non-numeric value") from None
+        if not np.isfinite(out).all():
+            raise InputError(self.path, f"GDAL metadata '{name}' has a value that is not finite")
+        return out
 
     def _set_band_metadata(self, dataset: dict, per_band: dict) -> None:
         wl = self._floats(self._band_values(dataset, per_band, "wavelength"), "wavelength")
@@ -199,14 +219,7 @@ class GeoTiffCube(SpectralCube):
         if units_list and len(set(units_list)) > 1:
             raise InputError(self.path, "bands have different wavelength units")
         self.metadata["wavelength_units"] = units
-        rule = "no wavelengths"
-        if wl is not None or fwhm is not None:
-            factor, rule = wavelength_factor(units, wl)
-            if factor is None:
-                wl = fwhm = None
-            else:
-                wl = None if wl is None else wl * factor
-                fwhm = None if fwhm is None else fwhm * factor
+        wl, fwhm, rule = to_nanometres(units, wl, fwhm, self.path)
         self.metadata["wavelength_rule"] = rule
         self.wavelengths_nm, self.fwhm_nm = wl, fwhm
         bbl = self._floats(self._band_values(dataset, per_band, "bbl"), "bbl")
@@ -231,8 +244,11 @@ class GeoTiffCube(SpectralCube):
             m = m.reshape(4, 4)
             t = georef.Affine(m[0, 3], m[0, 0], m[0, 1], m[1, 3], m[1, 0], m[1, 1])
         elif TAG_PIXEL_SCALE in tags and TAG_TIEPOINT in tags:
-            sx, sy = (float(v) for v in tags[TAG_PIXEL_SCALE].value[:2])
-            tp = [float(v) for v in tags[TAG_TIEPOINT].value]
+            scale = np.atleast_1d(np.asarray(tags[TAG_PIXEL_SCALE].value, dtype=np.float64))
+            if scale.size < 2:
+                raise InputError(self.path, "ModelPixelScale tag must have 3 values")
+            sx, sy = float(scale[0]), float(scale[1])
+            tp = [float(v) for v in np.atleast_1d(tags[TAG_TIEPOINT].value)]
             if len(tp) < 6:
                 raise InputError(self.path, "ModelTiepoint tag must have 6 values")
             if len(tp) > 6:
@@ -244,7 +260,10 @@ class GeoTiffCube(SpectralCube):
         geo = (self._tif.geotiff_metadata or {}) if self._page.is_geotiff else {}
         if int(geo.get("GTRasterTypeGeoKey", 1)) == 2:  # PixelIsPoint: tie at pixel centre
             t = t.shifted(-0.5, -0.5)
-        return t
+        try:
+            return georef.check_invertible(t)
+        except ValueError as exc:
+            raise InputError(self.path, f"bad georeferencing tags: {exc}") from None
 
     # -- reading ---------------------------------------------------------------------------
     def _raw_rows(self, row0, row1, sel, idx, buffer=None):

@@ -15,6 +15,7 @@ Colour is float32 0-1. Rules, per format:
 from __future__ import annotations
 
 import io
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -115,6 +116,20 @@ def _finish(path: Path, xyz_world: np.ndarray, origin, **kw) -> PointCloud:
     if np.any(o != 0):
         xyz_world -= o  # the array is ours (a fresh copy from the reader)
     return PointCloud(xyz=xyz_world, origin=o, path=path, **kw)
+
+
+def _classes(path: Path, values) -> np.ndarray:
+    """Classification codes as uint8, refusing values a uint8 cannot hold exactly (a cast
+    would wrap 256 to 0 and -1 to 255, or truncate 2.5, without a word)."""
+    v = np.asarray(values)
+    if v.dtype == np.uint8:
+        return v
+    f = v.astype(np.float64)
+    bad = ~((f >= 0) & (f <= 255) & (f == np.round(f)))
+    if bad.any():
+        raise InputError(path, f"classification {f[bad][0]:g} is not a whole number in 0-255 "
+                               "(is that column an intensity or a scalar field?)")
+    return f.astype(np.uint8)
 
 
 def _columns(fields, dtype) -> np.ndarray:
@@ -290,7 +305,7 @@ def _read_ply(p: Path, origin) -> PointCloud:
     cls = None
     for c in _CLASS_NAMES:
         if c in names:
-            cls = np.asarray(v[names[c]]).astype(np.uint8)
+            cls = _classes(p, v[names[c]])
             break
     return _finish(p, xyz, origin, rgb=rgb, classification=cls, normals=normals, metadata=meta)
 
@@ -336,8 +351,11 @@ def _read_text(p: Path, origin) -> PointCloud:
         header = [_TEXT_ALIASES.get(t.lstrip("/#").strip().lower(), t.lstrip("/#").strip().lower())
                   for t in tokens]
     try:
-        data = np.loadtxt(p, delimiter=delim, dtype=np.float64, skiprows=skip, ndmin=2,
-                          comments="#")
+        with warnings.catch_warnings():
+            # an empty body is reported below as "no points", not as numpy's UserWarning
+            warnings.filterwarnings("ignore", "loadtxt: input contained no data")
+            data = np.loadtxt(p, delimiter=delim, dtype=np.float64, skiprows=skip, ndmin=2,
+                              comments="#")
     except ValueError as exc:
         raise InputError(p, f"point values are not numeric columns ({exc})") from None
     if data.shape[0] == 0:
@@ -365,7 +383,7 @@ def _read_text(p: Path, origin) -> PointCloud:
     normals = None
     if {"nx", "ny", "nz"} <= set(col):
         normals = data[:, [col["nx"], col["ny"], col["nz"]]].astype(np.float32)
-    cls = data[:, col["classification"]].astype(np.uint8) if "classification" in col else None
+    cls = _classes(p, data[:, col["classification"]]) if "classification" in col else None
     return _finish(p, xyz, origin, rgb=rgb, classification=cls, normals=normals, metadata=meta)
 
 

@@ -158,6 +158,19 @@ def reflectance_scale(values, hint: str | None = None, factor: float | None = No
     return 10000.0, f"values up to {vmax:.4g} (> 150): x10000"
 
 
+def _sorted_by_wavelength(path: Path, wl_nm: np.ndarray, values: np.ndarray, fwhm_nm=None):
+    """Wavelengths ascending (``values`` reordered on its last axis, ``fwhm_nm`` too), after
+    checking that there are at least two and that each is a positive finite number."""
+    if wl_nm.size < 2:
+        raise InputError(path, f"a spectrum needs at least 2 wavelengths, this one has {wl_nm.size}")
+    bad = ~(np.isfinite(wl_nm) & (wl_nm > 0))
+    if bad.any():
+        raise InputError(path, f"wavelength {wl_nm[bad][0]:g} nm (value {int(np.flatnonzero(bad)[0]) + 1}) "
+                               "is not a positive number")
+    order = np.argsort(wl_nm, kind="stable")
+    return wl_nm[order], values[..., order], None if fwhm_nm is None else fwhm_nm[order]
+
+
 # -- ENVI spectral library -----------------------------------------------------------------
 def read_envi_library(path, scale: float | None = None) -> SpectralLibrary:
     """Read an ENVI spectral library (.sli/.hdr, one spectrum per line).
@@ -208,11 +221,8 @@ def read_envi_library(path, scale: float | None = None) -> SpectralLibrary:
                                       f"has {header.lines} spectra")
     if header.wavelengths_nm is None:
         raise InputError(header.path, f"spectral library has no wavelengths ({header.wavelength_rule})")
-    wl, fwhm = header.wavelengths_nm, header.fwhm_nm
-    order = np.argsort(wl, kind="stable")
-    if np.any(order != np.arange(wl.size)):
-        wl, values = wl[order], values[:, order]
-        fwhm = None if fwhm is None else fwhm[order]
+    wl, values, fwhm = _sorted_by_wavelength(header.path, header.wavelengths_nm, values,
+                                             header.fwhm_nm)
     return SpectralLibrary(
         names=tuple(names), wavelengths_nm=wl, reflectance=values, fwhm_nm=fwhm,
         path=header.path, scale_rule=rule,
@@ -317,9 +327,9 @@ def read_ecostress(path, scale: float | None = None) -> Spectrum:
     wl, xrule = _x_to_nm(x, meta.get("x units"), p)
     div, yrule = (float(scale), f"scale = {scale:g} given by the caller") if scale is not None \
         else reflectance_scale(y, hint=meta.get("y units"))
-    order = np.argsort(wl, kind="stable")
+    wl, y, _ = _sorted_by_wavelength(p, wl, y)
     return Spectrum(
-        name=meta.get("name", p.stem), wavelengths_nm=wl[order], reflectance=y[order] / div,
+        name=meta.get("name", p.stem), wavelengths_nm=wl, reflectance=y / div,
         path=p, scale_rule=yrule, metadata={"format": "ECOSTRESS", "wavelength_rule": xrule, **meta},
     )
 
@@ -366,9 +376,9 @@ def read_csv_spectrum(path, name: str | None = None, scale: float | None = None)
     wl, xrule = _x_to_nm(x, header[0] if header else None, p)
     div, yrule = (float(scale), f"scale = {scale:g} given by the caller") if scale is not None \
         else reflectance_scale(y, hint=header[1] if header else None)
-    order = np.argsort(wl, kind="stable")
+    wl, y, _ = _sorted_by_wavelength(p, wl, y)
     return Spectrum(
-        name=name or p.stem, wavelengths_nm=wl[order], reflectance=y[order] / div, path=p,
+        name=name or p.stem, wavelengths_nm=wl, reflectance=y / div, path=p,
         scale_rule=yrule, metadata={"format": "CSV", "wavelength_rule": xrule,
                                     "columns": header},
     )

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from ..binning import BinGrid
 from ..errors import InputError
 
 QUANTITIES = ("reflectance", "radiance")
@@ -179,12 +180,17 @@ class BrdfSettings:
     min_cell_samples: int = 10
 
     @property
+    def grid(self) -> BinGrid:
+        """The BRDF bin grid of these settings."""
+        return BinGrid(self.theta_i_edges_deg, self.theta_o_bins, self.phi_o_bins)
+
+    @property
     def theta_o_edges_deg(self) -> np.ndarray:
-        return np.linspace(0.0, 90.0, self.theta_o_bins + 1)
+        return self.grid.theta_o_edges_deg
 
     @property
     def phi_o_edges_deg(self) -> np.ndarray:
-        return np.linspace(0.0, 360.0, self.phi_o_bins + 1)
+        return self.grid.phi_o_edges_deg
 
 
 @dataclass(frozen=True)
@@ -320,6 +326,8 @@ def _existing_path(ctx: _Ctx, key: str, value: Any) -> Path:
     path = Path(os.path.normpath(path))
     if not path.exists():
         raise ctx.error(f"{key} '{text}' does not exist (looked for {path})")
+    if path.is_dir():
+        raise ctx.error(f"{key} '{text}' is a folder, not a file ({path})")
     return path
 
 

@@ -9,12 +9,14 @@ Blender CLI registration costs nothing at start-up.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from .errors import InputError
 
 EXIT_OK = 0
 EXIT_INPUT_ERROR = 2  # the user's input is wrong (message on stderr)
+EXIT_BROKEN_PIPE = 1  # stdout was closed before everything was printed
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -99,6 +101,14 @@ def main(argv: list[str] | None = None, prog: str = "spectral-brdf", hooks: dict
     except InputError as err:
         print(f"{prog}: error: {err}", file=sys.stderr)
         return EXIT_INPUT_ERROR
+    except BrokenPipeError:
+        # The reader of stdout went away (``spectral-brdf info FILE | head``): stop quietly.
+        # stdout is pointed at the null device so that the interpreter's final flush does
+        # not raise the same error again (the recipe of the Python documentation, "Note on
+        # SIGPIPE").
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":

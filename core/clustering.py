@@ -15,10 +15,9 @@ Algorithm
    index), move each centroid to the normalised sum of its members; a cluster left empty is
    dropped. Stops when no assignment changes or after ``max_iter`` rounds.
 3. *Merging*: while the two closest centroids are less than ``merge_angle_rad`` apart, merge
-   them (normalised member-count-weighted sum, i.e. the normalised sum of all their members)
-   and rerun the Lloyd iterations from the reduced set. So ``k`` is an upper bound: a tight
-   material split in two by k-means is put back together, two materials farther apart than
-   the merge angle are not.
+   them (the normalised sum of all their members) and rerun the Lloyd iterations from the
+   reduced set. So ``k`` is an upper bound: a tight material split in two by k-means is put
+   back together, two materials farther apart than the merge angle are not.
 """
 
 from __future__ import annotations
@@ -102,8 +101,7 @@ def spherical_kmeans(unit: np.ndarray, k: int, merge_angle_rad: float,
         i, j, angle = _closest_pair(centroids)
         if angle >= merge_angle_rad:
             break
-        counts = np.bincount(assign, minlength=centroids.shape[0]).astype(np.float64)
-        merged = counts[i] * centroids[i] + counts[j] * centroids[j]
+        merged = unit[(assign == i) | (assign == j)].sum(axis=0)
         keep = np.ones(centroids.shape[0], dtype=bool)
         keep[j] = False
         centroids = centroids.copy()

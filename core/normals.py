@@ -57,8 +57,6 @@ _CELL_PERCENTILE = 85.0
 _CHUNK_QUERIES = 2048  # queries per grid batch: its float32 arrays stay in a core's L2 cache
 _BATCH_ELEMENTS = 1 << 19  # cap on queries x candidates per batch (memory ~ 4 bytes x 4 x this)
 _MAX_CANDIDATES = 8192  # a block with more candidates goes to the k-d tree
-_TREE_CANDIDATES = 1024  # a wider block expected to hold more: the k-d tree instead
-_MAX_BLOCK_WIDTH = 16  # w beyond this (a (2w+1)^3-voxel block): the k-d tree
 _FAR = 1e18  # the sentinel point's coordinates: far from anything, finite when squared in float32
 _F32_ROUNDING = 2.0**-22  # 4 x float32's unit round-off, the margin of every float32 decision
 
@@ -409,8 +407,8 @@ def _cells_of(grid: VoxelGrid, q: np.ndarray) -> np.ndarray:
 
 
 def _query_groups(grid: VoxelGrid, rows: np.ndarray, ijk: np.ndarray):
-    """Queries ``rows`` (voxel-sorted, voxels ``ijk``) as runs of one voxel: ``(rows, voxel
-    of each run (3, U), first position of each run, run lengths)``."""
+    """Voxel-sorted queries ``rows`` (voxels ``ijk``, (3, M)) as runs of one voxel:
+    ``(rows, voxel of each run (3, U), first position of each run, run lengths)``."""
     change = np.any(ijk[:, 1:] != ijk[:, :-1], axis=0)
     first = np.concatenate([[0], np.flatnonzero(change) + 1])
     return rows, ijk[:, first], first, np.diff(np.append(first, ijk.shape[1]))
@@ -439,17 +437,20 @@ def _block_ranges(grid: VoxelGrid, g: np.ndarray, w: int):
     Columns outside the grid give empty ranges. Returns two (U, (2w + 1)^2) arrays.
     """
     d = np.arange(-w, w + 1)
-    cx = g[0][:, None, None] + d[None, :, None]
-    cy = g[1][:, None, None] + d[None, None, :]
+    cx = g[0][:, None] + d
+    cy = g[1][:, None] + d
+    in_x = (cx >= 0) & (cx < grid.nx)
+    in_y = (cy >= 0) & (cy < grid.ny)
     z0 = np.clip(g[2] - w, 0, grid.nz - 1)[:, None, None]
     z1 = np.clip(g[2] + w, 0, grid.nz - 1)[:, None, None]
-    ok = ((cx >= 0) & (cx < grid.nx) & (cy >= 0) & (cy < grid.ny)
-          & ((g[2] + w >= 0) & (g[2] - w <= grid.nz - 1))[:, None, None])
-    column = (np.where(ok, cx, 0) * grid.ny + np.where(ok, cy, 0)) * grid.nz
+    z_ok = (g[2] + w >= 0) & (g[2] - w <= grid.nz - 1)
+    ok = in_x[:, :, None] & in_y[:, None, :] & z_ok[:, None, None]
+    column = np.where(in_x, cx, 0)[:, :, None] * grid.ny + np.where(in_y, cy, 0)[:, None, :]
+    column *= grid.nz
     start = grid.offsets[np.searchsorted(grid.keys, (column + z0).ravel(), side="left")]
     stop = grid.offsets[np.searchsorted(grid.keys, (column + z1).ravel(), side="right")]
     ok = ok.ravel()
-    shape = (g.shape[1], (2 * w + 1) ** 2)
+    shape = (g.shape[1], d.shape[0] ** 2)
     return np.where(ok, start, 0).reshape(shape), np.where(ok, stop, 0).reshape(shape)
 
 
@@ -481,35 +482,21 @@ def _candidate_rows(start: np.ndarray, stop: np.ndarray, width: int, sentinel: i
     return cand.reshape(n_groups, width)
 
 
-def _next_width(w: int, k: int, count: np.ndarray, kth2: np.ndarray, cell_m: float):
-    """Block half-width for queries a width-``w`` block could not settle (0: the k-d tree).
+def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, k: int,
+                want_rel: bool = False):
+    """Exact k nearest neighbours of queries from the candidates of their blocks.
 
-    With at least ``k`` candidates, the k-th candidate distance bounds the true k-th distance,
-    so a block reaching that far is certain to settle the query. With fewer, double (+1).
-    """
-    with np.errstate(invalid="ignore", over="ignore"):
-        reach = np.floor(np.sqrt(kth2) / cell_m) + 1.0
-        nxt = np.where(count >= k, np.maximum(reach, w + 1), 2 * w + 1)
-        nxt = np.where(np.isfinite(nxt), nxt, np.inf)
-        # A surface's candidates grow with the block's area: past this the tree is cheaper.
-        grown = count * ((2.0 * nxt + 1.0) / (2.0 * w + 1.0)) ** 2
-        tree = (nxt > _MAX_BLOCK_WIDTH) | (grown > _TREE_CANDIDATES)
-    return np.where(tree, 0, np.minimum(nxt, _MAX_BLOCK_WIDTH)).astype(np.int64)
-
-
-def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, k: int):
-    """Exact k nearest neighbours of voxel-sorted queries from their width-``w`` blocks.
-
-    ``q`` (B, 3) local, in runs of one voxel each: ``sizes`` (U,) queries per run, ``g_ijk``
-    (3, U) the voxels, ``start``, ``stop`` (U, R) their block ranges, ``crowded`` (U,) runs left
-    to the tree.
+    ``q`` (B, 3) local, in runs of one voxel: ``sizes`` (U,) queries per run, ``g_ijk`` (3, U)
+    the voxels, ``start``, ``stop`` (U, R) their width-``w`` block ranges, ``crowded`` (U,)
+    runs left to the tree.
 
     Returns
     -------
     done : (n,) intp rows of ``q`` settled here
     nb : (n, k) intp their neighbours as grid rows, ascending
-    left : (m,) intp rows not settled
-    next_w : (m,) int64 the block half-width to try next for them (0: the k-d tree)
+    rel : (3, n, k) float64 the neighbours' coordinates relative to the centre of the query's
+        voxel (if ``want_rel``, else None)
+    left : (m,) intp rows left to the k-d tree
     """
     n_pts = grid.n_points
     n_groups = sizes.shape[0]
@@ -523,22 +510,25 @@ def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, 
     width = max(int(count_g.max()), k + 1)
     cand = _candidate_rows(start, stop, width, n_pts)
 
-    # float32 coordinates relative to each group's voxel centre (numbers of the block's size),
-    # candidates as (U, 3, width), queries as (U, m_max, 3) with unused slots at the centre.
+    # float32 coordinates relative to each group's voxel centre (numbers of the block's size).
+    # Squared distances |c|^2 + |q|^2 - 2 q.c come out of one BLAS product per group: the
+    # candidates as rows (x, y, z, |c|^2, 1), the queries as (-2x, -2y, -2z, 1, |q|^2), unused
+    # query slots all zero.
     h = grid.cell_m
     ref = grid.lo[:, None] + (g_ijk + 0.5) * h
-    c32 = np.empty((n_groups, 3, width), dtype=np.float32)
+    c5 = np.empty((n_groups, 5, width), dtype=np.float32)
     for axis in range(3):
-        np.subtract(np.take(grid.coords[axis], cand), ref[axis][:, None], out=c32[:, axis],
+        np.subtract(np.take(grid.coords[axis], cand), ref[axis][:, None], out=c5[:, axis],
                     casting="same_kind")
+    np.einsum("uaw,uaw->uw", c5[:, :3], c5[:, :3], out=c5[:, 3])
+    c5[:, 4] = 1.0
     q32 = (q - ref[:, inv].T).astype(np.float32)
-    qs = np.zeros((n_groups, m_max, 3), dtype=np.float32)
-    qs[inv, slot] = q32
-    # Squared distances as |c|^2 + |q|^2 - 2 q.c, the dot products by one BLAS call per group.
-    d2 = np.matmul(qs, c32)
-    d2 *= -2.0
-    d2 += np.einsum("uaw,uaw->uw", c32, c32)[:, None, :]
-    d2 += np.einsum("uma,uma->um", qs, qs)[:, :, None]
+    q5 = np.zeros((n_groups * m_max, 5), dtype=np.float32)
+    row = inv * m_max + slot  # each query's row of the distance matrix
+    q5[row, :3] = -2.0 * q32
+    q5[row, 3] = 1.0
+    q5[row, 4] = np.einsum("ia,ia->i", q32, q32)
+    d2 = np.matmul(q5.reshape(n_groups, m_max, 5), c5)
     np.maximum(d2, 0.0, out=d2)  # rounding can take a tiny distance below zero
 
     # One sort finds the k nearest and their columns: the low mantissa bits of each distance
@@ -551,65 +541,40 @@ def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, 
     packed |= np.arange(width, dtype=np.int32)
     packed = packed.reshape(n_groups * m_max, width)
     packed.sort(axis=1)
-    row = inv * m_max + slot  # each query's row of ``packed``
     low = low_g[inv]
 
     # Bounds on the exact (float64) squared distances of the k-th and (k+1)-th candidates. With
-    # |c|, |q| <= s, the float32 rounding of the coordinates and of the expanded square stays
-    # below 4 u (2 d s + 5 s^2), u the unit round-off; _F32_ROUNDING is 4 u.
+    # |c| + |q| <= s, the float32 rounding of the coordinates and of the expanded square stays
+    # below u (2 d s + 7 s^2), u the unit round-off; _F32_ROUNDING (2 d s + 5 s^2) is 4 times
+    # as much.
     s_max = np.sqrt(3.0) * (w + 0.5) * h * 1.001 + np.linalg.norm(q32, axis=1).astype(np.float64)
-    f32_inf = np.int32(0x7F800000)
     kth, after = packed[row, k - 1], packed[row, k]
-    with np.errstate(invalid="ignore", over="ignore"):
-        kth_lo = (kth & ~low).view(np.float32).astype(np.float64)
-        kth_hi = np.where(kth < f32_inf, kth | low, f32_inf).view(np.float32).astype(np.float64)
-        after_lo = (after & ~low).view(np.float32).astype(np.float64)
+    kth_hi = (kth | low).view(np.float32).astype(np.float64)
+    after_lo = (after & ~low).view(np.float32).astype(np.float64)
 
-        def err(v):
-            return _F32_ROUNDING * (2.0 * np.sqrt(v) * s_max + 5.0 * s_max * s_max)
+    def err(v):
+        return _F32_ROUNDING * (2.0 * np.sqrt(v) * s_max + 5.0 * s_max * s_max)
 
-        kth_up = kth_hi + err(kth_hi)
-        kth_down = kth_lo - err(kth_lo)
-        apart = after_lo - err(after_lo) > kth_up
-    enough = count >= k
-    whole = count == n_pts  # the block holds the whole cloud: nothing outside to miss
-    inside = whole | (kth_up < rs2 * (1.0 - 1e-12))
-    sure = enough & apart & inside
-    out = ~enough | (~whole & (kth_down >= rs2))
-    unsure = ~sure & ~out
-
+    kth_up = kth_hi + err(kth_hi)
+    inside = (count == n_pts) | (kth_up < rs2 * (1.0 - 1e-12))  # a block of the whole cloud
+    # Settled: k candidates, the k-th surely nearer than the (k+1)-th and than any point
+    # outside the block. The rest (a k-th neighbour beyond the block's reach, near ties) go to
+    # the k-d tree, whose float64 arithmetic decides them.
+    sure = (count >= k) & ~crowded[inv] & inside & (after_lo - err(after_lo) > kth_up)
     done = np.flatnonzero(sure)
+
+    # Neighbours in ascending grid row (= column) order, the fixed order of every sum over them.
     cols = np.sort(packed[row[done], :k] & low[done, None], axis=1)
     nb = np.take(cand.ravel(), (inv[done] * width)[:, None] + cols)
-
-    kth2 = kth_up
-    if unsure.any():
-        # Near ties, or a k-th distance at the block's edge: decide in float64, with the
-        # arithmetic of scipy's k-d tree (coordinate differences to the query, squared, summed).
-        u = np.flatnonzero(unsure)
-        rows = cand[inv[u]]
-        d64 = np.zeros(rows.shape)
-        for axis in range(3):
-            diff = np.take(grid.coords[axis], rows) - q[u, axis : axis + 1]
-            d64 += diff * diff
-        nearest = np.argsort(d64, axis=1, kind="stable")[:, :k]
-        kth64 = np.take_along_axis(d64, nearest[:, k - 1 : k], axis=1)[:, 0]
-        ok = whole[u] | (kth64 < rs2[u])
-        done = np.concatenate([done, u[ok]])
-        nb = np.concatenate([nb, np.sort(np.take_along_axis(rows[ok], nearest[ok], axis=1),
-                                         axis=1)])
-        kth2 = kth2.copy()
-        kth2[u] = kth64
-        out[u[~ok]] = True
-    left = np.flatnonzero(out)
-    next_w = _next_width(w, k, count[left], kth2[left], h)
-    next_w[crowded[inv[left]]] = 0
-    return done, nb, left, next_w
+    rel = None
+    if want_rel:  # their coordinates relative to the voxel centre, (3, n, k)
+        rel = np.take(grid.coords, nb, axis=1)
+        rel -= ref[:, inv[done], None]
+    return done, nb, rel, np.flatnonzero(~sure)
 
 
 def _plan(grid: VoxelGrid, groups, w: int, chunk: int):
-    """Batches of voxel-sorted queries, given as ``groups`` (:func:`_query_groups`), for a
-    width-``w`` pass.
+    """Batches of queries given as ``groups`` (:func:`_query_groups`) for width-``w`` blocks.
 
     Runs of queries in one voxel are ordered by the (geometric) size class of their block's
     candidate count, then by their length, then by voxel, so that a batch's padded arrays waste
@@ -644,11 +609,10 @@ def _plan(grid: VoxelGrid, groups, w: int, chunk: int):
     while g0 < n_groups:
         # Whole runs while the queries fit ``chunk`` and the padded arrays _BATCH_ELEMENTS.
         base = ends[g0] - sizes[g0]
-        g1 = int(np.searchsorted(ends, base + chunk, side="right"))
-        g1 = max(g1, g0 + 1)
-        span = np.maximum.accumulate(count[g0:g1]) * np.maximum.accumulate(sizes[g0:g1])
-        fits = np.arange(1, g1 - g0 + 1) * span <= _BATCH_ELEMENTS
-        g1 = g0 + max(1, int(np.flatnonzero(fits)[-1]) + 1 if fits.any() else 1)
+        g1 = max(int(np.searchsorted(ends, base + chunk, side="right")), g0 + 1)
+        padded = np.maximum.accumulate(count[g0:g1]) * np.maximum.accumulate(sizes[g0:g1])
+        fits = np.flatnonzero(np.arange(1, g1 - g0 + 1) * padded <= _BATCH_ELEMENTS)
+        g1 = g0 + (int(fits[-1]) + 1 if fits.size else 1)
         batches.append((rows[base : ends[g1 - 1]], g_ijk[:, g0:g1], start[g0:g1], stop[g0:g1],
                         crowded[g0:g1], sizes[g0:g1]))
         g0 = g1
@@ -656,12 +620,13 @@ def _plan(grid: VoxelGrid, groups, w: int, chunk: int):
 
 
 def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk: int, handle,
-            groups=None):
+            groups=None, want_rel: bool = False):
     """Exact k nearest cloud points of every row of ``q`` (local frame, voxel-sorted).
 
-    ``handle(rows, nb)`` receives rows of ``q`` and their neighbours as ``(n, k)`` grid rows in
-    ascending order (from several threads at once; the rows never overlap). ``groups``: the
-    queries' :func:`_query_groups`, if already known.
+    ``handle(rows, nb, rel)`` receives rows of ``q``, their neighbours as ``(n, k)`` grid rows
+    in ascending order and, if ``want_rel``, the neighbours' coordinates relative to
+    :func:`_reference` of the queries, ``(3, n, k)`` float64 (from several threads at once; the
+    rows never overlap). ``groups``: the queries' :func:`_query_groups`, if already known.
     """
     grid = index.grid
     m = q.shape[0]
@@ -672,53 +637,50 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
             return list(pool.map(fn, jobs))
         return [fn(job) for job in jobs]
 
-    def grid_job(item):
-        w, (rows, g_ijk, start, stop, crowded, sizes) = item
-        done, nb, left, next_w = _grid_batch(grid, q[rows], g_ijk, start, stop, crowded, sizes,
-                                             w, k)
-        if done.size:
-            handle(rows[done], nb)
-        return rows[left], next_w
-
-    to_tree = [np.zeros(0, np.intp)]
     try:
+        rest = np.arange(m)
         if grid is not None and m:
+            # Blocks one voxel wide each way for the k the grid was sized for; wider for a
+            # larger k (planar density: the k-th distance grows as sqrt(k)).
             scale = index.search_radius.get(grid.k, grid.knn_scale_m)
-            reach = scale * np.sqrt(k / grid.k)  # planar density: radius ~ sqrt(k)
-            width = np.full(m, max(1, int(round(reach / grid.cell_m))), dtype=np.int64)
-            pending = np.arange(m)
-            while pending.size:
-                jobs = []
-                for w in np.unique(width):
-                    sel = pending[width == w]
-                    if groups is None or sel.shape[0] < m:
-                        groups = _query_groups(grid, sel, _cells_of(grid, q[sel]))
-                    jobs += [(int(w), b) for b in _plan(grid, groups, int(w), chunk)]
-                    groups = None
-                results = run_all(grid_job, jobs)
-                pending = np.concatenate([np.zeros(0, np.intp)] + [r for r, _ in results])
-                width = np.concatenate([np.zeros(0, np.int64)] + [w for _, w in results])
-                to_tree.append(pending[width == 0])
-                pending, width = pending[width > 0], width[width > 0]
-                if pending.size:
-                    by_row = np.argsort(pending)  # back to voxel order
-                    pending, width = pending[by_row], width[by_row]
-        else:
-            to_tree.append(np.arange(m))
-        rest = np.concatenate(to_tree)
+            w = max(1, int(round(scale * np.sqrt(k / grid.k) / grid.cell_m)))
+            if groups is None:
+                groups = _query_groups(grid, np.arange(m), _cells_of(grid, q))
+
+            def grid_job(item):
+                rows, g_ijk, start, stop, crowded, sizes = item
+                done, nb, rel, left = _grid_batch(grid, q[rows], g_ijk, start, stop, crowded,
+                                                  sizes, w, k, want_rel)
+                if done.size:
+                    handle(rows[done], nb, rel)
+                return rows[left]
+
+            rest = np.concatenate([np.zeros(0, np.intp)]
+                                  + run_all(grid_job, _plan(grid, groups, w, chunk)))
         if rest.size:
             tree = index.tree
             if tree is None:  # an index made for one call: the tree only when needed
                 tree = cKDTree(index.points_local, balanced_tree=False, compact_nodes=False)
-            _, idx = tree.query(q[rest], k=k, workers=n_threads)
-            idx = idx.reshape(rest.shape[0], k)
+            rest.sort()
+            coords = _coordinates(index)
+            rank = None  # the grid row of each tree (points_local) row, if they differ
             if grid is not None and grid.rows is not None:
                 rank = np.empty_like(grid.rows)
                 rank[grid.rows] = np.arange(grid.rows.shape[0])
-                idx = rank[idx]
-            idx = np.sort(idx, axis=1)
-            jobs = [(rest[s : s + chunk], idx[s : s + chunk]) for s in range(0, rest.size, chunk)]
-            run_all(lambda item: handle(*item), jobs)
+
+            def tree_job(rows):
+                _, nb = tree.query(q[rows], k=k)
+                nb = nb.reshape(rows.shape[0], k)
+                if rank is not None:
+                    nb = rank[nb]
+                nb = np.sort(nb, axis=1)
+                rel = None
+                if want_rel:
+                    rel = np.take(coords, nb, axis=1)
+                    rel -= _reference(grid, q[rows])[:, :, None]
+                handle(rows, nb, rel)
+
+            run_all(tree_job, [rest[s : s + chunk] for s in range(0, rest.size, chunk)])
     finally:
         if pool is not None:
             pool.shutdown()
@@ -732,20 +694,23 @@ def _coordinates(index: NeighbourIndex) -> np.ndarray:
         index.points_local.T)
 
 
-def _pca(coords: np.ndarray, q_local: np.ndarray, nb: np.ndarray, k: int):
-    """Normals (oriented up) and surface variation from the neighbours' covariance."""
-    # Coordinates relative to each query point: neighbourhood-sized numbers, so the one-pass
-    # covariance (mean of products minus product of means) does not cancel catastrophically.
-    cols = []
-    for axis in range(3):
-        c = np.take(coords[axis], nb)
-        c -= q_local[:, axis : axis + 1]
-        cols.append(c)
+def _reference(grid: VoxelGrid | None, q: np.ndarray) -> np.ndarray:
+    """The point the neighbours' coordinates are taken relative to, (3, n): the centre of the
+    query's voxel (the query itself without a grid). Neighbourhood-sized numbers, so the
+    one-pass covariance (mean of products minus product of means) does not cancel."""
+    if grid is None:
+        return np.ascontiguousarray(q.T)
+    return grid.lo[:, None] + (np.floor(_scaled(grid, q)) + 0.5) * grid.cell_m
+
+
+def _pca(rel: np.ndarray, k: int):
+    """Normals (oriented up) and surface variation from the covariance of neighbourhoods
+    ``rel`` (3, n, k) (coordinates relative to a reference point near each)."""
     inv_k = 1.0 / k
-    means = [c.sum(axis=1) * inv_k for c in cols]
+    means = rel.sum(axis=2) * inv_k
 
     def cov(i, j):
-        return np.einsum("ij,ij->i", cols[i], cols[j]) * inv_k - means[i] * means[j]
+        return np.einsum("ij,ij->i", rel[i], rel[j]) * inv_k - means[i] * means[j]
 
     vec, lam = smallest_eigenvector_sym3(cov(0, 0), cov(0, 1), cov(0, 2), cov(1, 1), cov(1, 2),
                                          cov(2, 2))
@@ -843,7 +808,7 @@ def nearest_neighbours(
     if index.order is not None:
         to_cloud = index.order if to_cloud is None else index.order[to_cloud]
 
-    def handle(rows, nb):
+    def handle(rows, nb, rel):
         out[rows] = nb if to_cloud is None else np.sort(to_cloud[nb], axis=1)
 
     _search(index, q_local, k, n_threads, chunk, handle, groups)
@@ -897,14 +862,12 @@ def estimate_normals(
     m = q_local.shape[0]
     normals = np.empty((m, 3), dtype=np.float32)
     variation = np.empty(m, dtype=np.float32)
-    coords = _coordinates(index)
-
-    def handle(rows, nb):
-        vec, var = _pca(coords, q_local[rows], nb, k)
+    def handle(rows, nb, rel):
+        vec, var = _pca(rel, k)
         normals[rows] = vec
         variation[rows] = var
 
-    _search(index, q_local, k, n_threads, chunk, handle, groups)
+    _search(index, q_local, k, n_threads, chunk, handle, groups, want_rel=True)
     normals = _unsort(normals, caller, finite, np.nan)
     variation = _unsort(variation, caller, finite, np.nan)
     return (normals, variation) if return_quality else normals

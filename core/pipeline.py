@@ -271,36 +271,155 @@ def refine_normals(index, dsm_grid, dsm_transform, positions, normals0, variatio
 
 
 def shadow_raster(dsm_grid, dsm_transform, sun_vector, margin_m: float = 0.0, *,
-                  block_cells: int = 65536, poll=None) -> np.ndarray:
-    """Cast shadow of every DSM cell centre (:func:`.shadows.cast_shadow_mask`), dilated.
+                  method: str = "sweep", tolerance_m: float = 0.1, block_cells: int = 65536,
+                  poll=None) -> np.ndarray:
+    """Cast shadow of every DSM cell centre, dilated by a safety margin.
 
-    Each cell centre at its own DSM height is ray-marched toward the sun; cells within
-    ``margin_m`` (a disc) of a shadowed cell are marked shadowed too (see
-    :attr:`PipelineOptions.shadow_margin_m`). Computed once per flight for all its swaths, so
-    a sample's shadow does not depend on the chunking or on which swaths are run.
+    Each cell centre, at its own DSM height, is shadowed when the bilinear DSM rises more than
+    ``tolerance_m`` above its ray toward the sun anywhere from 1.5 cells away to the raster's
+    edge (the test of :func:`.shadows.cast_shadow_mask`, whose defaults this follows). Cells
+    within ``margin_m`` (a disc) of a shadowed cell are shadowed too
+    (:attr:`PipelineOptions.shadow_margin_m`). Computed once per flight for all its swaths, so
+    a sample's shadow depends neither on the chunking nor on which swaths are run.
+
+    Parameters
+    ----------
+    method : "sweep" or "march"
+        ``"march"`` calls :func:`.shadows.cast_shadow_mask` for every cell centre (~10 us a
+        cell). ``"sweep"`` (default, ~50x faster) evaluates the same test along lines parallel
+        to the sun's azimuth, half a cell apart along the line and one cell apart across it:
+        with ``G(s) = H(s) - s tan(e)`` along a line (``s`` the distance toward the sun), a
+        cell at ``s_p`` is shadowed iff ``max_{s >= s_p + 1.5 cells} G > z_p - s_p tan(e) +
+        tolerance``, a suffix maximum (``numpy.maximum.accumulate``). Each cell reads the line
+        nearest its own ray (at most half a cell to the side), so the two methods differ only
+        on shadow outlines (tested: > 99 % agreement, every difference next to an outline).
 
     Returns
     -------
-    (rows, cols) bool, True = shadowed. NaN cells are never shadowed.
+    (rows, cols) bool, True = shadowed. NaN cells never occlude and are never shadowed.
     """
+    dsm_grid = np.asarray(dsm_grid, dtype=np.float32)
     rows, cols = dsm_grid.shape
-    out = np.zeros(rows * cols, dtype=bool)
-    flat = np.asarray(dsm_grid, dtype=np.float64).ravel()
-    for start in range(0, flat.size, block_cells):
-        stop = min(start + block_cells, flat.size)
-        k = np.arange(start, stop)
-        x, y = dsm_transform.pixel_to_map(k % cols + 0.5, k // cols + 0.5)
-        pos = np.column_stack([x, y, flat[start:stop]])
-        out[start:stop] = shadows.cast_shadow_mask(dsm_grid, dsm_transform, sun_vector, pos)
-        if poll is not None:
-            poll(stop / flat.size)
-    out = out.reshape(rows, cols)
+    sun = np.asarray(sun_vector, dtype=np.float64).reshape(3)
+    sun = sun / np.linalg.norm(sun)
+    horizontal = float(np.hypot(sun[0], sun[1]))
+    if method == "march":
+        out = np.zeros(rows * cols, dtype=bool)
+        flat = dsm_grid.ravel().astype(np.float64)
+        for start in range(0, flat.size, block_cells):
+            stop = min(start + block_cells, flat.size)
+            k = np.arange(start, stop)
+            x, y = dsm_transform.pixel_to_map(k % cols + 0.5, k // cols + 0.5)
+            pos = np.column_stack([x, y, flat[start:stop]])
+            out[start:stop] = shadows.cast_shadow_mask(dsm_grid, dsm_transform, sun, pos,
+                                                       tolerance_m=tolerance_m)
+            if poll is not None:
+                poll(stop / flat.size)
+        out = out.reshape(rows, cols)
+    elif method == "sweep":
+        if not dsm_transform.is_north_up or abs(abs(dsm_transform.dx_col)
+                                                - abs(dsm_transform.dy_row)) > 1e-9:
+            raise ValueError("the sweep needs a north-up DSM with square cells")
+        if sun[2] <= 0:
+            out = np.isfinite(dsm_grid)
+        elif horizontal < 1e-12:
+            out = np.zeros((rows, cols), dtype=bool)
+        else:
+            out = _shadow_sweep(dsm_grid, float(dsm_transform.dx_col), sun, horizontal,
+                                float(tolerance_m), poll)
+    else:
+        raise ValueError(f"method must be 'sweep' or 'march', got {method!r}")
     cell = float(min(dsm_transform.pixel_size_m))
     r = float(margin_m) / cell
     if r >= 1.0 and out.any():
         half = int(math.floor(r))
         yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
         out = ndimage.binary_dilation(out, structure=(xx * xx + yy * yy) <= r * r + 1e-9)
+    return out
+
+
+def _shadow_sweep(dsm_grid, cell_m, sun, horizontal, tolerance_m, poll,
+                  max_block: int = 1 << 22) -> np.ndarray:
+    """The "sweep" of :func:`shadow_raster`, in pixel units (one unit = one cell)."""
+    rows, cols = dsm_grid.shape
+    # Unit direction toward the sun in (col, row) space (rows grow southward), its normal,
+    # and the rise of the ray per cell travelled.
+    a = np.array([sun[0], -sun[1]]) / horizontal
+    b = np.array([-a[1], a[0]])
+    rise = cell_m * sun[2] / horizontal
+    ds, dt, start = 0.5, 0.5, 1.5
+    corners = np.array([[0, 0], [cols, 0], [0, rows], [cols, rows]], dtype=np.float64)
+    t_min, t_hi = (corners @ b).min(), (corners @ b).max()
+    # lines through the cell centre (0.5, 0.5): an axis-aligned sun reads cell centres exactly
+    t_centre = 0.5 * (b[0] + b[1])
+    t_lo = t_centre + dt * math.floor((t_min - t_centre) / dt)
+    n_lines = int(math.ceil((t_hi - t_lo) / dt)) + 1
+    t_line = t_lo + dt * np.arange(n_lines)
+    # s-interval of each line inside the raster rectangle [0, cols] x [0, rows] (slabs)
+    s_lo = np.full(n_lines, -np.inf)
+    s_hi = np.full(n_lines, np.inf)
+    for axis, size in ((0, cols), (1, rows)):
+        p0 = t_line * b[axis]
+        if abs(a[axis]) < 1e-12:
+            inside = (p0 >= 0) & (p0 <= size)
+            s_lo[~inside], s_hi[~inside] = np.inf, -np.inf
+            continue
+        e1, e2 = (0.0 - p0) / a[axis], (size - p0) / a[axis]
+        s_lo = np.maximum(s_lo, np.minimum(e1, e2))
+        s_hi = np.minimum(s_hi, np.maximum(e1, e2))
+    empty = ~(s_lo <= s_hi)
+    k_lo = np.ceil(np.where(empty, 0.0, s_lo) / ds).astype(np.int64)
+    k_hi = np.floor(np.where(empty, 0.0, s_hi) / ds).astype(np.int64)
+    k_hi[empty] = k_lo[empty] - 1
+    length = np.maximum(k_hi - k_lo + 1, 0)
+    offset = np.concatenate([[0], np.cumsum(length)])
+    suffix = np.full(int(offset[-1]), -np.inf, dtype=np.float32)
+    j = 0
+    while j < n_lines:
+        # a block of lines as one padded rectangle
+        j1 = j + 1
+        k0, k1 = k_lo[j], k_hi[j]
+        while j1 < n_lines:
+            if not length[j1]:
+                j1 += 1
+                continue
+            nk0, nk1 = (k_lo[j1], k_hi[j1]) if k1 < k0 else (min(k0, k_lo[j1]),
+                                                             max(k1, k_hi[j1]))
+            if (j1 + 1 - j) * (nk1 - nk0 + 1) > max_block:
+                break
+            k0, k1 = nk0, nk1
+            j1 += 1
+        if k1 >= k0:
+            s = ds * np.arange(k0, k1 + 1, dtype=np.float64)
+            pc = s[None, :] * a[0] + t_line[j:j1, None] * b[0]
+            pr = s[None, :] * a[1] + t_line[j:j1, None] * b[1]
+            h = dsm.bilinear_at_pixel(dsm_grid, pc, pr).astype(np.float64)
+            g = np.where(np.isfinite(h), h - s[None, :] * rise, -np.inf)
+            m = np.maximum.accumulate(g[:, ::-1], axis=1)[:, ::-1]
+            for i in range(j, j1):
+                if length[i]:
+                    suffix[offset[i]:offset[i + 1]] = m[i - j, k_lo[i] - k0:k_hi[i] - k0 + 1]
+        if poll is not None:
+            poll(0.5 * j1 / n_lines)
+        j = j1
+    out = np.zeros((rows, cols), dtype=bool)
+    block = max(1, max_block // max(cols, 1))
+    cc = np.arange(cols) + 0.5
+    for r0 in range(0, rows, block):
+        r1 = min(rows, r0 + block)
+        rr = (np.arange(r0, r1) + 0.5)[:, None]
+        sp = cc[None, :] * a[0] + rr * a[1]
+        line = np.rint((cc[None, :] * b[0] + rr * b[1] - t_lo) / dt).astype(np.int64)
+        line = np.clip(line, 0, n_lines - 1)
+        k = np.ceil((sp + start) / ds - 1e-9).astype(np.int64)
+        inside = (k >= k_lo[line]) & (k <= k_hi[line])
+        idx = np.where(inside, offset[line] + k - k_lo[line], 0)
+        best = np.where(inside, suffix[idx], -np.inf)
+        z = dsm_grid[r0:r1].astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            out[r0:r1] = best > z - sp * rise + tolerance_m
+        if poll is not None:
+            poll(0.5 + 0.5 * r1 / rows)
     return out
 
 
@@ -426,6 +545,71 @@ class ForecastReducer:
         return np.concatenate(self.kept_normals), np.concatenate(self.kept_views)
 
 
+def trimmed_stats_bounded(store: binning.SampleStore, grid: binning.BinGrid, work_dir,
+                          trim_fraction: float = 0.1, max_group: int = 1_000_000, ddof: int = 1):
+    """:func:`.binning.trimmed_stats` with memory bounded by ``max_group`` samples.
+
+    The same rule and the same result (tested equal): the store's chunks are read three
+    times; the band average of every sample and the keep mask go to ``work_dir`` on disk, and
+    the cells are trimmed in groups of consecutive cells holding at most ``max_group``
+    samples (a cell with more is a group of its own), each group with
+    :func:`.binning.trim_keep_mask` on its samples in store order. Memory: one chunk, plus
+    ~50 bytes x the largest group, instead of ~50 bytes x every sample of the material.
+
+    Returns
+    -------
+    count_kept (I, T, P) int64, mean and std (I, T, P, B) float64 (NaN where undefined)
+    """
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    counts = np.zeros(grid.n_cells, dtype=np.int64)
+    parts = []
+    for k, (cells, values) in enumerate(store.iter_chunks()):
+        band_mean = np.empty(cells.shape[0], dtype=np.float32)
+        for r0 in range(0, cells.shape[0], 8192):
+            band_mean[r0:r0 + 8192] = np.mean(values[r0:r0 + 8192], axis=1, dtype=np.float64)
+        path = work / f"band_mean_{k:06d}.npy"
+        np.save(path, band_mean)
+        counts += np.bincount(cells, minlength=grid.n_cells)
+        parts.append(path)
+    acc = binning.BrdfAccumulator(grid, store.n_bands)
+    total = int(counts.sum())
+    if total == 0:
+        return acc.count.copy(), acc.mean(), acc.std(ddof)
+    keep = np.lib.format.open_memmap(work / "keep.npy", mode="w+", dtype=bool, shape=(total,))
+    # groups of consecutive cells of at most max_group samples
+    bounds, c0, running = [], 0, 0
+    for c in range(grid.n_cells):
+        if running and running + counts[c] > max_group:
+            bounds.append((c0, c))
+            c0, running = c, 0
+        running += int(counts[c])
+    bounds.append((c0, grid.n_cells))
+    for lo, hi in bounds:
+        if not counts[lo:hi].any():
+            continue
+        sel_cells, sel_mean, sel_index = [], [], []
+        start = 0
+        for (cells, _), path in zip(store.iter_chunks(), parts):
+            mask = (cells >= lo) & (cells < hi)
+            where = np.nonzero(mask)[0]
+            sel_cells.append(np.asarray(cells[where], dtype=np.int64))
+            sel_mean.append(np.load(path, mmap_mode="r")[where])
+            sel_index.append(where + start)
+            start += cells.shape[0]
+        g_cells = np.concatenate(sel_cells)
+        kept = binning.trim_keep_mask(g_cells, np.concatenate(sel_mean), trim_fraction)
+        keep[np.concatenate(sel_index)[kept]] = True
+        del g_cells, kept, sel_cells, sel_mean, sel_index
+    start = 0
+    for cells, values in store.iter_chunks():
+        stop = start + cells.shape[0]
+        acc.add(np.where(keep[start:stop], cells, -1), values)
+        start = stop
+    del keep
+    return acc.count.copy(), acc.mean(), acc.std(ddof)
+
+
 # --------------------------------------------------------------------------------------------
 # Per-material state
 
@@ -443,7 +627,7 @@ class _MaterialState:
     refined: int = 0
     discarded: dict = field(default_factory=lambda: {r: 0 for r in DISCARD_REASONS})
     truth_acc: binning.BrdfAccumulator | None = None  # true BRDF of the validated samples
-    pair_acc: binning.BrdfAccumulator | None = None  # measured BRDF of the same samples
+    untrue_acc: binning.BrdfAccumulator | None = None  # measured BRDF of samples with no truth
     normal_err_planar: AngleHistogram | None = None
     normal_err_all: AngleHistogram | None = None
 
@@ -933,11 +1117,11 @@ def _new_states(survey, grid, n_bands, scratch, with_truth, plan) -> list[_Mater
         out.append(_MaterialState(
             name=m.name, label=m.label, slug=m.slug,
             acc=binning.BrdfAccumulator(grid, n_bands),
-            store=binning.SampleStore(scratch / m.slug, n_bands),
+            # 8192 buffered spectra per material (6.6 MB at 200 bands) before a chunk file
+            store=binning.SampleStore(scratch / m.slug, n_bands, chunk_rows=8192),
             normal_counts=np.zeros(grid.shape, dtype=np.int64),
             forecast=ForecastReducer(grid, plan),
             truth_acc=binning.BrdfAccumulator(grid, n_bands) if with_truth else None,
-            pair_acc=binning.BrdfAccumulator(grid, n_bands) if with_truth else None,
             normal_err_planar=AngleHistogram() if with_truth else None,
             normal_err_all=AngleHistogram() if with_truth else None))
     return out
@@ -1076,21 +1260,34 @@ def _truth_for_samples(st, truth, truth_rows, rows, cols, n_est, cell, f_meas,
     st.normal_err_planar.add(err[planar[rows, cols]])
     # The true BRDF of each sample: the model of its *true* material at its true local
     # geometry (the generator's angles, computed from the analytic scene). Samples whose true
-    # material is not a listed one have no truth and are left out of both accumulators, so the
+    # material is not a listed one have no truth and are left out of both means, so the
     # comparison is over the same samples.
     g = t_geom[rows, cols]
     true_label = t_labels[rows, cols]
     for label in np.unique(true_label):
         model = truth.models.get(int(label))
-        if model is None:
-            continue
         sel = true_label == label
+        if model is None:
+            if st.untrue_acc is None:
+                st.untrue_acc = binning.BrdfAccumulator(st.acc.grid, f_meas.shape[1])
+            st.untrue_acc.add(cell[sel], f_meas[sel])
+            continue
         w_i, w_o, z = _local_vectors(g[sel, 2], g[sel, 3], g[sel, 4])
         f_true = model.evaluate(w_i, w_o, z)
         if f_true.shape[1] != band_idx.size:
             f_true = f_true[:, band_idx]
         st.truth_acc.add(cell[sel], f_true.astype(np.float64))
-        st.pair_acc.add(cell[sel], f_meas[sel])
+
+
+def _paired_mean(st: _MaterialState) -> np.ndarray:
+    """Mean measured BRDF per cell over the samples that have a truth (all used samples but
+    those in ``untrue_acc``), so that it pairs with ``truth_acc``."""
+    if st.untrue_acc is None:
+        return st.acc.mean()
+    count = st.acc.count - st.untrue_acc.count
+    total = st.acc.sum() - st.untrue_acc.sum()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count[..., None] > 0, total / count[..., None], np.nan)
 
 
 def _finish_material(st: _MaterialState, survey, grid, wl, writer, opt, plan, truth) -> dict:
@@ -1099,7 +1296,9 @@ def _finish_material(st: _MaterialState, survey, grid, wl, writer, opt, plan, tr
     count = st.acc.count
     mean = st.acc.mean().astype(np.float32)
     std = st.acc.std().astype(np.float32)
-    t_count, t_mean, t_std = binning.trimmed_stats(st.store, grid, trim_fraction=opt.trim_fraction)
+    t_count, t_mean, t_std = trimmed_stats_bounded(st.store, grid, st.store.directory.parent
+                                                   / f"{st.slug}.trim",
+                                                   trim_fraction=opt.trim_fraction)
     writer.write_material_brdf(
         st.slug, wl, grid.theta_i_edges_deg, grid.theta_o_edges_deg, grid.phi_o_edges_deg,
         count, mean, std, trimmed_mean=t_mean, trimmed_std=t_std, trimmed_count=t_count,
@@ -1129,7 +1328,7 @@ def _finish_material(st: _MaterialState, survey, grid, wl, writer, opt, plan, tr
 def _material_validation(st: _MaterialState, brdf) -> dict:
     out = {"normals": st.normal_err_planar.summary()}
     out["normals"]["all_samples"] = st.normal_err_all.summary()
-    out["brdf"] = validation.brdf_errors(st.pair_acc.mean(), st.truth_acc.mean(),
+    out["brdf"] = validation.brdf_errors(_paired_mean(st), st.truth_acc.mean(),
                                          st.truth_acc.count, min_samples=brdf.min_cell_samples)
     return out
 
@@ -1146,7 +1345,7 @@ def _overall_validation(states, confusion, survey, brdf) -> dict:
         every.merge(st.normal_err_all)
     normals_v = planar.summary()
     normals_v["all_samples"] = every.summary()
-    means = [st.pair_acc.mean() for st in states]
+    means = [_paired_mean(st) for st in states]
     truths = [st.truth_acc.mean() for st in states]
     counts = [st.truth_acc.count for st in states]
     brdf_v = validation.brdf_errors(np.concatenate([m.reshape(-1, m.shape[-1]) for m in means]),

@@ -465,12 +465,6 @@ def _precision_warning(op, path, distance_m: float) -> None:
                                "float32 vertices lose centimetres there (import it into a new scene)")
 
 
-def _srgb_to_linear(rgb):
-    from ..core.preview import _import_colour
-
-    return np.clip(np.asarray(_import_colour().cctf_decoding(np.asarray(rgb, float), function="sRGB")), 0, 1)
-
-
 def fill_scene_settings(scene, survey) -> None:
     """``scene.spectral_brdf``: survey path, materials (display colours sRGB -> linear, the
     property being a linear COLOR) and the [brdf] settings of the survey."""
@@ -481,7 +475,7 @@ def fill_scene_settings(scene, survey) -> None:
         item = s.materials.add()
         item.name = m.name
         if m.display_color is not None:
-            item.display_color = _srgb_to_linear(m.display_color).tolist()
+            item.display_color = mesh_data.srgb_to_linear(m.display_color).tolist()
         item.threshold_rad = m.threshold_rad
         ref = m.reference
         item.reference_kind = ref.kind.upper()
@@ -527,12 +521,26 @@ class _ImportOperator:
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
-    def _path(self) -> Path:
+    def _read(self, read):
+        """``(path, read(path))``, or None after reporting a user's mistake (InputError)."""
         from ..core.errors import InputError
 
-        if not self.filepath:
-            raise InputError(self.bl_label, "no file given: set filepath")
-        return Path(bpy.path.abspath(self.filepath))
+        try:
+            if not self.filepath:
+                raise InputError(self.bl_label, "no file given: set filepath")
+            path = Path(bpy.path.abspath(self.filepath))
+            return path, read(path)
+        except InputError as err:
+            self.report({"ERROR"}, str(err))
+            return None
+
+
+class _PreviewOptions:
+    """The colour preview of the swath planes (mixin of the swath and survey importers)."""
+
+    preview: EnumProperty(name="Preview", items=PREVIEW_MODES, default="TRUE")
+    max_preview_px: IntProperty(name="Preview size", default=1024, min=16, max=8192,
+                                description="Longest side of each swath preview, pixels")
 
 
 class SPECTRAL_BRDF_OT_import_point_cloud(_ImportOperator, bpy.types.Operator):
@@ -548,15 +556,11 @@ class SPECTRAL_BRDF_OT_import_point_cloud(_ImportOperator, bpy.types.Operator):
                                         "point spacing)")
 
     def execute(self, context):
-        from ..core.errors import InputError
-
         scene = context.scene
-        try:
-            path = self._path()
-            cloud = read_cloud(path, scene_origin(scene))
-        except InputError as err:
-            self.report({"ERROR"}, str(err))
+        got = self._read(lambda path: read_cloud(path, scene_origin(scene)))
+        if got is None:
             return {"CANCELLED"}
+        path, cloud = got
         ob, stats = replace_import(context, "POINT_CLOUD", path, lambda coll, built: (
             build_cloud_object(cloud, coll, built, path.stem, self.radius_m)))
         fix_origin(scene, cloud.origin)
@@ -567,7 +571,7 @@ class SPECTRAL_BRDF_OT_import_point_cloud(_ImportOperator, bpy.types.Operator):
         return {"FINISHED"}
 
 
-class SPECTRAL_BRDF_OT_import_swath(_ImportOperator, bpy.types.Operator):
+class SPECTRAL_BRDF_OT_import_swath(_ImportOperator, _PreviewOptions, bpy.types.Operator):
     """Import a georeferenced hyperspectral swath (ENVI or GeoTIFF) as a plane with a colour preview; the cube stays on disk"""
 
     bl_idname = "spectral_brdf.import_swath"
@@ -575,9 +579,6 @@ class SPECTRAL_BRDF_OT_import_swath(_ImportOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     filter_glob: StringProperty(default=_glob(SWATH_DROP_SUFFIXES), options={"HIDDEN"})
-    preview: EnumProperty(name="Preview", items=PREVIEW_MODES, default="TRUE")
-    max_preview_px: IntProperty(name="Preview size", default=1024, min=16, max=8192,
-                                description="Longest side of the preview image, pixels")
     use_height: BoolProperty(name="Set height", default=False,
                              description="Place the plane at the height below instead of the "
                                          "point cloud's mean height")
@@ -585,15 +586,12 @@ class SPECTRAL_BRDF_OT_import_swath(_ImportOperator, bpy.types.Operator):
                             description="World (map) height of the plane, metres")
 
     def execute(self, context):
-        from ..core.errors import InputError
-
         scene = context.scene
-        try:
-            path = self._path()
-            data = read_swath(path, None, self.preview.lower(), self.max_preview_px)
-        except InputError as err:
-            self.report({"ERROR"}, str(err))
+        got = self._read(lambda path: read_swath(path, None, self.preview.lower(),
+                                                 self.max_preview_px))
+        if got is None:
             return {"CANCELLED"}
+        path, data = got
         origin = scene_origin(scene)
         if origin is None:
             origin = np.array([*np.floor(data.corners_xy.min(axis=0)), 0.0])
@@ -612,7 +610,7 @@ class SPECTRAL_BRDF_OT_import_swath(_ImportOperator, bpy.types.Operator):
         return {"FINISHED"}
 
 
-class SPECTRAL_BRDF_OT_import_survey(_ImportOperator, bpy.types.Operator):
+class SPECTRAL_BRDF_OT_import_survey(_ImportOperator, _PreviewOptions, bpy.types.Operator):
     """Import a survey (survey.toml): point cloud, swaths, sun and flight lines in one collection, and its materials"""
 
     bl_idname = "spectral_brdf.import_survey"
@@ -620,20 +618,14 @@ class SPECTRAL_BRDF_OT_import_survey(_ImportOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     filter_glob: StringProperty(default=_glob(SURVEY_SUFFIXES), options={"HIDDEN"})
-    preview: EnumProperty(name="Preview", items=PREVIEW_MODES, default="TRUE")
-    max_preview_px: IntProperty(name="Preview size", default=1024, min=16, max=8192,
-                                description="Longest side of each swath preview, pixels")
 
     def execute(self, context):
-        from ..core.errors import InputError
-
         scene = context.scene
-        try:
-            data = read_survey(self._path(), scene_origin(scene), self.preview.lower(),
-                               self.max_preview_px)
-        except InputError as err:
-            self.report({"ERROR"}, str(err))
+        got = self._read(lambda path: read_survey(path, scene_origin(scene), self.preview.lower(),
+                                                  self.max_preview_px))
+        if got is None:
             return {"CANCELLED"}
+        data = got[1]
         survey, cloud = data.survey, data.cloud
         origin = cloud.origin
         # Replace the previous import: its collection (objects the user added are kept) and the

@@ -159,9 +159,12 @@ def viewport_region_at(area, x: int, y: int):
                 return None
         elif main is None:
             main = region
-    if main is None or main.data is None:
+    if main is None:
         return None
-    return main, main.data, (x - main.x, y - main.y)
+    # Region.data is the region's RegionView3D (one per quad view region); the bpy module
+    # leaves it unset, where the space's main view is the one there is.
+    region_3d = main.data or area.spaces.active.region_3d
+    return main, region_3d, (x - main.x, y - main.y)
 
 
 class PickSession:
@@ -192,13 +195,15 @@ class PickSession:
     def stop(self, context) -> None:
         """Restore the cursor and the header (idempotent; safe after the area was closed)."""
         window, area, self._window, self._area = self._window, self._area, None, None
-        wm = context.window_manager
-        live = [w for w in wm.windows if window is not None and w == window] if wm else []
-        for w in live:
-            w.cursor_modal_restore()
-            for a in w.screen.areas:  # only an area that still exists
-                if area is not None and a == area:
-                    a.header_text_set(None)
+        wm = context.window_manager  # None only while Blender quits
+        if wm is None or window is None:
+            return
+        for w in wm.windows:  # only a window and an area that still exist
+            if w == window:
+                w.cursor_modal_restore()
+                for a in w.screen.areas:
+                    if area is not None and a == area:
+                        a.header_text_set(None)
 
     def ray(self, region, region_3d, xy):
         from bpy_extras import view3d_utils

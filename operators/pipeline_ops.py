@@ -15,7 +15,6 @@ plain Python values are kept, never Blender data pointers, so an undo during a j
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import tempfile
@@ -160,12 +159,14 @@ class ModalDriver:
 
     def stop(self, context) -> None:
         """Remove the timer, end the progress, clear the status text (idempotent)."""
-        wm = context.window_manager
+        wm = context.window_manager  # None only while Blender quits: nothing left to clean
         if self._timer is not None:
-            wm.event_timer_remove(self._timer)
+            if wm is not None:
+                wm.event_timer_remove(self._timer)
             self._timer = None
         if self._started:
-            wm.progress_end()
+            if wm is not None:
+                wm.progress_end()
             _status(context, None)
             self._started = False
 
@@ -524,20 +525,12 @@ def point_cloud_object(context):
 # Numpy <-> Blender data
 
 
-def linear_to_srgb(linear) -> np.ndarray:
-    """Scene-linear 0-1 (the colour pickers) to sRGB-encoded 0-1 (IEC 61966-2-1, colour-science)."""
-    import colour
-
-    c = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
-    return np.asarray(colour.cctf_encoding(c, function="sRGB"), dtype=np.float64)
-
-
 def label_palette(props) -> np.ndarray:
     """(M + 1, 4) RGBA in 0-1, sRGB: index 0 (no material) transparent, k the k-th colour."""
     rgb = np.array([tuple(m.display_color) for m in props.materials],
                    dtype=np.float64).reshape(-1, 3)
     pal = np.zeros((rgb.shape[0] + 1, 4), dtype=np.float32)
-    pal[1:, :3] = linear_to_srgb(rgb)
+    pal[1:, :3] = mesh_data.linear_to_srgb(rgb)
     pal[1:, 3] = 1.0
     return pal
 

@@ -249,3 +249,23 @@ def test_band_per_page_tiff_is_refused_overviews_are_not(tmp_path, capsys):
                 subfiletype=1)
     code, out, _ = _info(capsys, ovr)
     assert code == 0 and "8 lines x 10 samples x 3 bands" in out
+
+
+def test_closed_stdout_is_not_a_traceback(shared_data):
+    """``spectral-brdf info FILE | head -0``: the pipe is closed before anything is printed."""
+    import os
+    import subprocess
+    import sys
+
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # nobody will read: the first write gets EPIPE
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-c", "import sys; from spectral_brdf.core.cli import main; "
+                                   "sys.exit(main())",
+             "info", str(shared_data / "corn-kernel-envi-bil" / "corn-kernel-hyperspectral.hdr")],
+            stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write_end)
+    assert "Traceback" not in proc.stderr and "BrokenPipeError" not in proc.stderr, proc.stderr
+    assert proc.returncode == 1

@@ -118,17 +118,43 @@ def _box_dsm(cell=0.1, size=20.0, box=(8.0, 12.0, 8.0, 12.0), height=3.0):
     return grid, Affine(0.0, cell, 0.0, size, 0.0, -cell)
 
 
+def _box_and_bumps(cell=0.1, size=20.0):
+    """Two boxes, a pyramid and a cylinder on a tilted plane, north-up, square cells."""
+    n = int(size / cell)
+    x = (np.arange(n) + 0.5) * cell
+    xx, yy = np.meshgrid(x, x[::-1])
+    z = 0.05 * xx + 0.02 * yy
+    z = np.where((xx > 8) & (xx < 12) & (yy > 8) & (yy < 12), 3.0, z)
+    z = np.where((xx > 3) & (xx < 4) & (yy > 14) & (yy < 18), 5.0, z)
+    z = np.maximum(z, 2.5 - 1.2 * np.maximum(np.abs(xx - 15), np.abs(yy - 5)))
+    z = np.where(np.hypot(xx - 5, yy - 5) < 1.0, 4.0, z)
+    from spectral_brdf.core.io.georef import Affine
+    return z.astype(np.float32), Affine(600000.0, cell, 0.0, 4500000.0 + size, 0.0, -cell)
+
+
 def test_shadow_raster_is_the_ray_test_at_cell_centres():
-    grid, transform = _box_dsm()
-    sun = sun_vector(40.0, 135.0)
-    raster = shadow_raster(grid, transform, sun, 0.0)
+    grid, transform = _box_and_bumps()
     rows, cols = grid.shape
     cc, rr = np.meshgrid(np.arange(cols) + 0.5, np.arange(rows) + 0.5)
     x, y = transform.pixel_to_map(cc.ravel(), rr.ravel())
-    direct = shadows.cast_shadow_mask(grid, transform, sun,
-                                      np.column_stack([x, y, grid.ravel()])).reshape(rows, cols)
-    np.testing.assert_array_equal(raster, direct)
-    assert raster.sum() > 1000 and not raster[grid > 0].any()   # roof never shadowed
+    pos = np.column_stack([x, y, grid.ravel()])
+    from scipy import ndimage
+    for el, az in ((54.62, 137.51), (30.0, 45.0), (40.0, 0.0), (60.0, 270.0), (20.0, 200.0)):
+        sun = sun_vector(el, az)
+        direct = shadows.cast_shadow_mask(grid, transform, sun, pos).reshape(rows, cols)
+        np.testing.assert_array_equal(shadow_raster(grid, transform, sun, method="march"), direct)
+        sweep = shadow_raster(grid, transform, sun)
+        assert direct.mean() > 0.02
+        diff = sweep != direct
+        if az % 90 == 0:    # lines through the cell centres: the same samples as the march
+            assert not diff.any()
+        assert diff.mean() < 0.005
+        outline = ndimage.binary_dilation(direct, np.ones((3, 3))) & ~ndimage.binary_erosion(
+            direct, np.ones((3, 3)), border_value=1)
+        assert not (diff & ~outline).any()
+    # degenerate suns: at the zenith nothing, below the horizon everything
+    assert not shadow_raster(grid, transform, [0.0, 0.0, 1.0]).any()
+    assert shadow_raster(grid, transform, [1.0, 0.0, -0.1]).all()
 
 
 def test_shadow_margin_is_a_disc_dilation():
@@ -212,3 +238,29 @@ def test_forecast_reducer_keeps_the_occupation_exactly():
     assert reduced["table4_occupation_pct"] == full["table4_occupation_pct"]
     assert reduced["occupation"] == full["occupation"]
     assert reduced["normal_coverage"] == full["normal_coverage"]
+
+
+def test_bounded_trimming_equals_the_binning_rule(tmp_path):
+    from spectral_brdf.core.binning import SampleStore, trimmed_stats
+    from spectral_brdf.core.pipeline import trimmed_stats_bounded
+
+    grid = BinGrid((0.0, 20.0, 40.0, 60.0, 80.0), 4, 4)
+    rng = np.random.default_rng(7)
+    store = SampleStore(tmp_path / "store", 5, chunk_rows=997)
+    for _ in range(9):
+        n = 1500
+        cells = rng.choice(grid.n_cells, n, p=np.linspace(1, 3, grid.n_cells) / np.linspace(
+            1, 3, grid.n_cells).sum())
+        values = rng.lognormal(0, 0.5, (n, 5)).astype(np.float32)
+        values[::97] *= 10.0                  # outliers
+        values[5::50] = values[4::50][: values[5::50].shape[0]]  # ties
+        store.append(cells, values)
+    store.flush()
+    ref = trimmed_stats(store, grid, trim_fraction=0.1)
+    for max_group in (100, 2000, 10**9):
+        got = trimmed_stats_bounded(store, grid, tmp_path / f"work-{max_group}",
+                                    trim_fraction=0.1, max_group=max_group)
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_allclose(got[1], ref[1], rtol=1e-12, equal_nan=True)
+        np.testing.assert_allclose(got[2], ref[2], rtol=1e-10, equal_nan=True)
+    assert ref[0].sum() < len(store)

@@ -285,6 +285,8 @@ reference = {{ csv = "{rel(spectrum)}" }}
     ("phi_o_bins = 16", "phi_o_bins = -4", "brdf: phi_o_bins -4 must be at least 1"),
     ("phi_o_bins = 16", "phi_o_bins = 16.5", "brdf: phi_o_bins must be an integer, not 16.5"),
     ("phi_o_bins = 16", "phi_o_bins = true", "brdf: phi_o_bins must be an integer, not True"),
+    ("phi_o_bins = 16", "phi_o_bins = 1600", "brdf: phi_o_bins 1600 is finer than 1 deg (at most 360)"),
+    ("theta_o_bins = 16", "theta_o_bins = 91", "brdf: theta_o_bins 91 is finer than 1 deg (at most 90)"),
     ("phi_o_bins = 16", "knn = 2", "brdf: knn 2 must be at least 3"),
     ("phi_o_bins = 16", "bad_bands = [3, -1]", "brdf: bad_bands -1 must be at least 0"),
     ("band_range_nm = [440.0, 900.0]", "band_range_nm = [900.0, 440.0]", "band_range_nm [900, 440] must be two increasing"),

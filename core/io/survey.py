@@ -558,6 +558,12 @@ def _parse_brdf(ctx: _Ctx, value: Any) -> BrdfSettings:
     for key in ("theta_o_bins", "phi_o_bins", "min_cell_samples"):
         if key in brdf:
             fields[key] = _integer(ctx, key, brdf[key], 1)
+    # Finer than 1 deg is below any survey's angular resolution, and the per-cell moments
+    # (count, mean, m2 in float64 per band and material) grow with the cells: a typo such as
+    # 1600 would end in a MemoryError halfway through a run instead of a message here.
+    for key, most in (("theta_o_bins", 90), ("phi_o_bins", 360)):
+        if fields.get(key, 0) > most:
+            raise ctx.error(f"{key} {fields[key]} is finer than 1 deg (at most {most})")
     if "knn" in brdf:
         fields["knn"] = _integer(ctx, "knn", brdf["knn"], 3)
     if "bad_bands" in brdf:

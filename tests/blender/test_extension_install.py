@@ -121,6 +121,23 @@ INSTALL_SCRIPT = textwrap.dedent(
     cloud = [ob for ob in bpy.data.objects if ob.spectral_brdf.kind == "POINT_CLOUD"]
     out["cloud_vertices"] = len(cloud[0].data.vertices) if cloud else 0
     out["cloud_points_in_file"] = int(laspy.read(os.path.join(demo_dir, "cloud.laz")).header.point_count)
+    # ...segmented: the label maps join the swath materials' nodes (on 4.x also where the user
+    # switched the material's nodes off), the counts are the core's; normals, shown as colours.
+    props = bpy.context.scene.spectral_brdf
+    swath_mats = [ob.active_material for ob in bpy.data.objects if ob.spectral_brdf.kind == "SWATH"]
+    if bpy.app.version < (5, 0, 0):
+        swath_mats[0].use_nodes = False
+    out["segment"] = sorted(bpy.ops.spectral_brdf.segment())
+    core = sys.modules[module + ".core.pipeline"].segment_survey(props.survey_path)
+    totals = [sum(int(r.counts[i]) for r in core.values()) for i in range(len(props.materials))]
+    out["segment_equals_core"] = [m.samples_segmented for m in props.materials] == totals
+    out["segmented_pixels"] = sum(totals)
+    out["label_nodes"] = sorted({n.name for m in swath_mats for n in m.node_tree.nodes
+                                 if n.name.startswith("SBRDF Label")})
+    out["swath_nodes_on"] = bpy.app.version >= (5, 0, 0) or all(m.use_nodes for m in swath_mats)
+    out["normals"] = sorted(bpy.ops.spectral_brdf.compute_normals(k=8))
+    props.show_normals_colour = True
+    out["shown_colour"] = cloud[0].data.color_attributes.active_color_name if cloud else ""
 
     bpy.ops.preferences.addon_disable(module=module)
     out["after_disable_operator"] = hasattr(bpy.types, "SPECTRAL_BRDF_OT_generate_demo")
@@ -214,3 +231,12 @@ def test_installed_extension_imports_the_demo_survey(installed):
     assert installed["imported_kinds"] == ["FLIGHT_LINE", "FLIGHT_LINE", "POINT_CLOUD", "SUN",
                                            "SWATH", "SWATH"]
     assert installed["cloud_vertices"] == installed["cloud_points_in_file"] > 10000
+
+
+def test_installed_extension_segments_and_computes_normals(installed):
+    assert installed["segment"] == ["FINISHED"]
+    assert installed["segment_equals_core"] and installed["segmented_pixels"] > 200_000
+    assert installed["label_nodes"] == ["SBRDF Label Colour", "SBRDF Label Mix", "SBRDF Labels"]
+    assert installed["swath_nodes_on"]
+    assert installed["normals"] == ["FINISHED"]
+    assert installed["shown_colour"] == "sbrdf_normal_colour"

@@ -250,6 +250,33 @@ def test_a_bug_while_building_removes_what_was_built(addon, demo, monkeypatch):
     assert bpy.data.materials[0].users == 1 and bpy.data.node_groups[0].users == 0
 
 
+def test_a_bug_while_re_importing_keeps_the_users_objects_in_the_scene(addon, demo, monkeypatch):
+    from spectral_brdf.operators import importers
+
+    assert _import(demo) == {"FINISHED"}
+    mine = bpy.data.objects.new("my note", None)
+    bpy.data.collections[0].objects.link(mine)
+
+    def broken(*args, **kwargs):
+        raise ZeroDivisionError("a bug in the flight lines")
+
+    monkeypatch.setattr(importers, "build_flight_line_object", broken)
+    with pytest.raises(RuntimeError, match="ZeroDivisionError"):
+        _import(demo)
+    assert [ob.name for ob in bpy.context.scene.objects] == ["my note"]
+    assert mine.users_collection[0] == bpy.context.scene.collection
+
+
+def test_no_file_given_is_one_line(addon):
+    for op, label in ((bpy.ops.spectral_brdf.import_survey, "Import Survey"),
+                      (bpy.ops.spectral_brdf.import_point_cloud, "Import Point Cloud"),
+                      (bpy.ops.spectral_brdf.import_swath, "Import Swath")):
+        with pytest.raises(RuntimeError) as err:
+            op()
+        assert str(err.value).strip() == f"Error: {label}: no file given: set filepath"
+    assert len(bpy.data.objects) == 0
+
+
 def test_saved_blend_holds_no_cube(addon, demo, tmp_path):
     survey = load_survey(demo)
     cube_bytes = [(sw.path.with_suffix(".bil")).stat().st_size for sw in survey.swaths]

@@ -73,6 +73,7 @@ class RecordingLayout:
         cls = _operator_class(idname)
         assert cls is not None, f"no operator {idname}"
         self.log.append(("operator", idname))
+        self.log.append(("button", kwargs.get("text", cls.bl_label)))
         return _OperatorProps(idname, self.log)
 
     def template_list(self, listtype, list_id, data, propname, active_data, active_propname,
@@ -127,8 +128,7 @@ def test_every_operator_has_a_tooltip_and_undo_where_it_changes_data(registratio
         cls = getattr(bpy.types, f"SPECTRAL_BRDF_OT_{op}")
         tooltip = getattr(bpy.ops.spectral_brdf, op).get_rna_type().description
         assert 20 < len(tooltip) < 250 and "\n" not in tooltip and not tooltip.endswith("."), op
-        if op != "open_report":
-            assert "UNDO" in cls.bl_options, op
+        assert "UNDO" in cls.bl_options, op  # open_report too: it makes a text datablock
 
 
 def test_panels_draw_before_any_survey(registration):

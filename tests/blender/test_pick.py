@@ -160,3 +160,78 @@ def test_overlap_prefers_the_active_swath(imported, tiny_survey):
         imported.view_layer.objects.active = planes[name]
         pick = pick_below(imported, (x, y, 0.0))
         assert (pick.swath, pick.row, pick.col) == (name, 80, col)
+
+
+def _viewport(context):
+    area = next(a for a in context.screen.areas if a.type == "VIEW_3D")
+    return area, next(r for r in area.regions if r.type == "WINDOW")
+
+
+def test_the_main_region_is_found_under_the_mouse(addon):
+    """From a sidebar button the modal context region is the sidebar: the picker looks the
+    viewport region up from the window position, and not through the overlapping regions."""
+    from spectral_brdf.operators.pick import viewport_region_at
+
+    area, main = _viewport(bpy.context)
+    x, y = main.x + main.width // 2, main.y + main.height // 2
+    region, region_3d, xy = viewport_region_at(area, x, y)
+    assert region == main and xy == (main.width // 2, main.height // 2)
+    assert region_3d == area.spaces.active.region_3d
+    header = next(r for r in area.regions if r.type == "HEADER")
+    tools = next(r for r in area.regions if r.type == "TOOLS")
+    assert tools.width > 1 and header.height > 1  # both drawn over the main region
+    assert viewport_region_at(area, header.x + 5, header.y + header.height // 2) is None
+    assert viewport_region_at(area, tools.x + tools.width // 2, tools.y + 5) is None
+    assert viewport_region_at(area, area.x + area.width + 5, y) is None
+    other = next(a for a in bpy.context.screen.areas if a.type != "VIEW_3D")
+    assert viewport_region_at(other, other.x + 5, other.y + 5) is None
+
+
+def test_mouse_over_the_header_keeps_picking_and_passes_clicks(imported):
+    from spectral_brdf.operators.pick import PickSession
+
+    reports = Reports()
+    session = PickSession(reports)
+    assert session.handle(imported, "MOUSEMOVE", "NOTHING", None, None, None) == {"RUNNING_MODAL"}
+    assert session.handle(imported, "LEFTMOUSE", "PRESS", None, None, None) == {"PASS_THROUGH"}
+    assert reports.items == [] and session.last is None
+
+
+def test_a_swath_file_gone_ends_picking_with_one_line(imported, tmp_path):
+    """The cube moved away after the import: the picker reports it, not a traceback."""
+    from bpy_extras import view3d_utils
+
+    from spectral_brdf.operators.pick import PickSession
+
+    gone = tmp_path / "moved.hdr"
+    for ob in imported.scene.objects:
+        if ob.spectral_brdf.kind == "SWATH":
+            ob.spectral_brdf.source_path = str(gone)
+    area, region = _viewport(imported)
+    rv3d = area.spaces.active.region_3d
+    target = (*pixel_centre_local(imported, imported.scene.spectral_brdf.survey_path, "swath-1",
+                                  100, 50), plane_height(imported, "swath-1"))
+    xy = view3d_utils.location_3d_to_region_2d(region, rv3d, target)
+    reports = Reports()
+    with imported.temp_override(area=area, region=region):
+        assert PickSession(reports).handle(bpy.context, "MOUSEMOVE", "NOTHING", region, rv3d,
+                                           xy) == {"CANCELLED"}
+    [message] = reports.of("ERROR")
+    assert message.startswith(f"{gone}: ") and "\n" not in message
+    assert imported.scene.spectral_brdf.materials[0].reference_kind == "LIBRARY"
+
+
+def test_one_picker_at_a_time_and_unregister_ends_it(imported, addon):
+    from spectral_brdf.operators import pipeline_ops
+    from spectral_brdf.operators.pick import PickSession
+
+    session = PickSession(Reports())
+    pipeline_ops.begin_modal(imported, PickSession.kind, session)
+    with pytest.raises(RuntimeError, match="Already picking"):
+        bpy.ops.spectral_brdf.pick_reference(location=(0.0, 0.0, 0.0))
+    addon.unregister()
+    try:
+        assert not pipeline_ops.modal_running(PickSession.kind)
+    finally:
+        addon.register()
+    assert bpy.ops.spectral_brdf.pick_reference.poll()

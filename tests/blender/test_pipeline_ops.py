@@ -104,6 +104,27 @@ def gated(job):
     return seen, release
 
 
+def cancel_midway(context, job, finish) -> "Reports":
+    """Drive a job modally, press Esc at its first progress call, and let it end.
+
+    Asserts the driver ends CANCELLED; returns the reports.
+    """
+    from spectral_brdf.operators.pipeline_ops import ModalDriver
+
+    reports = Reports()
+    seen, release = gated(job)
+    driver = ModalDriver(job, lambda ctx, res: (finish(ctx, res), {"FINISHED"})[1], reports)
+    driver.start(context)
+    assert seen.wait(30)
+    assert driver.handle(context, "TIMER", "NOTHING") == {"RUNNING_MODAL"}
+    assert driver.handle(context, "ESC", "PRESS") == {"RUNNING_MODAL"}
+    release.set()
+    assert job.wait(60)
+    assert driver.handle(context, "TIMER", "NOTHING") == {"CANCELLED"}
+    assert not driver.running  # timer removed, progress ended
+    return reports
+
+
 class Reports:
     """A stand-in for Operator.report: collects (type, message)."""
 
@@ -124,7 +145,9 @@ class Reports:
 @pytest.mark.parametrize("op, message", [
     ("segment", "Import a survey"), ("compute_brdf", "Import a survey"),
     ("compute_normals", "point cloud"), ("propose_materials", "Import a survey"),
-    ("pick_reference", "Import a survey"), ("open_report", "Measure the BRDFs first")])
+    ("pick_reference", "Import a survey"), ("open_report", "Measure the BRDFs first"),
+    ("material_remove", "Select a material in the list first"),
+    ("show_normal_colours", "Compute the normals first")])
 def test_poll_explains_missing_inputs(addon, op, message):
     operator = getattr(bpy.ops.spectral_brdf, op)
     assert not operator.poll()
@@ -258,23 +281,54 @@ def test_segment_modal_driver_progress_and_finish(imported, core_segmentation):
 
 
 def test_segment_cancel_leaves_nothing(imported):
-    from spectral_brdf.operators.pipeline_ops import ModalDriver, segment_job
+    from spectral_brdf.operators.pipeline_ops import segment_job
 
     before = data_counts()
-    reports = Reports()
-    job, finish = segment_job(imported)
-    seen, release = gated(job)
-    driver = ModalDriver(job, lambda ctx, res: (finish(ctx, res), {"FINISHED"})[1], reports)
-    driver.start(imported)
-    assert seen.wait(30)
-    assert driver.handle(imported, "TIMER", "NOTHING") == {"RUNNING_MODAL"}
-    assert driver.handle(imported, "ESC", "PRESS") == {"RUNNING_MODAL"}
-    release.set()
-    assert job.wait(60)
-    assert driver.handle(imported, "TIMER", "NOTHING") == {"CANCELLED"}
+    reports = cancel_midway(imported, *segment_job(imported))
     assert reports.of("WARNING") == ["Segmenting: cancelled, nothing was changed"]
     assert data_counts() == before
     assert all(m.samples_segmented == 0 for m in imported.scene.spectral_brdf.materials)
+
+
+def test_a_running_job_refuses_a_second_start_and_unregister_stops_it(imported, addon):
+    """Blender frees a running modal operator of an unregistered class without its cancel():
+    unregister() itself must cancel the worker and remove the timer and the progress."""
+    from spectral_brdf.core.pipeline import Cancelled
+    from spectral_brdf.operators import pipeline_ops
+
+    before = data_counts()
+    job, finish = pipeline_ops.segment_job(imported)
+    work = job.work
+
+    def until_cancelled(progress, cancel):  # blocks at its first step until cancelled
+        def step(fraction, message):
+            progress(fraction, message)
+            for _ in range(3000):
+                if cancel():
+                    break
+                threading.Event().wait(0.01)
+
+        return work(step, cancel)
+
+    job.work = until_cancelled
+    reports = Reports()
+    driver = pipeline_ops.ModalDriver(job, finish, reports)
+    pipeline_ops.begin_modal(imported, "segment", driver)
+    assert driver.running and pipeline_ops.job_running("segment")
+    assert not bpy.ops.spectral_brdf.segment.poll()
+    with pytest.raises(RuntimeError, match="Segmentation is already running"):
+        bpy.ops.spectral_brdf.segment()
+    assert bpy.ops.spectral_brdf.compute_brdf.poll()  # another kind may run
+    addon.unregister()
+    try:
+        assert job.done.is_set() and isinstance(job.error, Cancelled)
+        assert not driver.running
+        assert not pipeline_ops.modal_running("segment")
+        assert not job._thread.is_alive()
+    finally:
+        addon.register()
+    assert data_counts() == before and reports.items == []
+    assert bpy.ops.spectral_brdf.segment.poll()
 
 
 # --------------------------------------------------------------------------------------------
@@ -331,6 +385,11 @@ def test_normal_colour_view_switches_the_point_material(imported):
     assert bpy.ops.spectral_brdf.show_normal_colours(enable=False) == {"FINISHED"}
     assert shown() == ({COLOUR_ATTRIBUTE}, COLOUR_ATTRIBUTE)
     assert imported.scene.spectral_brdf.show_normals_colour is False
+    # The panel's checkbox alone switches the view, both ways (its update callback).
+    imported.scene.spectral_brdf.show_normals_colour = True
+    assert shown() == ({NORMAL_COLOUR_ATTRIBUTE}, NORMAL_COLOUR_ATTRIBUTE)
+    imported.scene.spectral_brdf.show_normals_colour = False
+    assert shown() == ({COLOUR_ATTRIBUTE}, COLOUR_ATTRIBUTE)
 
 
 def test_normals_on_the_real_autzen_cloud(addon, shared_data):
@@ -358,20 +417,11 @@ def test_normals_on_the_real_autzen_cloud(addon, shared_data):
 
 
 def test_normals_cancel_leaves_the_cloud_untouched(imported):
-    from spectral_brdf.operators.pipeline_ops import ModalDriver, NORMAL_ATTRIBUTE, normals_job
+    from spectral_brdf.operators.pipeline_ops import NORMAL_ATTRIBUTE, normals_job
 
     ob = _cloud(imported)
     attrs = sorted(a.name for a in ob.data.attributes)
-    reports = Reports()
-    job, finish = normals_job(imported, chunk_points=20_000)
-    seen, release = gated(job)
-    driver = ModalDriver(job, lambda ctx, res: (finish(ctx, res), {"FINISHED"})[1], reports)
-    driver.start(imported)
-    assert seen.wait(30)
-    driver.handle(imported, "ESC", "PRESS")
-    release.set()
-    assert job.wait(60)
-    assert driver.handle(imported, "TIMER", "NOTHING") == {"CANCELLED"}
+    reports = cancel_midway(imported, *normals_job(imported, chunk_points=20_000))
     assert sorted(a.name for a in ob.data.attributes) == attrs
     assert NORMAL_ATTRIBUTE not in ob.data.attributes
     assert reports.of("WARNING") == ["Normals: cancelled, nothing was changed"]
@@ -421,23 +471,15 @@ def test_compute_brdf_cancel_writes_nothing_and_keeps_old_results(imported, tmp_
                                                                   tmp_path_factory):
     import shutil
 
-    from spectral_brdf.operators.pipeline_ops import ModalDriver, brdf_job
+    from spectral_brdf.operators.pipeline_ops import brdf_job
 
     out = tmp_path / "results"
     shutil.copytree(core_results_path(tmp_path_factory), out)
     old = (out / "summary.json").read_bytes()
     before = data_counts()
-    reports = Reports()
     job, finish, target = brdf_job(imported, str(out), overwrite=True)
     assert target == str(out)
-    seen, release = gated(job)
-    driver = ModalDriver(job, lambda ctx, res: (finish(ctx, res), {"FINISHED"})[1], reports)
-    driver.start(imported)
-    assert seen.wait(30)
-    driver.handle(imported, "ESC", "PRESS")
-    release.set()
-    assert job.wait(60)
-    assert driver.handle(imported, "TIMER", "NOTHING") == {"CANCELLED"}
+    reports = cancel_midway(imported, job, finish)
     assert reports.of("WARNING") == ["Measuring BRDFs: cancelled, nothing was changed"]
     assert (out / "summary.json").read_bytes() == old
     assert sorted(p.name for p in tmp_path.iterdir()) == ["results"]  # no partial sibling

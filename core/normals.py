@@ -232,11 +232,23 @@ def _build_grid(local: np.ndarray, scale_m: float, k: int):
     """Sort the cloud into voxels. Returns ``(permutation, VoxelGrid fields but coords)``."""
     cell = _voxel_cell(local, scale_m)
     lo = local.min(axis=0)
-    # The arithmetic of _scaled, so the cloud and the queries agree on every voxel.
-    ijk = np.floor((local.T - lo[:, None]) * (1.0 / cell)).astype(np.int64)
-    nx, ny, nz = (int(v) + 1 for v in ijk.max(axis=1))
-    key = (ijk[0] * ny + ijk[1]) * nz + ijk[2]
-    order = np.argsort(key, kind="stable")
+    cells = []
+    for axis in range(3):  # the arithmetic of _scaled: the cloud and the queries agree on voxels
+        t = local[:, axis] - lo[axis]
+        t *= 1.0 / cell
+        cells.append(np.floor(t, out=t).astype(np.int64))
+    nx, ny, nz = (int(c.max()) + 1 for c in cells)
+    key = cells[0]
+    key *= ny
+    key += cells[1]
+    key *= nz
+    key += cells[2]
+    n = key.shape[0]
+    if nx * ny * nz < 2**62 // max(n, 1):
+        # Points of a voxel in the caller's order (a stable sort) by a key made unique.
+        order = np.argsort(key * n + np.arange(n))
+    else:
+        order = np.argsort(key, kind="stable")
     key = key[order]
     starts = np.flatnonzero(np.diff(key)) + 1
     keys = key[np.concatenate([[0], starts])]
@@ -286,12 +298,13 @@ def _build_index(points, morton_sort: bool, k: int, leafsize: int = 16,
     scale = _knn_scale(local, k)
     perm, spec = _build_grid(local, scale, k)
     coords = np.empty((3, n + 1))
-    coords[:, :n] = local[perm].T
     coords[:, n] = _FAR
     if morton_sort:
-        local = np.ascontiguousarray(coords[:, :n].T)
+        local = np.take(local, perm, axis=0)
+        coords[:, :n] = local.T
         order, rows, columns = perm, None, coords[:, :n]
     else:
+        coords[:, :n] = local[perm].T
         order, rows, columns = None, perm, np.ascontiguousarray(local.T)
     grid = VoxelGrid(coords=coords, rows=rows, **spec)
     tree = None
@@ -765,17 +778,15 @@ def _prepare(points, query, k: int, morton_sort: bool, workers: int, chunk_size:
     return index, k, q_local, caller, finite, n_threads, chunk, groups
 
 
-def _unsort(values: np.ndarray, caller, finite, fill):
-    """Put per-query results back in the caller's order, ``fill`` on non-finite query rows."""
-    if caller is not None:
-        out = np.empty_like(values)
-        out[caller] = values
-        values = out
+def _destinations(m: int, caller, finite):
+    """Output row of each of the ``m`` (sorted, finite) query rows, or None if the same, and
+    the number of output rows (non-finite query rows included)."""
+    dest = caller
     if finite is not None:
-        full = np.full((finite.shape[0],) + values.shape[1:], fill, dtype=values.dtype)
-        full[finite] = values
-        values = full
-    return values
+        rows = np.flatnonzero(finite)
+        dest = rows if dest is None else rows[dest]
+        return dest, finite.shape[0]
+    return dest, m
 
 
 def nearest_neighbours(
@@ -801,7 +812,8 @@ def nearest_neighbours(
         raise ValueError(f"k must be at least 1, got {k}")
     index, k, q_local, caller, finite, n_threads, chunk, groups = _prepare(
         points, query, k, morton_sort, workers, chunk_size)
-    out = np.empty((q_local.shape[0], k), dtype=np.intp)
+    dest, m_out = _destinations(q_local.shape[0], caller, finite)
+    out = np.empty((m_out, k), dtype=np.intp) if finite is None else np.full((m_out, k), -1)
     grid = index.grid
     # Rows handed out -> points_local rows -> the caller's rows.
     to_cloud = grid.rows if grid is not None else None
@@ -809,10 +821,11 @@ def nearest_neighbours(
         to_cloud = index.order if to_cloud is None else index.order[to_cloud]
 
     def handle(rows, nb, rel):
-        out[rows] = nb if to_cloud is None else np.sort(to_cloud[nb], axis=1)
+        out[rows if dest is None else dest[rows]] = (
+            nb if to_cloud is None else np.sort(to_cloud[nb], axis=1))
 
     _search(index, q_local, k, n_threads, chunk, handle, groups)
-    return _unsort(out, caller, finite, -1)
+    return out
 
 
 def estimate_normals(
@@ -859,15 +872,16 @@ def estimate_normals(
         raise ValueError(f"k must be at least 3, got {k}")
     index, k, q_local, caller, finite, n_threads, chunk, groups = _prepare(
         points, query, k, morton_sort, workers, chunk_size)
-    m = q_local.shape[0]
-    normals = np.empty((m, 3), dtype=np.float32)
-    variation = np.empty(m, dtype=np.float32)
+    dest, m_out = _destinations(q_local.shape[0], caller, finite)
+    fill = np.empty if finite is None else (lambda shape, dtype: np.full(shape, np.nan, dtype))
+    normals = fill((m_out, 3), dtype=np.float32)
+    variation = fill(m_out, dtype=np.float32)
+
     def handle(rows, nb, rel):
         vec, var = _pca(rel, k)
-        normals[rows] = vec
-        variation[rows] = var
+        at = rows if dest is None else dest[rows]
+        normals[at] = vec
+        variation[at] = var
 
     _search(index, q_local, k, n_threads, chunk, handle, groups, want_rel=True)
-    normals = _unsort(normals, caller, finite, np.nan)
-    variation = _unsort(variation, caller, finite, np.nan)
     return (normals, variation) if return_quality else normals

@@ -339,7 +339,7 @@ def shadow_raster(dsm_grid, dsm_transform, sun_vector, margin_m: float = 0.0, *,
 
 
 def _shadow_sweep(dsm_grid, cell_m, sun, horizontal, tolerance_m, poll,
-                  max_block: int = 1 << 22) -> np.ndarray:
+                  max_block: int = 1 << 20) -> np.ndarray:
     """The "sweep" of :func:`shadow_raster`, in pixel units (one unit = one cell)."""
     rows, cols = dsm_grid.shape
     # Unit direction toward the sun in (col, row) space (rows grow southward), its normal,

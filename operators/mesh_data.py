@@ -178,6 +178,35 @@ def packed_image(name: str, rgba8) -> bpy.types.Image:
     return img
 
 
+def file_image(name: str, path, pack: bool = False) -> bpy.types.Image:
+    """The image ``name`` showing the file ``path``, reused by name and reloaded.
+
+    A re-run never makes "name.001": the image of that name is pointed at ``path`` again (and
+    unpacked first if it was packed). An image of that name not made from a file (generated,
+    or the user's own) is renamed "<name> (not Spectral BRDF)" and kept.
+
+    Parameters
+    ----------
+    pack : bool
+        Pack the file into the .blend (batch mode: the .blend carries the figures).
+    """
+    img = bpy.data.images.get(name)
+    if img is not None and img.source != "FILE":
+        img.name = name + " (not Spectral BRDF)"
+        img = None
+    if img is None:
+        img = bpy.data.images.load(str(path), check_existing=False)
+        img.name = name
+    else:
+        if img.packed_file is not None:
+            img.unpack(method="REMOVE")
+        img.filepath = str(path)
+        img.reload()
+    if pack:
+        img.pack()
+    return img
+
+
 def image_pixels(img: bpy.types.Image) -> np.ndarray:
     """(h, w, channels) float32 pixels of an image, row 0 at the *top* (raster order)."""
     w, h = img.size

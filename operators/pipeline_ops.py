@@ -894,20 +894,7 @@ def default_results_dir(survey_name: str = "survey") -> str:
 
 
 def _load_result_image(name: str, path: Path, pack: bool):
-    img = bpy.data.images.get(name)
-    if img is not None and img.source == "GENERATED":
-        bpy.data.images.remove(img)
-        img = None
-    if img is None:
-        img = bpy.data.images.load(str(path), check_existing=False)
-        img.name = name
-    else:
-        if img.packed_file is not None:
-            img.unpack(method="REMOVE")
-        img.filepath = str(path)
-        img.reload()
-    if pack:
-        img.pack()
+    img = mesh_data.file_image(name, path, pack)
     img.use_fake_user = True  # viewed in the Image Editor only: keep it in a saved .blend
     return img
 

@@ -332,7 +332,7 @@ def _measured_colour(g: _Graph, group_in, sun_out, image, layout):
                 name="x axis")
     y = g.vmath("CROSS_PRODUCT", n, x, name="y axis")
     phi_rad = g.math("ARCTAN2", g.vmath("DOT_PRODUCT", w_o, y), g.vmath("DOT_PRODUCT", w_o, x))
-    phi = g.math("FLOORED_MODULO", g.math("DEGREES", phi_rad), 360.0, name="phi_o deg")
+    phi = g.math("WRAP", g.math("DEGREES", phi_rad), 360.0, 0.0, name="phi_o deg")  # [0, 360)
     # atan2 of the tangential and normal parts: accurate near 0 deg, unlike acos (core.frames)
     theta_i = g.math("DEGREES", g.math("ARCTAN2", sin_i, cos_i), name="theta_i deg")
     theta_o = g.math("DEGREES", g.math("ARCTAN2", sin_o, cos_o), name="theta_o deg")
@@ -371,7 +371,7 @@ def _measured_colour(g: _Graph, group_in, sun_out, image, layout):
     tex.image = image
     g.feed(tex.inputs["Vector"], g.combine(u, v, 0.0, name="atlas uv"))
     g.next_column()
-    valid = g.mul(tex.outputs["Alpha"], inside, )
+    valid = g.mul(tex.outputs["Alpha"], inside)
     exposure = g.math("POWER", 2.0, group_in.outputs[EXPOSURE_INPUT])
     scale = g.mul(g.mul(strength, g.math("MAXIMUM", cos_i, 0.0)), exposure)
     lit = g.vmath("SCALE", tex.outputs["Color"], scale=g.mul(scale, valid))

@@ -487,6 +487,29 @@ def test_compute_brdf_cancel_writes_nothing_and_keeps_old_results(imported, tmp_
     assert imported.scene.spectral_brdf.results_dir == ""
 
 
+def test_result_images_are_reused_and_never_take_the_users_image(imported, tmp_path_factory):
+    from spectral_brdf.operators.pipeline_ops import attach_results, result_image_names
+
+    out = core_results_path(tmp_path_factory)
+    slug = json.loads((out / "summary.json").read_text())["materials"][0]["slug"]
+    name = result_image_names(slug)["coverage"]
+    mine = bpy.data.images.new(name, 4, 4)  # the user's own image that happens to have the name
+    attach_results(imported, out, pack_images=True)
+    assert mine.name == name + " (not Spectral BRDF)" and mine.source == "GENERATED"
+    img = bpy.data.images[name]
+    assert img.source == "FILE" and img.packed_file is not None
+    assert os.path.samefile(bpy.path.abspath(img.filepath),
+                            out / "materials" / slug / "coverage.png")
+    first = data_counts()
+    attach_results(imported, out, pack_images=False)  # a re-run, linked this time
+    assert data_counts() == first and bpy.data.images[name] == img
+    assert img.packed_file is None
+    from PIL import Image
+
+    with Image.open(out / "materials" / slug / "coverage.png") as png:
+        assert tuple(img.size) == png.size  # the figure, reloaded from the file
+
+
 def test_default_results_folder(addon, tmp_path):
     import tempfile
 

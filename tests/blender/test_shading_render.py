@@ -343,9 +343,9 @@ def test_empty_cells_show_the_flag_and_exposure_scales(bench, tmp_path):
 
 def test_node_math_on_a_sphere_equals_the_numpy_lookup(bench, tmp_path):
     """Every normal at once: a smooth sphere seen from above, each pixel against
-    core.atlas.shade_measured at the pixel's normal (pixels within 1.5 deg of a cell boundary
-    are left out: the mesh's interpolated normals differ from the sphere's by a fraction of a
-    degree)."""
+    core.atlas.shade_measured at the pixel's normal (pixels within 1.5 deg of a cell boundary,
+    or with theta_o below 4.5 deg where phi_o turns fast, are left out: the mesh's interpolated
+    normals differ from the sphere's by a fraction of a degree)."""
     import bmesh
 
     from spectral_brdf.core.atlas import read_atlas_exr, shade_measured
@@ -397,9 +397,8 @@ def test_node_math_on_a_sphere_equals_the_numpy_lookup(bench, tmp_path):
     got = px[inside]
     ok = np.all(np.abs(got - expected) <= 1e-4 + 1e-4 * np.abs(expected), axis=1)
     flagged = np.all(expected == [1.0, 0.0, 1.0], axis=1)
-    bad = far & ~ok
     assert far.sum() > 2000 and (far & ~flagged).sum() > 200
-    assert ok[far].mean() > 0.995, f"{(~ok[far]).sum()} of {far.sum()} pixels differ"
+    assert ok[far].all(), f"{(~ok[far]).sum()} of {far.sum()} pixels differ"
 
 
 # --------------------------------------------------------------------------------------------

@@ -109,8 +109,6 @@ def _peak_mb() -> float:
 def _child(mode: str, survey_path: str, out: str) -> dict:
     import math
 
-    import numpy as np
-
     from spectral_brdf.core import dsm, normals, pipeline, solar
     from spectral_brdf.core.io.cube import open_cube
     from spectral_brdf.core.io.pointcloud import read_point_cloud
@@ -207,7 +205,7 @@ def main(argv=None) -> int:
     print(f"\nPipeline on the synthetic paper-scale survey (2 swaths x 640 px x L lines x 200 "
           f"bands, {rows[0][1]['points']:,} cloud points, {os.cpu_count()} cores)")
     print(f"{'lines L':>8} {'pixels':>11} {'pipeline s':>11} {'Mpx/s':>7} {'read Mpx/s':>11} "
-          f"{'read/pipe':>9} {'peak RSS MB':>12} {'cloud base MB':>14} {'above base':>11}")
+          f"{'pipe/read':>9} {'peak RSS MB':>12} {'cloud base MB':>14} {'above base':>11}")
     for lines, cloud, read, run in rows:
         mpx = run["pixels"] / run["seconds"] / 1e6
         rmpx = read["pixels"] / read["seconds"] / 1e6

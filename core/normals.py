@@ -6,20 +6,25 @@ of its ``k`` nearest cloud points (Hoppe et al. 1992), oriented up (``n.z >= 0``
 figure is the *surface variation* ``lambda0 / (lambda0 + lambda1 + lambda2)`` (Pauly et al. 2002):
 0 for a perfect plane, 1/3 for an isotropic blob.
 
-The k nearest neighbours are **exact** (the same sets as a k-d tree's) and are found, for nearly
-every query, by a vectorised search over a uniform grid of vertical *columns* (square cells in
-``(x, y)``, unbounded in ``z``; drone and LiDAR clouds are 2.5-D, so most cells of a 3-D grid
-would be empty). The cloud is sorted by column, so a row of neighbouring columns is one contiguous
-slice; the candidates of a query are the points of the ``(2w+1) x (2w+1)`` columns around its own,
-and the ``k`` nearest candidates are the ``k`` nearest points whenever the k-th candidate distance
-is shorter than the horizontal distance from the query to the edge of that block (checked per
-query). The others are searched again with the block widened just enough (the k-th candidate
-distance bounds the true one), and the few left over (isolated points, far-away queries) by the
-scipy ``cKDTree``. Distances are first compared in float32, with a rounding-error bound that sends
-every near tie to an exact float64 comparison, so the float32 pass never changes a neighbour set.
-The covariance is taken over the neighbours in a fixed (cloud) order, so a query gets bit-identical
-normals whichever path found its neighbours, and whatever the chunking or the other queries.
-Figures and the benchmark against Open3D: docs/GEOMETRY.md.
+The k nearest neighbours are **exact** (the sets of a k-d tree, up to exact ties at the k-th
+distance) and are found, for nearly every query, by a vectorised search over a uniform grid of
+cubic voxels, kept as a hash (sorted keys of the occupied voxels): drone and LiDAR clouds are
+2.5-D, so most voxels are empty. The cloud is sorted by voxel, column by column, so a vertical run
+of voxels is one contiguous slice. Queries are taken voxel by voxel: the candidates of a voxel's
+queries are the points of the 3 x 3 x 3 voxels around it (9 slices), their squared distances come
+out of one float32 BLAS product per voxel, and one sort per query finds the k nearest (each
+distance's low mantissa bits replaced by its column, so the sort returns positions as well).
+These are the k nearest points whenever the k-th candidate distance is shorter than the distance
+from the query to the faces of the block, checked per query with a bound on the float32 rounding
+that also sends every near tie to the tree. The queries left (~5-12 %: sparse vegetation,
+isolated points, far-away positions, dense clumps) are searched in scipy's ``cKDTree``.
+
+The covariance is summed over the neighbours in ascending cloud order, relative to the query, so
+a query's normal is bit-identical whichever path found its neighbours, whatever the chunking,
+the threads or the other queries. Eigenvectors by a closed-form symmetric 3x3 solver
+(:func:`smallest_eigenvector_sym3`, checked against ``numpy.linalg.eigh`` in the tests). Batches
+of queries run on a thread pool (the numpy and BLAS loops release the GIL). Figures and the
+benchmark against Open3D: docs/GEOMETRY.md.
 
 Frames: a :class:`~spectral_brdf.core.io.pointcloud.PointCloud` is used in *world*
 coordinates (``xyz + origin``) so that it shares the swaths' map frame; a plain ``(N, 3)``
@@ -51,12 +56,13 @@ __all__ = [
 
 _MORTON_BITS = 21  # 3 x 21 bits fit one uint64 code
 
-# Column edge = this percentile of the (estimated) k-th neighbour distance over a sample of the
-# cloud: ~80 % of the queries then resolve in the first 3 x 3-column pass (bench_normals.py).
+# Voxel edge = this percentile of the (estimated) k-th neighbour distance over a sample of the
+# cloud: 88-96 % of the queries are then settled by their 3 x 3 x 3 block. Larger voxels settle
+# more but sort more candidates per query; 85 was fastest on both benchmark clouds (75-90 tried).
 _CELL_PERCENTILE = 85.0
-_CHUNK_QUERIES = 2048  # queries per grid batch: its float32 arrays stay in a core's L2 cache
-_BATCH_ELEMENTS = 1 << 19  # cap on queries x candidates per batch (memory ~ 4 bytes x 4 x this)
-_MAX_CANDIDATES = 8192  # a block with more candidates goes to the k-d tree
+_CHUNK_QUERIES = 2048  # queries per grid batch
+_BATCH_ELEMENTS = 1 << 19  # cap on queries x candidates per batch (memory ~ 4 bytes x 3 x this)
+_MAX_CANDIDATES = 8192  # a block with more candidates (a dense clump) goes to the k-d tree
 _FAR = 1e18  # the sentinel point's coordinates: far from anything, finite when squared in float32
 _F32_ROUNDING = 2.0**-22  # 4 x float32's unit round-off, the margin of every float32 decision
 
@@ -476,16 +482,18 @@ def _safe_radius2(grid: VoxelGrid, ijk: np.ndarray, frac: np.ndarray, w: int) ->
     for i, f, n in zip(ijk, frac, (grid.nx, grid.ny, grid.nz)):
         faces.append(np.where(i - w > 0, (f + w) * h, np.inf))
         faces.append(np.where(i + w < n - 1, (1.0 - f + w) * h, np.inf))
-    r = np.minimum.reduce(faces)
+    r = faces[0]
+    for face in faces[1:]:
+        r = np.minimum(r, face)
     return r * r
 
 
-def _candidate_rows(start: np.ndarray, stop: np.ndarray, width: int, sentinel: int):
-    """The block slices of each group laid end to end in a row of ``width`` grid rows, padded
-    with ``sentinel`` (the far-away point)."""
+def _candidate_rows(start: np.ndarray, stop: np.ndarray, count: np.ndarray, width: int,
+                    sentinel: int):
+    """The block slices of each group (``count`` points in all) laid end to end in a row of
+    ``width`` grid rows, padded with ``sentinel`` (the far-away point)."""
     n_groups = start.shape[0]
     length = (stop - start).ravel()
-    count = (stop - start).sum(axis=1)
     total = int(length.sum())
     run = np.arange(total)
     src = np.repeat(start.ravel() - (np.cumsum(length) - length), length) + run
@@ -507,8 +515,8 @@ def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, 
     -------
     done : (n,) intp rows of ``q`` settled here
     nb : (n, k) intp their neighbours as grid rows, ascending
-    rel : (3, n, k) float64 the neighbours' coordinates relative to the centre of the query's
-        voxel (if ``want_rel``, else None)
+    rel : (3, n, k) float64 the neighbours' coordinates relative to their query (if
+        ``want_rel``, else None)
     left : (m,) intp rows left to the k-d tree
     """
     n_pts = grid.n_points
@@ -521,7 +529,7 @@ def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, 
     ijk = g_ijk[:, inv]
     rs2 = _safe_radius2(grid, ijk, _scaled(grid, q) - ijk, w)
     width = max(int(count_g.max()), k + 1)
-    cand = _candidate_rows(start, stop, width, n_pts)
+    cand = _candidate_rows(start, stop, count_g, width, n_pts)
 
     # float32 coordinates relative to each group's voxel centre (numbers of the block's size).
     # Squared distances |c|^2 + |q|^2 - 2 q.c come out of one BLAS product per group: the
@@ -536,11 +544,10 @@ def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, 
     np.einsum("uaw,uaw->uw", c5[:, :3], c5[:, :3], out=c5[:, 3])
     c5[:, 4] = 1.0
     q32 = (q - ref[:, inv].T).astype(np.float32)
+    q_norm2 = np.einsum("ia,ia->i", q32, q32)
     q5 = np.zeros((n_groups * m_max, 5), dtype=np.float32)
     row = inv * m_max + slot  # each query's row of the distance matrix
-    q5[row, :3] = -2.0 * q32
-    q5[row, 3] = 1.0
-    q5[row, 4] = np.einsum("ia,ia->i", q32, q32)
+    q5[row] = np.column_stack([-2.0 * q32, np.ones(q.shape[0], np.float32), q_norm2])
     d2 = np.matmul(q5.reshape(n_groups, m_max, 5), c5)
     np.maximum(d2, 0.0, out=d2)  # rounding can take a tiny distance below zero
 
@@ -560,7 +567,7 @@ def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, 
     # |c| + |q| <= s, the float32 rounding of the coordinates and of the expanded square stays
     # below u (2 d s + 7 s^2), u the unit round-off; _F32_ROUNDING (2 d s + 5 s^2) is 4 times
     # as much.
-    s_max = np.sqrt(3.0) * (w + 0.5) * h * 1.001 + np.linalg.norm(q32, axis=1).astype(np.float64)
+    s_max = np.sqrt(3.0) * (w + 0.5) * h * 1.001 + np.sqrt(q_norm2.astype(np.float64)) * 1.001
     kth, after = packed[row, k - 1], packed[row, k]
     kth_hi = (kth | low).view(np.float32).astype(np.float64)
     after_lo = (after & ~low).view(np.float32).astype(np.float64)
@@ -580,9 +587,8 @@ def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, 
     cols = np.sort(packed[row[done], :k] & low[done, None], axis=1)
     nb = np.take(cand.ravel(), (inv[done] * width)[:, None] + cols)
     rel = None
-    if want_rel:  # their coordinates relative to the voxel centre, (3, n, k)
-        rel = np.take(grid.coords, nb, axis=1)
-        rel -= ref[:, inv[done], None]
+    if want_rel:
+        rel = _relative(grid.coords, nb, q[done])
     return done, nb, rel, np.flatnonzero(~sure)
 
 
@@ -637,9 +643,9 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
     """Exact k nearest cloud points of every row of ``q`` (local frame, voxel-sorted).
 
     ``handle(rows, nb, rel)`` receives rows of ``q``, their neighbours as ``(n, k)`` grid rows
-    in ascending order and, if ``want_rel``, the neighbours' coordinates relative to
-    :func:`_reference` of the queries, ``(3, n, k)`` float64 (from several threads at once; the
-    rows never overlap). ``groups``: the queries' :func:`_query_groups`, if already known.
+    in ascending order and, if ``want_rel``, the neighbours' coordinates relative to their
+    query, ``(3, n, k)`` float64 (from several threads at once; the rows never overlap).
+    ``groups``: the queries' :func:`_query_groups`, if already known.
     """
     grid = index.grid
     m = q.shape[0]
@@ -673,8 +679,9 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
         if rest.size:
             tree = index.tree
             if tree is None:  # an index made for one call: the tree only when needed
-                tree = cKDTree(index.points_local, balanced_tree=False, compact_nodes=False)
-            rest.sort()
+                tree = cKDTree(index.points_local, leafsize=32, balanced_tree=False,
+                               compact_nodes=False)
+            rest.sort()  # queries near each other query the tree one after the other
             coords = _coordinates(index)
             rank = None  # the grid row of each tree (points_local) row, if they differ
             if grid is not None and grid.rows is not None:
@@ -687,11 +694,7 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
                 if rank is not None:
                     nb = rank[nb]
                 nb = np.sort(nb, axis=1)
-                rel = None
-                if want_rel:
-                    rel = np.take(coords, nb, axis=1)
-                    rel -= _reference(grid, q[rows])[:, :, None]
-                handle(rows, nb, rel)
+                handle(rows, nb, _relative(coords, nb, q[rows]) if want_rel else None)
 
             run_all(tree_job, [rest[s : s + chunk] for s in range(0, rest.size, chunk)])
     finally:
@@ -707,20 +710,22 @@ def _coordinates(index: NeighbourIndex) -> np.ndarray:
         index.points_local.T)
 
 
-def _reference(grid: VoxelGrid | None, q: np.ndarray) -> np.ndarray:
-    """The point the neighbours' coordinates are taken relative to, (3, n): the centre of the
-    query's voxel (the query itself without a grid). Neighbourhood-sized numbers, so the
-    one-pass covariance (mean of products minus product of means) does not cancel."""
-    if grid is None:
-        return np.ascontiguousarray(q.T)
-    return grid.lo[:, None] + (np.floor(_scaled(grid, q)) + 0.5) * grid.cell_m
+def _relative(coords: np.ndarray, nb: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Neighbour coordinates relative to their query, (3, n, k): numbers of the size of the
+    neighbourhood, so the one-pass covariance (mean of products minus product of means) does
+    not cancel, even for a clump far smaller than a voxel. Every search path computes them
+    alike, from the same ascending neighbour rows, so a query's normal is bit-identical
+    whichever path found its neighbours."""
+    rel = np.take(coords, nb, axis=1)
+    rel -= q.T[:, :, None]
+    return rel
 
 
 def _pca(rel: np.ndarray, k: int):
     """Normals (oriented up) and surface variation from the covariance of neighbourhoods
-    ``rel`` (3, n, k) (coordinates relative to a reference point near each)."""
+    ``rel`` (3, n, k) (:func:`_relative`)."""
     inv_k = 1.0 / k
-    means = rel.sum(axis=2) * inv_k
+    means = rel @ np.full(k, inv_k)  # a BLAS product: numpy's sums along a short axis are slow
 
     def cov(i, j):
         return np.einsum("ij,ij->i", rel[i], rel[j]) * inv_k - means[i] * means[j]

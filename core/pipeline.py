@@ -213,10 +213,12 @@ def refine_normals(index, dsm_grid, dsm_transform, positions, normals0, variatio
     neighbourhoods shifted by ``rules.shift_m`` along the horizontal direction of its normal's
     tilt (one toward the edge, one away from it) are fitted too. A shifted fit replaces the
     centred one when (a) it is planar (variation <= ``refine_accept``, and its excess over the
-    noise floor at most ``refine_ratio`` of the centred one's) and (b) its plane, drawn through the sample, meets the DSM at the shifted
-    position within ``refine_tolerance_m`` — the shifted neighbourhood lies on the sample's own
-    surface, not on the other side of the edge. Of two such fits the one nearer the DSM wins. Smooth
-    curved surfaces (crowns, bumpy terrain) rarely pass (a), so their normals are kept.
+    noise floor at most ``refine_ratio`` of the centred one's) and (b) its plane, drawn
+    through the sample, meets the DSM at the shifted position within
+    ``rules.refine_tolerance_m`` plus one DSM cell times the candidate's slope (the "max"
+    DSM's own bias on slopes): the shifted neighbourhood lies on the sample's own surface,
+    not beyond the edge. Of two such fits the one nearer the DSM wins. Smooth curved surfaces
+    (crowns, bumpy terrain) rarely pass (a), so their normals are kept.
 
     Parameters
     ----------
@@ -286,13 +288,15 @@ def shadow_raster(dsm_grid, dsm_transform, sun_vector, margin_m: float = 0.0, *,
     ----------
     method : "sweep" or "march"
         ``"march"`` calls :func:`.shadows.cast_shadow_mask` for every cell centre (~10 us a
-        cell). ``"sweep"`` (default, ~50x faster) evaluates the same test along lines parallel
-        to the sun's azimuth, half a cell apart along the line and one cell apart across it:
-        with ``G(s) = H(s) - s tan(e)`` along a line (``s`` the distance toward the sun), a
-        cell at ``s_p`` is shadowed iff ``max_{s >= s_p + 1.5 cells} G > z_p - s_p tan(e) +
+        cell). ``"sweep"`` (default, 20x faster or more) evaluates the same test along lines
+        parallel to the sun's azimuth, sampled every half cell along and across them: with
+        ``G(s) = H(s) - s tan(e)`` along a line (``s`` the distance toward the sun), a cell at
+        ``s_p`` is shadowed iff ``max_{s >= s_p + 1.5 cells} G > z_p - s_p tan(e) +
         tolerance``, a suffix maximum (``numpy.maximum.accumulate``). Each cell reads the line
-        nearest its own ray (at most half a cell to the side), so the two methods differ only
-        on shadow outlines (tested: > 99 % agreement, every difference next to an outline).
+        nearest its own ray (at most a quarter cell to the side; for suns along the grid axes
+        the lines run through the cell centres), so the two methods differ only on shadow
+        outlines (tested: > 99.5 % agreement, every difference next to an outline, none for
+        axis-aligned suns).
 
     Returns
     -------
@@ -708,7 +712,8 @@ class _Truth:
         base = Path(path).parent
         models = {int(m["label"]): model_from_dict(m["model"], source=str(path))
                   for m in doc.get("materials", [])}
-        swaths = {s["name"]: {k: base / v for k, v in s.items() if k in ("labels", "normals", "geometry")}
+        swaths = {s["name"]: {k: base / v for k, v in s.items()
+                              if k in ("labels", "normals", "geometry")}
                   for s in doc.get("swaths", [])}
         return cls(models=models, swaths=swaths)
 
@@ -763,7 +768,8 @@ def _planar_mask(n_true: np.ndarray, half: int, tol_deg: float = 0.5) -> np.ndar
 
 
 def _local_vectors(theta_i_deg, theta_o_deg, phi_o_deg):
-    ti, to, po = (np.radians(np.asarray(a, dtype=np.float64)) for a in (theta_i_deg, theta_o_deg, phi_o_deg))
+    ti, to, po = (np.radians(np.asarray(a, dtype=np.float64))
+                  for a in (theta_i_deg, theta_o_deg, phi_o_deg))
     w_i = np.stack([np.sin(ti), np.zeros_like(ti), np.cos(ti)], axis=1)
     w_o = np.stack([np.sin(to) * np.cos(po), np.sin(to) * np.sin(po), np.cos(to)], axis=1)
     n = np.zeros_like(w_i)
@@ -1021,7 +1027,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             base0 = rows_done / n_total_rows
             shadow_cache[flight.name] = shadow_raster(
                 dsm_grid, dsm_transform, w_i, opt.shadow_margin_m,
-                poll=lambda f: report(0.03 + 0.8 * base0, f"{flight.name}: casting shadows "
+                poll=lambda f: report(0.05 + 0.8 * base0, f"{flight.name}: casting shadows "
                                                           f"({100 * f:.0f} %)"))
         shadow_grid = shadow_cache[flight.name]
         where = f"{survey.path}: swath '{swath.name}'"
@@ -1042,8 +1048,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             if truth is not None else None
         ctx = _ChunkContext(
             cube=cube, origin=origin, index=index, dsm_grid=dsm_grid, dsm_transform=dsm_transform,
-            shadow_grid=shadow_grid, step_grid=step_grid, rules=rules, options=opt, w_i=w_i, cos_sun=cos_sun,
-            cos_grazing=cos_grazing, sensor_spec=swath.sensor,
+            shadow_grid=shadow_grid, step_grid=step_grid, rules=rules, options=opt, w_i=w_i,
+            cos_sun=cos_sun, cos_grazing=cos_grazing, sensor_spec=swath.sensor,
             trajectory=None if job.trajectory is None else job.trajectory - origin,
             grid=grid, truth=truth, band_idx=job.band_idx, where=where, swath_name=swath.name,
             sample_hook=sample_hook)
@@ -1054,7 +1060,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             if truth_sw is not None:
                 truth_rows = truth_sw.rows(row0, row0 + rows, opt.planar_window_px)
                 t_labels, geom = truth_rows[0], truth_rows[2]
-                sunlit = geom[..., 5] > 0.5
+                # scored over the truly sunlit pixels whose true class is a survey material
+                sunlit = (geom[..., 5] > 0.5) & (t_labels >= 0) & (t_labels < n_classes)
                 confusion += np.bincount(
                     t_labels[sunlit] * n_classes + lab[sunlit].astype(np.int64),
                     minlength=n_classes * n_classes).reshape(n_classes, n_classes)
@@ -1241,13 +1248,14 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
         if not sel.size:
             continue
         st.refined += int(np.count_nonzero(refined[sel]))
-        st.acc.add(cell[sel], f[sel])
-        st.store.append(cell[sel], f[sel])
+        f_sel = f[sel]
+        st.acc.add(cell[sel], f_sel)
+        st.store.append(cell[sel], f_sel)
         st.normal_counts += statistics.normal_counts(ti[sel], n[sel], ctx.grid)
         st.forecast.add(n[sel].astype(np.float32), w_o[sel].astype(np.float32))
         if truth_rows is not None:
             _truth_for_samples(st, ctx.truth, truth_rows, rr[sel], cc[sel], n[sel], cell[sel],
-                               f[sel], ctx.band_idx)
+                               f_sel, ctx.band_idx)
 
 
 def _truth_for_samples(st, truth, truth_rows, rows, cols, n_est, cell, f_meas,

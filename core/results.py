@@ -132,6 +132,10 @@ def _check_grid(wavelengths_nm, edges, count, arrays: dict) -> None:
 # The writer
 
 
+# Optional npz keys: each cell's mean sample angles (docs/RESULTS.md).
+MEAN_ANGLE_KEYS = ("theta_i_mean_deg", "theta_o_mean_deg", "phi_o_mean_deg")
+
+
 class ResultsWriter:
     """Write a results folder atomically.
 
@@ -247,7 +251,8 @@ class ResultsWriter:
     def write_material_brdf(self, slug: str, wavelengths_nm, theta_i_edges_deg, theta_o_edges_deg,
                             phi_o_edges_deg, count, mean, std, *, trimmed_mean=None,
                             trimmed_std=None, trimmed_count=None, trim_fraction: float | None = None,
-                            material_name: str | None = None) -> dict[str, Path]:
+                            material_name: str | None = None, mean_angles_deg=None
+                            ) -> dict[str, Path]:
         """Write ``materials/<slug>/brdf.npz`` and ``brdf.exr``.
 
         Parameters
@@ -266,6 +271,11 @@ class ResultsWriter:
             ``trim_fraction`` (the fraction of samples discarded, e.g. 0.1).
         material_name : str, optional
             Stored as an EXR attribute.
+        mean_angles_deg : mapping, optional
+            ``theta_i_mean_deg``, ``theta_o_mean_deg``, ``phi_o_mean_deg`` (I, T, P): the mean
+            local angles of each cell's samples (phi a circular mean), stored in the npz only
+            (NaN where ``count == 0``); fitting evaluates a model there instead of at the cell
+            centre.
 
         Returns
         -------
@@ -297,6 +307,13 @@ class ResultsWriter:
                 data[name] = values
         if arrays["trimmed_count"] is not None:
             data["trimmed_count"] = arrays["trimmed_count"].astype(np.int64)
+        for name in MEAN_ANGLE_KEYS:
+            if mean_angles_deg is not None and mean_angles_deg.get(name) is not None:
+                values = np.asarray(mean_angles_deg[name], dtype=np.float32).copy()
+                if values.shape != count.shape:
+                    raise ValueError(f"{name} must have the shape of count {count.shape}")
+                values[empty] = np.nan
+                data[name] = values
         if trim_fraction is not None:
             data["trim_fraction"] = np.float64(trim_fraction)
         data["layout_version"] = np.int64(LAYOUT_VERSION)

@@ -1,10 +1,14 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""kNN PCA normals: analytic planes and a sphere, invariances, and real classified LiDAR."""
+"""kNN PCA normals: analytic planes and a sphere, invariances, real classified LiDAR, and the
+exactness of the voxel-grid k-NN search against scipy's k-d tree."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from spectral_brdf.core.errors import InputError
 from spectral_brdf.core.io.pointcloud import read_point_cloud
@@ -12,6 +16,7 @@ from spectral_brdf.core.normals import (
     build_neighbour_index,
     estimate_normals,
     morton_order,
+    nearest_neighbours,
     smallest_eigenvector_sym3,
 )
 
@@ -273,3 +278,153 @@ def test_autzen_laz_runs_on_map_coordinates(shared_data):
     assert np.median(tilt[cls == 2]) < 3
     assert (tilt[cls == 2] < 10).mean() > 0.85
     assert np.percentile(tilt[cls == 1], 90) > 3 * np.percentile(tilt[cls == 2], 90)
+
+
+# --- the grid k-NN search is exact: the same neighbours as scipy's k-d tree ----------------
+
+
+def kd_reference(pts, query, k):
+    """The k nearest by scipy's cKDTree: sets (ascending rows), k-th distance, and where the
+    k-th and (k+1)-th distances tie (then either point is a correct k-th neighbour)."""
+    dist, idx = cKDTree(pts).query(query, k=k + 1)
+    tie = dist[:, k] - dist[:, k - 1] <= 1e-9 * dist[:, k]
+    return np.sort(idx[:, :k], axis=1), dist[:, k - 1], tie
+
+
+def reference_normals(pts, query, k):
+    """PCA normals of the cKDTree neighbourhoods by LAPACK (numpy.linalg.eigh), oriented up."""
+    _, idx = cKDTree(pts).query(query, k=k)
+    nb = pts[idx] - query[:, None, :]
+    centred = nb - nb.mean(axis=1, keepdims=True)
+    _, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred) / k)
+    n = vec[:, :, 0]
+    return n * np.where(n[:, 2:3] < 0, -1.0, 1.0)
+
+
+def folded_angle_deg(a, b):
+    """Angle between normals up to sign (a horizontal normal's orientation is arbitrary)."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.abs(np.sum(a * b, axis=1))))
+
+
+def kth_distance(pts, query, sets):
+    return np.linalg.norm(pts[sets] - query[:, None, :], axis=2).max(axis=1)
+
+
+class CountingTree:
+    """Delegates to a cKDTree and counts the queries sent to it (the grid's fallback)."""
+
+    def __init__(self, tree):
+        self.tree, self.queries = tree, 0
+
+    def query(self, x, *args, **kwargs):
+        self.queries += len(x)
+        return self.tree.query(x, *args, **kwargs)
+
+
+def counting_index(pts, **kwargs):
+    index = build_neighbour_index(pts, **kwargs)
+    counter = CountingTree(index.tree)
+    return dataclasses.replace(index, tree=counter), counter
+
+
+def clouds(rng):
+    """A random 3-D box, a 2.5-D terrain at map coordinates, and a sphere."""
+    box = rng.uniform(0, 10, (20000, 3))
+    ground = terrain(rng, 40000) + [6e5, 4.5e6, 1200.0]
+    d = rng.normal(size=(20000, 3))
+    sphere = 5.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    return {"box": box, "terrain": ground, "sphere": sphere}
+
+
+@pytest.mark.parametrize("name", ["box", "terrain", "sphere"])
+def test_neighbour_sets_equal_the_kd_trees(name):
+    pts = clouds(np.random.default_rng(20))[name]
+    index, counter = counting_index(pts)
+    ours = nearest_neighbours(index, k=30)
+    ref, _, tie = kd_reference(pts, pts, 30)
+    assert not tie.any()  # random float coordinates: no ties
+    np.testing.assert_array_equal(ours, ref)
+    # Most queries are settled by the grid; the rest (k-th neighbour beyond the block, near
+    # ties) by the tree, and those are exact too.
+    assert 0 < counter.queries < 0.25 * len(pts)
+    # Positions off the cloud (half of them far outside it) and another k.
+    q = np.concatenate([pts[:500] + 0.05, pts.mean(axis=0) + np.random.default_rng(21).normal(0, 50, (500, 3))])
+    np.testing.assert_array_equal(nearest_neighbours(index, q, k=12), kd_reference(pts, q, 12)[0])
+
+
+def test_isolated_points_far_queries_and_a_crowded_voxel_are_exact():
+    rng = np.random.default_rng(22)
+    plane = np.column_stack([rng.uniform(0, 20, (30000, 2)), rng.normal(0, 0.01, 30000)])
+    isolated = rng.uniform(-500, 500, (40, 3))  # far from everything and from each other
+    clump = np.full((9000, 3), [5.0, 5.0, 0.0]) + rng.normal(0, 1e-4, (9000, 3))  # > 8192 in a voxel
+    pts = np.concatenate([plane, isolated, clump])
+    index, counter = counting_index(pts)
+    q = np.concatenate([pts, rng.uniform(-2000, 2000, (300, 3))])
+    ours = nearest_neighbours(index, q, k=30)
+    ref, dk, tie = kd_reference(pts, q, 30)
+    assert tie.sum() == 0
+    np.testing.assert_array_equal(ours, ref)
+    assert counter.queries >= 9000 + 40 + 300 - 100  # the clump, the isolated, the far queries
+    n = estimate_normals(index, q, k=30)
+    assert folded_angle_deg(n, reference_normals(pts, q, 30)).max() < 1e-5  # measured 7.8e-6
+
+
+def test_duplicated_points_give_the_reference_normals():
+    rng = np.random.default_rng(23)
+    base = terrain(rng, 8000)
+    pts = np.repeat(base, 3, axis=0)  # every point three times: ties among the copies
+    for k in (30, 31):
+        ours = nearest_neighbours(pts, k=k)
+        ref, dk, tie = kd_reference(pts, pts, k)
+        # k = 30 takes whole triples (no tie); k = 31 one copy of a triple at the k-th place.
+        assert tie.all() == (k == 31) and tie.any() == (k == 31)
+        # Whichever copies are taken, they are the k nearest: the same k-th distance ...
+        np.testing.assert_allclose(kth_distance(pts, pts, ours), dk, rtol=1e-12, atol=0)
+        np.testing.assert_array_equal(ours[~tie], ref[~tie])
+        # ... and the same coordinates, so the same normals.
+        n = estimate_normals(pts, k=k)
+        assert folded_angle_deg(n, reference_normals(pts, pts, k)).max() < 1e-5
+
+
+def test_near_ties_below_float32_resolution_are_decided_exactly():
+    rng = np.random.default_rng(24)
+    d = rng.normal(size=(200, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    # Distances 1 + i * 1e-10 from the query: far closer together than float32 can tell.
+    shell = d * (1.0 + 1e-10 * rng.permutation(200))[:, None]
+    pts = np.concatenate([shell, rng.uniform(-20, 20, (20000, 3)) * [1, 1, 0.2] + [0, 0, 30]])
+    q = np.zeros((1, 3))
+    np.testing.assert_array_equal(nearest_neighbours(pts, q, k=30), kd_reference(pts, q, 30)[0])
+
+
+@pytest.mark.parametrize("path", [AUTZEN_LAZ, CLASSIFIED_LAS])
+def test_real_lidar_neighbours_and_normals_equal_the_kd_trees(shared_data, path):
+    xyz, _ = read_las_xyz_class(shared_data / path)
+    ours = nearest_neighbours(xyz, k=30)
+    ref, dk, tie = kd_reference(xyz, xyz, 30)
+    # Coordinates on a 0.01 grid make some k-th distances tie exactly (measured: Autzen 7 of
+    # 110,000, the LAS 1.4 tile 25 of 25,408).
+    assert tie.mean() < 5e-3
+    np.testing.assert_array_equal(ours[~tie], ref[~tie])
+    np.testing.assert_allclose(kth_distance(xyz, xyz, ours), dk, rtol=1e-12, atol=0)
+    # Measured: at most 2.7e-6 deg, the float32 rounding of the output.
+    n = estimate_normals(xyz, k=30)
+    assert folded_angle_deg(n[~tie], reference_normals(xyz, xyz, 30)[~tie]).max() < 1e-5
+
+
+def test_any_k_unsorted_index_and_threads_give_the_same_neighbours():
+    rng = np.random.default_rng(25)
+    pts = terrain(rng, 30000)
+    index = build_neighbour_index(pts, k=30)
+    for k in (5, 64):
+        np.testing.assert_array_equal(nearest_neighbours(index, k=k), kd_reference(pts, pts, k)[0])
+    unsorted = build_neighbour_index(pts, morton_sort=False)
+    q = pts[rng.choice(len(pts), 2000, replace=False)]
+    np.testing.assert_array_equal(nearest_neighbours(unsorted, q, k=30), kd_reference(pts, q, 30)[0])
+    np.testing.assert_array_equal(estimate_normals(index, q, workers=1), estimate_normals(index, q, workers=2))
+    # The search with the grid switched off (k-d tree only) finds the same neighbourhoods.
+    tree_only = dataclasses.replace(index, grid=None)
+    assert folded_angle_deg(estimate_normals(tree_only, q), estimate_normals(index, q)).max() < 1e-5
+    rows = nearest_neighbours(index, np.array([[np.nan, 0, 0], [1.0, 2.0, 0.0]]), k=3)
+    assert (rows[0] == -1).all() and (rows[1] >= 0).all()

@@ -163,6 +163,8 @@ def test_results_layout_matches_docs(tiny_run):
     assert on_disk["bands"]["count"] == 200
     assert on_disk["flights"][0]["sun_elevation_deg"] == pytest.approx(54.62)
     assert [m["name"] for m in on_disk["materials"]] == list(MATERIALS)
+    assert [m["samples_used"] for m in on_disk["materials"]] == \
+        [m["samples_used"] for m in summary["materials"]]
     for m in on_disk["materials"]:
         for key in ("id", "slug", "samples_segmented", "samples_used", "discarded",
                     "coverage_pct", "normal_coverage_pct", "forecast_coverage_pct",
@@ -201,8 +203,8 @@ def test_brdf_files_read_back(tiny_run):
 
 
 def test_label_rasters_are_the_segmentation(tiny, tiny_run):
-    out, summary = tiny_run["out"], tiny_run["summary"]
-    for s in summary["swaths"]:
+    out = tiny_run["out"]
+    for s in tiny_run["summary"]["swaths"]:
         labels = open_cube(out / "labels" / f"{s['name']}_labels.hdr").read_all()[..., 0]
         assert labels.shape == (200, 640)
         counts = np.bincount(labels.astype(np.int64).ravel(), minlength=9)[1:]

@@ -188,10 +188,11 @@ def test_shadow_margin_is_a_disc_dilation():
 def test_height_step_raster_marks_one_cell_around_walls():
     grid, _ = _box_dsm()
     step = height_step_raster(grid, 0.5)
-    wall = np.zeros_like(step)
     roof = grid > 0
     from scipy import ndimage
-    wall = ndimage.binary_dilation(roof, np.ones((3, 3))) & ~ndimage.binary_erosion(roof, np.ones((3, 3)), border_value=1)
+    ring = np.ones((3, 3))
+    wall = ndimage.binary_dilation(roof, ring) & ~ndimage.binary_erosion(roof, ring,
+                                                                          border_value=1)
     np.testing.assert_array_equal(step, wall)
     assert not height_step_raster(grid, 5.0).any()
 

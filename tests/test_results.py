@@ -62,6 +62,28 @@ def test_npz_and_exr_hold_the_same_grid(tmp_path: Path):
     assert read_material_brdf(out / "materials" / "red-roof-tile")["count"].sum() == count.sum()
 
 
+def test_npz_keeps_the_mean_sample_angles(tmp_path: Path):
+    count, mean, std = grid(1)
+    rng = np.random.default_rng(3)
+    angles = {"theta_i_mean_deg": rng.uniform(0, 80, count.shape),
+              "theta_o_mean_deg": rng.uniform(0, 90, count.shape),
+              "phi_o_mean_deg": rng.uniform(0, 360, count.shape)}
+    out = tmp_path / "res"
+    with ResultsWriter(out) as w:
+        paths = w.write_material_brdf("granite", WL, TI, TO, PO, count, mean, std,
+                                      mean_angles_deg=angles)
+        w.write_summary({"materials": []})
+    a = read_material_brdf(out / paths["npz"])
+    empty = count == 0
+    for key, values in angles.items():
+        assert a[key].dtype == np.float32 and np.isnan(a[key][empty]).all()
+        np.testing.assert_allclose(a[key][~empty], values[~empty], rtol=1e-6)
+    with pytest.raises(ValueError, match="shape of count"):
+        with ResultsWriter(tmp_path / "bad") as w:
+            w.write_material_brdf("granite", WL, TI, TO, PO, count, mean, std,
+                                  mean_angles_deg={"theta_i_mean_deg": np.zeros(3)})
+
+
 def test_exr_follows_the_spectral_openexr_layout(tmp_path: Path):
     """Read the EXR with the OpenEXR package itself and parse its channel names with
     colour-science's implementation of Fichet et al. (2021)."""

@@ -78,11 +78,13 @@ _WEIGHTS = ("sem", "count", "uniform")
 
 # Shape parameters of each model: (name, lower bound, upper bound, coarse grid for the search).
 # Bounds keep the models valid (roughness > 0, |theta_hg| < 1) and physically sensible
-# (a dielectric's f0 <= 0.25 is an IOR up to 3; RPV's hotspot factor stays >= 0).
+# (a dielectric's f0 <= 0.08 is an IOR up to 1.8 — water, glass, plastics, ceramics and common
+# minerals lie below — and is also the top of Principled BSDF's Specular IOR Level range for
+# IOR 1.5, so every fit renders as fitted; RPV's hotspot factor stays >= 0).
 _SHAPE_PARAMS: dict[str, tuple[tuple[str, float, float, tuple[float, ...]], ...]] = {
     "diffuse_ggx": (
         ("roughness", 0.05, 1.0, (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)),
-        ("specular_f0", 0.0, 0.25, (0.02, 0.04, 0.08, 0.16)),
+        ("specular_f0", 0.0, 0.08, (0.02, 0.04, 0.06, 0.08)),
         ("metallic", 0.0, 1.0, (0.0, 0.5, 1.0)),
     ),
     "rpv": (

@@ -13,7 +13,7 @@ cubic voxels, kept as a hash (sorted keys of the occupied voxels): drone and LiD
 of voxels is one contiguous slice. Queries are taken voxel by voxel: the candidates of a voxel's
 queries are the points of the 3 x 3 x 3 voxels around it (9 slices), their squared distances come
 out of one float32 BLAS product per voxel, and one sort per query finds the k nearest (each
-distance's low mantissa bits replaced by its column, so the sort returns positions as well).
+distance's low mantissa bits replaced by its position in the row, so the sort returns both).
 These are the k nearest points whenever the k-th candidate distance is shorter than the distance
 from the query to the faces of the block, checked per query with a bound on the float32 rounding
 that also sends every near tie to the tree. The queries left (~5-12 %: sparse vegetation,
@@ -35,6 +35,7 @@ taken relative to a local origin in float64, so map coordinates of ~6e5 / 4.5e6 
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -63,6 +64,7 @@ _CELL_PERCENTILE = 85.0
 _CHUNK_QUERIES = 2048  # queries per grid batch
 _BATCH_ELEMENTS = 1 << 19  # cap on queries x candidates per batch (memory ~ 4 bytes x 3 x this)
 _MAX_CANDIDATES = 8192  # a block with more candidates (a dense clump) goes to the k-d tree
+_SOLVE_ROWS = 16384  # queries per call of the eigen-solver
 _FAR = 1e18  # the sentinel point's coordinates: far from anything, finite when squared in float32
 _F32_ROUNDING = 2.0**-22  # 4 x float32's unit round-off, the margin of every float32 decision
 
@@ -342,7 +344,9 @@ def smallest_eigenvector_sym3(a00, a01, a02, a11, a12, a22):
     lam : (M, 3) float64 eigenvalues, ascending.
     """
     a = [np.asarray(v, dtype=np.float64) for v in (a00, a01, a02, a11, a12, a22)]
-    scale = np.max(np.abs(np.stack(a)), axis=0)
+    scale = np.abs(a[0])
+    for v in a[1:]:
+        scale = np.maximum(scale, np.abs(v))
     zero = scale == 0.0
     inv = 1.0 / np.where(zero, 1.0, scale)
     b00, b01, b02, b11, b12, b22 = (v * inv for v in a)
@@ -551,9 +555,10 @@ def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, 
     d2 = np.matmul(q5.reshape(n_groups, m_max, 5), c5)
     np.maximum(d2, 0.0, out=d2)  # rounding can take a tiny distance below zero
 
-    # One sort finds the k nearest and their columns: the low mantissa bits of each distance
-    # are replaced by its column (non-negative floats order like their bit patterns), so a row
-    # sorts by (truncated distance, column). The truncation enters the bounds below.
+    # One sort finds the k nearest and where they are: the low mantissa bits of each distance
+    # are replaced by its position in the row (non-negative floats order like their bit
+    # patterns), so a row sorts by (truncated distance, position). The truncation enters the
+    # bounds below.
     nbits = np.frexp(np.maximum(count_g - 1, 1).astype(np.float64))[1].astype(np.int32)
     low_g = (np.int32(1) << nbits) - 1
     packed = d2.view(np.int32)
@@ -583,7 +588,7 @@ def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, 
     sure = (count >= k) & ~crowded[inv] & inside & (after_lo - err(after_lo) > kth_up)
     done = np.flatnonzero(sure)
 
-    # Neighbours in ascending grid row (= column) order, the fixed order of every sum over them.
+    # Neighbours in ascending grid row (= row position) order, the fixed order of every sum.
     cols = np.sort(packed[row[done], :k] & low[done, None], axis=1)
     nb = np.take(cand.ravel(), (inv[done] * width)[:, None] + cols)
     rel = None
@@ -721,20 +726,23 @@ def _relative(coords: np.ndarray, nb: np.ndarray, q: np.ndarray) -> np.ndarray:
     return rel
 
 
-def _pca(rel: np.ndarray, k: int):
-    """Normals (oriented up) and surface variation from the covariance of neighbourhoods
-    ``rel`` (3, n, k) (:func:`_relative`)."""
+def _covariance(rel: np.ndarray, k: int):
+    """The six covariance entries (xx, xy, xz, yy, yz, zz) of neighbourhoods ``rel`` (3, n, k)
+    (:func:`_relative`): mean of products minus product of means."""
     inv_k = 1.0 / k
-    means = rel @ np.full(k, inv_k)  # a BLAS product: numpy's sums along a short axis are slow
+    # einsum, not numpy's sum along a short axis (slow), nor a BLAS matrix-vector product
+    # (OpenBLAS runs one that size on its own spinning threads).
+    means = np.einsum("anj->an", rel) * inv_k
+    return [np.einsum("ij,ij->i", rel[i], rel[j]) * inv_k - means[i] * means[j]
+            for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
 
-    def cov(i, j):
-        return np.einsum("ij,ij->i", rel[i], rel[j]) * inv_k - means[i] * means[j]
 
-    vec, lam = smallest_eigenvector_sym3(cov(0, 0), cov(0, 1), cov(0, 2), cov(1, 1), cov(1, 2),
-                                         cov(2, 2))
+def _normals_from_covariance(cov):
+    """Normals (oriented up) and surface variation from the six covariance entries."""
+    vec, lam = smallest_eigenvector_sym3(*cov)
     vec[vec[:, 2] < 0] *= -1.0
     lam = np.maximum(lam, 0.0)
-    total = lam.sum(axis=1)
+    total = lam[:, 0] + lam[:, 1] + lam[:, 2]
     with np.errstate(invalid="ignore", divide="ignore"):
         variation = np.where(total > 0, lam[:, 0] / total, np.nan)
     return vec, variation
@@ -818,7 +826,7 @@ def nearest_neighbours(
     index, k, q_local, caller, finite, n_threads, chunk, groups = _prepare(
         points, query, k, morton_sort, workers, chunk_size)
     dest, m_out = _destinations(q_local.shape[0], caller, finite)
-    out = np.empty((m_out, k), dtype=np.intp) if finite is None else np.full((m_out, k), -1)
+    out = np.full((m_out, k), -1, dtype=np.intp)
     grid = index.grid
     # Rows handed out -> points_local rows -> the caller's rows.
     to_cloud = grid.rows if grid is not None else None
@@ -856,14 +864,13 @@ def estimate_normals(
     k : int
         Neighbours per query (clamped to the cloud size), at least 3.
     chunk_size : int
-        At most this many queries are processed at once per thread (and never more than
-        2048 by the grid search); memory stays near ``threads * 2048 * 200 * 16`` bytes.
-        Results do not depend on it.
+        At most this many queries per batch (and never more than 2048); a batch's arrays stay
+        near ``2**19 * 12`` bytes per thread. Results do not depend on it.
     workers : int
         Threads working on batches in parallel (-1: all cores).
     morton_sort : bool
-        Sort the cloud by grid column for contiguous gathers (results unchanged, returned in
-        the caller's order). A prebuilt index keeps the cloud order it was built with.
+        Sort the cloud by voxel for nearby gathers (results unchanged, returned in the
+        caller's order). A prebuilt index keeps the cloud order it was built with.
     return_quality : bool
         Also return the surface variation.
 
@@ -882,11 +889,31 @@ def estimate_normals(
     normals = fill((m_out, 3), dtype=np.float32)
     variation = fill(m_out, dtype=np.float32)
 
-    def handle(rows, nb, rel):
-        vec, var = _pca(rel, k)
-        at = rows if dest is None else dest[rows]
+    # Covariances per batch; eigenvectors in blocks of _SOLVE_ROWS queries (the closed-form
+    # solver is some sixty numpy operations, cheaper on long arrays), one buffer per thread.
+    buffers, mine, lock = [], threading.local(), threading.Lock()
+
+    def solve(parts):
+        at = np.concatenate([rows for rows, _ in parts])
+        vec, var = _normals_from_covariance(
+            [np.concatenate([cov[i] for _, cov in parts]) for i in range(6)])
         normals[at] = vec
         variation[at] = var
+        parts.clear()
+
+    def handle(rows, nb, rel):
+        if not hasattr(mine, "parts"):
+            mine.parts, mine.rows = [], 0
+            with lock:
+                buffers.append(mine.parts)
+        mine.parts.append((rows if dest is None else dest[rows], _covariance(rel, k)))
+        mine.rows += rows.shape[0]
+        if mine.rows >= _SOLVE_ROWS:
+            solve(mine.parts)
+            mine.rows = 0
 
     _search(index, q_local, k, n_threads, chunk, handle, groups, want_rel=True)
+    for parts in buffers:
+        if parts:
+            solve(parts)
     return (normals, variation) if return_quality else normals

@@ -634,6 +634,9 @@ class _MaterialState:
     untrue_acc: binning.BrdfAccumulator | None = None  # measured BRDF of samples with no truth
     normal_err_planar: AngleHistogram | None = None
     normal_err_all: AngleHistogram | None = None
+    # Per cell: mean theta_i, theta_o, cos phi_o, sin phi_o of the used samples (brdf.npz's
+    # mean-angle keys: fitting evaluates models there, not at the cell centre).
+    angle_acc: binning.BrdfAccumulator | None = None
 
     @property
     def used(self) -> int:
@@ -1127,6 +1130,7 @@ def _new_states(survey, grid, n_bands, scratch, with_truth, plan) -> list[_Mater
             # 8192 buffered spectra per material (6.6 MB at 200 bands) before a chunk file
             store=binning.SampleStore(scratch / m.slug, n_bands, chunk_rows=8192),
             normal_counts=np.zeros(grid.shape, dtype=np.int64),
+            angle_acc=binning.BrdfAccumulator(grid, 4),
             forecast=ForecastReducer(grid, plan),
             truth_acc=binning.BrdfAccumulator(grid, n_bands) if with_truth else None,
             normal_err_planar=AngleHistogram() if with_truth else None,
@@ -1250,6 +1254,9 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
         st.refined += int(np.count_nonzero(refined[sel]))
         f_sel = f[sel]
         st.acc.add(cell[sel], f_sel)
+        phi_rad = np.radians(po[sel])
+        st.angle_acc.add(cell[sel], np.column_stack([ti[sel], to[sel], np.cos(phi_rad),
+                                                     np.sin(phi_rad)]))
         st.store.append(cell[sel], f_sel)
         st.normal_counts += statistics.normal_counts(ti[sel], n[sel], ctx.grid)
         st.forecast.add(n[sel].astype(np.float32), w_o[sel].astype(np.float32))
@@ -1298,6 +1305,12 @@ def _paired_mean(st: _MaterialState) -> np.ndarray:
         return np.where(count[..., None] > 0, total / count[..., None], np.nan)
 
 
+def _mean_angles_deg(angle_acc: binning.BrdfAccumulator) -> dict:
+    m = angle_acc.mean()
+    return {"theta_i_mean_deg": m[..., 0], "theta_o_mean_deg": m[..., 1],
+            "phi_o_mean_deg": np.degrees(np.arctan2(m[..., 3], m[..., 2])) % 360.0}
+
+
 def _finish_material(st: _MaterialState, survey, grid, wl, writer, opt, plan, truth) -> dict:
     brdf = survey.brdf
     st.store.flush()
@@ -1310,7 +1323,8 @@ def _finish_material(st: _MaterialState, survey, grid, wl, writer, opt, plan, tr
     writer.write_material_brdf(
         st.slug, wl, grid.theta_i_edges_deg, grid.theta_o_edges_deg, grid.phi_o_edges_deg,
         count, mean, std, trimmed_mean=t_mean, trimmed_std=t_std, trimmed_count=t_count,
-        trim_fraction=opt.trim_fraction, material_name=st.name)
+        trim_fraction=opt.trim_fraction, material_name=st.name,
+        mean_angles_deg=_mean_angles_deg(st.angle_acc))
     writer.write_material_figures(st.slug, count, mean, wl, grid.theta_i_edges_deg,
                                   report_band_nm=brdf.report_band_nm, material_name=st.name)
     samples = {"segmented": st.segmented, "used": st.used, "discarded": dict(st.discarded)}

@@ -179,9 +179,9 @@ def test_f0_prior_settles_a_table_that_cannot():
             fit = fit_material(noisy, "diffuse_ggx", f0_prior=prior)
             f0_off[key].append(abs(fit.model.specular_f0 - 0.04))
             albedo_err[key].append(float(np.max(np.abs(fit.model.albedo / ALBEDO - 1))))
-    # Measured: f0 within 0.003 with the prior; without it f0 reaches 0.25 (the bound) and
-    # the albedo is off by up to 53 % (prior: 8 %).
-    assert max(f0_off["prior"]) < 0.005 and max(f0_off["none"]) > 0.05
+    # Measured: f0 within 0.003 with the prior; without it f0 runs to its 0.08 bound (off by
+    # 0.04) and the albedo is off by much more than with the prior.
+    assert max(f0_off["prior"]) < 0.005 and max(f0_off["none"]) > 0.035
     assert np.mean(albedo_err["prior"]) < 0.5 * np.mean(albedo_err["none"])
 
 

@@ -595,15 +595,9 @@ def test_roof_render_shows_the_built_colours(roof_render):
         np.testing.assert_allclose(r["rendered"], r["built"], rtol=0.01, err_msg=name)
 
 
-METAL_FIT_BIAS = ("core.fitting evaluates each cell at its centre; the metal roof's 12 usable "
-                  "cells span 20 deg of theta_i and its specular lobe is narrow, so the fit "
-                  "(median error 14 %) has a 23 % too bright albedo (Delta E 3.45). With per-cell "
-                  "mean sample angles in brdf.npz (which core.fitting reads) it is 0.27")
-
-
-@pytest.mark.parametrize("name", [
-    "red roof tile", "ceramic tile",
-    pytest.param("metal roof", marks=pytest.mark.xfail(strict=True, reason=METAL_FIT_BIAS))])
+# The metal roof passes since brdf.npz carries each cell's mean sample angles (core.fitting
+# evaluates models there): fitted at cell centres its albedo came out 23 % too bright (3.45).
+@pytest.mark.parametrize("name", ["red roof tile", "ceramic tile", "metal roof"])
 def test_roof_colour_matches_the_truth(roof_render, name):
     """Delta E 2000 <= 3 against the colour of the truth BRDF's hemispherical albedo (its
     colour under diffuse light), and against the truth's albedo parameter where that parameter

@@ -61,8 +61,10 @@ _MORTON_BITS = 21  # 3 x 21 bits fit one uint64 code
 # cloud: 88-96 % of the queries are then settled by their 3 x 3 x 3 block. Larger voxels settle
 # more but sort more candidates per query; 85 was fastest on both benchmark clouds (75-90 tried).
 _CELL_PERCENTILE = 85.0
-_CHUNK_QUERIES = 2048  # queries per grid batch
-_BATCH_ELEMENTS = 1 << 19  # cap on queries x candidates per batch (memory ~ 4 bytes x 3 x this)
+# Queries per grid batch, and a cap on queries x candidates per batch (memory ~ 12 bytes x the
+# cap per thread): smaller batches spend more time in Python, holding the GIL.
+_CHUNK_QUERIES = 4096
+_BATCH_ELEMENTS = 1 << 20
 _MAX_CANDIDATES = 8192  # a block with more candidates (a dense clump) goes to the k-d tree
 _SOLVE_ROWS = 16384  # queries per call of the eigen-solver
 _FAR = 1e18  # the sentinel point's coordinates: far from anything, finite when squared in float32
@@ -597,13 +599,14 @@ def _grid_batch(grid: VoxelGrid, q, g_ijk, start, stop, crowded, sizes, w: int, 
     return done, nb, rel, np.flatnonzero(~sure)
 
 
-def _plan(grid: VoxelGrid, groups, w: int, chunk: int):
+def _plan(grid: VoxelGrid, groups, w: int, chunk: int, run_all=None):
     """Batches of queries given as ``groups`` (:func:`_query_groups`) for width-``w`` blocks.
 
     Runs of queries in one voxel are ordered by the (geometric) size class of their block's
     candidate count, then by their length, then by voxel, so that a batch's padded arrays waste
     little; a batch holds whole runs (longer ones are split), at most ``chunk`` queries and at
-    most ``_BATCH_ELEMENTS`` query-candidate pairs.
+    most ``_BATCH_ELEMENTS`` query-candidate pairs. ``run_all(fn, jobs)``: runs the block
+    look-ups on the thread pool.
     """
     rows, g_ijk, first, sizes = groups
     if np.any(sizes > chunk):  # split long runs into runs of at most ``chunk`` queries
@@ -612,7 +615,15 @@ def _plan(grid: VoxelGrid, groups, w: int, chunk: int):
         first = np.repeat(first, parts) + part * chunk
         sizes = np.minimum(np.repeat(sizes, parts) - part * chunk, chunk)
         g_ijk = np.repeat(g_ijk, parts, axis=1)
-    start, stop = _block_ranges(grid, g_ijk, w)
+    n_groups = sizes.shape[0]
+    if run_all is None or n_groups < 4 * _CHUNK_QUERIES:
+        start, stop = _block_ranges(grid, g_ijk, w)
+    else:
+        cuts = np.linspace(0, n_groups, 9).astype(int)
+        parts = run_all(lambda part: _block_ranges(grid, g_ijk[:, part[0] : part[1]], w),
+                        list(zip(cuts[:-1], cuts[1:])))
+        start = np.concatenate([a for a, _ in parts])
+        stop = np.concatenate([b for _, b in parts])
     count = (stop - start).sum(axis=1)
     crowded = count > _MAX_CANDIDATES  # these go to the k-d tree; no candidates kept
     if crowded.any():
@@ -629,7 +640,6 @@ def _plan(grid: VoxelGrid, groups, w: int, chunk: int):
     ends = np.cumsum(sizes)
     batches = []
     g0 = 0
-    n_groups = sizes.shape[0]
     while g0 < n_groups:
         # Whole runs while the queries fit ``chunk`` and the padded arrays _BATCH_ELEMENTS.
         base = ends[g0] - sizes[g0]
@@ -661,6 +671,16 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
             return list(pool.map(fn, jobs))
         return [fn(job) for job in jobs]
 
+    # An index made for one call has no tree: build it alongside the grid search (the build
+    # releases the GIL), as a few queries nearly always need it.
+    tree, builder = index.tree, None
+    if tree is None and m:
+        def build_tree():
+            return cKDTree(index.points_local, leafsize=32, balanced_tree=False,
+                           compact_nodes=False)
+        if n_threads > 1:
+            builder = ThreadPoolExecutor(1)
+            tree = builder.submit(build_tree)
     try:
         rest = np.arange(m)
         if grid is not None and m:
@@ -680,12 +700,12 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
                 return rows[left]
 
             rest = np.concatenate([np.zeros(0, np.intp)]
-                                  + run_all(grid_job, _plan(grid, groups, w, chunk)))
+                                  + run_all(grid_job, _plan(grid, groups, w, chunk, run_all)))
         if rest.size:
-            tree = index.tree
-            if tree is None:  # an index made for one call: the tree only when needed
-                tree = cKDTree(index.points_local, leafsize=32, balanced_tree=False,
-                               compact_nodes=False)
+            if builder is not None:
+                tree = tree.result()
+            elif tree is None:
+                tree = build_tree()
             rest.sort()  # queries near each other query the tree one after the other
             coords = _coordinates(index)
             rank = None  # the grid row of each tree (points_local) row, if they differ
@@ -705,6 +725,8 @@ def _search(index: NeighbourIndex, q: np.ndarray, k: int, n_threads: int, chunk:
     finally:
         if pool is not None:
             pool.shutdown()
+        if builder is not None:
+            builder.shutdown()  # waits for a build no query needed
 
 
 def _coordinates(index: NeighbourIndex) -> np.ndarray:

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
+from . import mesh_data
+
 GROUP_PREFIX = "Spectral BRDF - "
 SUN_GROUP = "Spectral BRDF Sun"
 ATLAS_IMAGE_PREFIX = "Spectral BRDF Atlas - "
@@ -283,25 +285,11 @@ def atlas_image(slug: str, path, pack: bool = False) -> bpy.types.Image:
     Non-Color (the values are BRDFs, used as they are), channel-packed alpha (Blender never
     premultiplies the RGB of an empty cell by its alpha 0), full float precision.
     """
-    name = ATLAS_IMAGE_PREFIX + slug
-    img = bpy.data.images.get(name)
-    if img is not None and img.source != "FILE":
-        img.name = name + " (not Spectral BRDF)"
-        img = None
-    if img is None:
-        img = bpy.data.images.load(str(path), check_existing=False)
-        img.name = name
-    else:
-        if img.packed_file is not None:
-            img.unpack(method="REMOVE")
-        img.filepath = str(path)
-        img.reload()
+    img = mesh_data.file_image(ATLAS_IMAGE_PREFIX + slug, path, pack=pack)
     img.colorspace_settings.name = "Non-Color"
     img.alpha_mode = "CHANNEL_PACKED"
     if hasattr(img, "use_half_precision"):
         img.use_half_precision = False
-    if pack:
-        img.pack()
     return img
 
 

@@ -304,7 +304,8 @@ def reference_normals(pts, query, k):
 def folded_angle_deg(a, b):
     """Angle between normals up to sign (a horizontal normal's orientation is arbitrary)."""
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.abs(np.sum(a * b, axis=1))))
+    cross = np.linalg.norm(np.cross(a, b), axis=1)
+    return np.degrees(np.arctan2(cross, np.abs(np.sum(a * b, axis=1))))
 
 
 def kth_distance(pts, query, sets):
@@ -349,7 +350,8 @@ def test_neighbour_sets_equal_the_kd_trees(name):
     # ties) by the tree, and those are exact too.
     assert 0 < counter.queries < 0.25 * len(pts)
     # Positions off the cloud (half of them far outside it) and another k.
-    q = np.concatenate([pts[:500] + 0.05, pts.mean(axis=0) + np.random.default_rng(21).normal(0, 50, (500, 3))])
+    far = pts.mean(axis=0) + np.random.default_rng(21).normal(0, 50, (500, 3))
+    q = np.concatenate([pts[:500] + 0.05, far])
     np.testing.assert_array_equal(nearest_neighbours(index, q, k=12), kd_reference(pts, q, 12)[0])
 
 
@@ -357,7 +359,8 @@ def test_isolated_points_far_queries_and_a_crowded_voxel_are_exact():
     rng = np.random.default_rng(22)
     plane = np.column_stack([rng.uniform(0, 20, (30000, 2)), rng.normal(0, 0.01, 30000)])
     isolated = rng.uniform(-500, 500, (40, 3))  # far from everything and from each other
-    clump = np.full((9000, 3), [5.0, 5.0, 0.0]) + rng.normal(0, 1e-4, (9000, 3))  # > 8192 in a voxel
+    # A clump of 9,000 points (> 8,192 candidates in one block: left to the tree).
+    clump = np.full((9000, 3), [5.0, 5.0, 0.0]) + rng.normal(0, 1e-4, (9000, 3))
     pts = np.concatenate([plane, isolated, clump])
     index, counter = counting_index(pts)
     q = np.concatenate([pts, rng.uniform(-2000, 2000, (300, 3))])
@@ -378,7 +381,7 @@ def test_duplicated_points_give_the_reference_normals():
         ours = nearest_neighbours(pts, k=k)
         ref, dk, tie = kd_reference(pts, pts, k)
         # k = 30 takes whole triples (no tie); k = 31 one copy of a triple at the k-th place.
-        assert tie.all() == (k == 31) and tie.any() == (k == 31)
+        assert tie.all() if k == 31 else not tie.any()
         # Whichever copies are taken, they are the k nearest: the same k-th distance ...
         np.testing.assert_allclose(kth_distance(pts, pts, ours), dk, rtol=1e-12, atol=0)
         np.testing.assert_array_equal(ours[~tie], ref[~tie])
@@ -421,8 +424,10 @@ def test_any_k_unsorted_index_and_threads_give_the_same_neighbours():
         np.testing.assert_array_equal(nearest_neighbours(index, k=k), kd_reference(pts, pts, k)[0])
     unsorted = build_neighbour_index(pts, morton_sort=False)
     q = pts[rng.choice(len(pts), 2000, replace=False)]
-    np.testing.assert_array_equal(nearest_neighbours(unsorted, q, k=30), kd_reference(pts, q, 30)[0])
-    np.testing.assert_array_equal(estimate_normals(index, q, workers=1), estimate_normals(index, q, workers=2))
+    np.testing.assert_array_equal(nearest_neighbours(unsorted, q, k=30),
+                                  kd_reference(pts, q, 30)[0])
+    np.testing.assert_array_equal(estimate_normals(index, q, workers=1),
+                                  estimate_normals(index, q, workers=2))
     # The search with the grid switched off (k-d tree only) finds the same neighbourhoods.
     tree_only = dataclasses.replace(index, grid=None)
     assert folded_angle_deg(estimate_normals(tree_only, q), estimate_normals(index, q)).max() < 1e-5

@@ -148,7 +148,8 @@ def report_accuracy(label, normals, truth, mask):
 
 
 def run_tree_only(pts):
-    """Our normals with every query searched in the k-d tree (the grid switched off)."""
+    """Our normals with every query searched in the k-d tree (the grid switched off): the
+    in-run baseline of the grid search (its index build includes the unused grid, ~0.1 s)."""
     index = dataclasses.replace(build_neighbour_index(pts, k=K), grid=None)
     return estimate_normals(index, k=K)
 
@@ -199,8 +200,9 @@ def bench_dataset(o3d, name, pts, repeats, truth=None, mask=None):
           f"CPU {t_tree[1] / t_ours[1]:5.2f}x")
     tree_n = outs["tree"]
     same = angle_folded_deg(ours.astype(np.float64), tree_n.astype(np.float64))
-    print(f"  grid vs k-d tree normals: {100 * np.mean((ours == tree_n).all(axis=1)):.4f} % "
-          f"bit-identical, max difference {same.max():.2e} deg")
+    differ = int(np.sum(~(ours == tree_n).all(axis=1)))
+    print(f"  grid vs k-d tree normals: {differ} of {n:,} not bit-identical (exact ties at the "
+          f"k-th distance, where either point is right), max difference {same.max():.2e} deg")
     if truth is not None:
         report_accuracy("ours", ours, truth, mask)
         report_accuracy("Open3D", o3d_n, truth, mask)

@@ -16,7 +16,7 @@ out of one float32 BLAS product per voxel, and one sort per query finds the k ne
 distance's low mantissa bits replaced by its position in the row, so the sort returns both).
 These are the k nearest points whenever the k-th candidate distance is shorter than the distance
 from the query to the faces of the block, checked per query with a bound on the float32 rounding
-that also sends every near tie to the tree. The queries left (~5-12 %: sparse vegetation,
+that also sends every near tie to the tree. The queries left (2-12 %: sparse vegetation,
 isolated points, far-away positions, dense clumps) are searched in scipy's ``cKDTree``.
 
 The covariance is summed over the neighbours in ascending cloud order, relative to the query, so
@@ -185,12 +185,13 @@ class NeighbourIndex:
     origin : (3,) float64, the local origin subtracted from every coordinate
     points_local : (N, 3) float64, the cloud relative to ``origin``, sorted by voxel
         (``morton_sort=True``) or in the caller's order
-    tree : scipy.spatial.cKDTree over ``points_local`` (for the queries the grid leaves over)
+    tree : scipy.spatial.cKDTree over ``points_local`` (for the queries the grid leaves over;
+        None only in the index a single ``estimate_normals(points)`` call makes for itself)
     grid_lo, grid_size : the cloud's bounding cube (local frame), for :func:`morton_order`
     order : (N,) intp or None, the caller's index of each sorted row (None: not sorted)
     columns : (3, N) float64, ``points_local`` transposed (contiguous x, y, z for gathers)
     path : the cloud's file, for error messages, or None
-    search_radius : dict, k -> estimated k-th neighbour distance
+    search_radius : dict, k -> the estimated 85th percentile of the k-th neighbour distance
     grid : :class:`VoxelGrid` or None (None: every query is searched in the k-d tree)
     """
 
@@ -210,27 +211,27 @@ class NeighbourIndex:
         return int(self.points_local.shape[0])
 
 
-def _knn_scale(local: np.ndarray, k: int) -> float:
+def _knn_scale(xyz: np.ndarray, origin: np.ndarray, k: int) -> float:
     """The ``_CELL_PERCENTILE`` percentile of the k-th neighbour distance, estimated cheaply.
 
     From a stride subsample of 1/s of the cloud: the distance to its ``k/s``-th nearest
     subsample point estimates the distance to the k-th nearest cloud point (the same expected
     count inside). Only the search's speed depends on this figure, never its result.
     """
-    n = local.shape[0]
+    n = xyz.shape[0]
     stride = max(1, min(n // 50000, max(1, k // 4)))
-    sub = local[::stride]
+    sub = xyz[::stride] - origin
     k_sub = int(min(sub.shape[0], max(1, round(k / stride))))
-    probe = local[:: max(1, n // 4000)]
+    probe = xyz[:: max(1, n // 4000)] - origin
     dist, _ = cKDTree(sub).query(probe, k=k_sub)
     dist = dist.reshape(probe.shape[0], -1)[:, -1]
     # Planar density: the radius holding k points grows as sqrt(k).
     return float(np.percentile(dist, _CELL_PERCENTILE) * np.sqrt(k / (k_sub * stride)))
 
 
-def _voxel_cell(local: np.ndarray, scale_m: float) -> float:
-    """A positive voxel size near ``scale_m`` that keeps the voxel keys in int64."""
-    extent = float(np.ptp(local, axis=0).max()) if local.shape[0] else 0.0
+def _voxel_cell(extent: float, scale_m: float) -> float:
+    """A positive voxel size near ``scale_m`` that keeps the voxel keys in int64, for a cloud
+    ``extent`` across."""
     cell = scale_m
     if not np.isfinite(cell) or cell <= 0.0:  # e.g. more than k copies of most points
         cell = extent / 1000.0 if extent > 0 else 1.0
@@ -238,13 +239,19 @@ def _voxel_cell(local: np.ndarray, scale_m: float) -> float:
     return max(cell, extent / 2.0**20, 1e-9 * max(extent, 1.0))
 
 
-def _build_grid(local: np.ndarray, scale_m: float, k: int):
-    """Sort the cloud into voxels. Returns ``(permutation, VoxelGrid fields but coords)``."""
-    cell = _voxel_cell(local, scale_m)
-    lo = local.min(axis=0)
+def _build_grid(xyz: np.ndarray, origin: np.ndarray, scale_m: float, k: int):
+    """Sort the cloud ``xyz`` (local frame ``xyz - origin``) into voxels. Returns
+    ``(permutation, VoxelGrid fields but coords and rows)``."""
+    # Local coordinates axis by axis (no full-size copy), with the arithmetic of _scaled on
+    # ``points_local``, so the cloud and the queries agree on every voxel; min(fl(x - o)) is
+    # fl(min(x) - o), rounding being monotonic.
+    lo = xyz.min(axis=0) - origin
+    extent = float((xyz.max(axis=0) - origin - lo).max())
+    cell = _voxel_cell(extent, scale_m)
     cells = []
-    for axis in range(3):  # the arithmetic of _scaled: the cloud and the queries agree on voxels
-        t = local[:, axis] - lo[axis]
+    for axis in range(3):
+        t = xyz[:, axis] - origin[axis]
+        t -= lo[axis]
         t *= 1.0 / cell
         cells.append(np.floor(t, out=t).astype(np.int64))
     nx, ny, nz = (int(c.max()) + 1 for c in cells)
@@ -253,6 +260,7 @@ def _build_grid(local: np.ndarray, scale_m: float, k: int):
     key += cells[1]
     key *= nz
     key += cells[2]
+    del cells
     n = key.shape[0]
     if nx * ny * nz < 2**62 // max(n, 1):
         # Points of a voxel in the caller's order (a stable sort) by a key made unique.
@@ -301,19 +309,20 @@ def _build_index(points, morton_sort: bool, k: int, leafsize: int = 16,
     hi = xyz.max(axis=0)
     # Local origin: the bounding-box centre, so local coordinates are as small as they can be.
     origin = np.floor((lo + hi) / 2.0)
-    local = xyz - origin
     grid_lo = lo - origin
     grid_size = float((hi - lo).max())
     k = int(min(max(k, 1), n))
-    scale = _knn_scale(local, k)
-    perm, spec = _build_grid(local, scale, k)
+    scale = _knn_scale(xyz, origin, k)
+    perm, spec = _build_grid(xyz, origin, scale, k)
     coords = np.empty((3, n + 1))
     coords[:, n] = _FAR
     if morton_sort:
-        local = np.take(local, perm, axis=0)
+        local = np.take(xyz, perm, axis=0)
+        local -= origin
         coords[:, :n] = local.T
         order, rows, columns = perm, None, coords[:, :n]
     else:
+        local = xyz - origin
         coords[:, :n] = local[perm].T
         order, rows, columns = None, perm, np.ascontiguousarray(local.T)
     grid = VoxelGrid(coords=coords, rows=rows, **spec)
@@ -886,8 +895,8 @@ def estimate_normals(
     k : int
         Neighbours per query (clamped to the cloud size), at least 3.
     chunk_size : int
-        At most this many queries per batch (and never more than 2048); a batch's arrays stay
-        near ``2**19 * 12`` bytes per thread. Results do not depend on it.
+        At most this many queries per batch (and never more than 4096); a batch's arrays stay
+        near ``2**20 * 12`` bytes per thread. Results do not depend on it.
     workers : int
         Threads working on batches in parallel (-1: all cores).
     morton_sort : bool

@@ -66,6 +66,7 @@ def rasterize_dsm(
     *,
     fill: str = "nearest",
     return_count: bool = False,
+    max_fill_distance_m: float | None = None,
 ):
     """Grid a point cloud into a north-up height raster.
 
@@ -85,6 +86,11 @@ def rasterize_dsm(
         between the centres of cells with points (nearest outside their convex hull), or
         ``"none"`` (NaN).
     return_count : also return the number of points per cell.
+    max_fill_distance_m : float or None
+        Fill only the empty cells whose centre lies within this distance of the centre of a
+        cell with points; farther cells stay NaN, so the raster does not bridge holes in the
+        cloud wider than about twice this (docs/GEOMETRY.md, "Gaps in the point cloud").
+        None: fill every empty cell.
 
     Returns
     -------
@@ -138,7 +144,11 @@ def rasterize_dsm(
     flat[empty] = np.nan
     dsm = flat.reshape(rows, cols)
     if fill != "none" and empty.any():
-        dsm = _fill_holes(dsm, empty.reshape(rows, cols), fill)
+        empty2 = empty.reshape(rows, cols)
+        dsm = _fill_holes(dsm, empty2, fill)
+        if max_fill_distance_m is not None and not empty2.all():
+            far = ndimage.distance_transform_edt(empty2, sampling=cell_m) > max_fill_distance_m
+            dsm[far] = np.nan
     if return_count:
         return dsm, transform, count.reshape(rows, cols).astype(np.int32)
     return dsm, transform

@@ -757,15 +757,38 @@ def _relative(coords: np.ndarray, nb: np.ndarray, q: np.ndarray) -> np.ndarray:
     return rel
 
 
-def _covariance(rel: np.ndarray, k: int):
+def _covariance(rel: np.ndarray, k: int, with_means: bool = False):
     """The six covariance entries (xx, xy, xz, yy, yz, zz) of neighbourhoods ``rel`` (3, n, k)
-    (:func:`_relative`): mean of products minus product of means."""
+    (:func:`_relative`): mean of products minus product of means; with ``with_means`` also
+    the three entries of the neighbours' centroid relative to the query."""
     inv_k = 1.0 / k
     # einsum, not numpy's sum along a short axis (slow), nor a BLAS matrix-vector product
     # (OpenBLAS runs one that size on its own spinning threads).
     means = np.einsum("anj->an", rel) * inv_k
-    return [np.einsum("ij,ij->i", rel[i], rel[j]) * inv_k - means[i] * means[j]
-            for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+    cov = [np.einsum("ij,ij->i", rel[i], rel[j]) * inv_k - means[i] * means[j]
+           for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+    return cov + [means[0], means[1], means[2]] if with_means else cov
+
+
+def _asymmetry(vec, cov, means) -> np.ndarray:
+    """How one-sided a neighbourhood is around its query, in the fitted plane (0-1).
+
+    ``|m_t| / sqrt(E |r_t|^2)`` with ``r_t`` the neighbours' offsets from the query projected on
+    the plane of normal ``vec`` and ``m_t`` their mean (Cauchy-Schwarz bounds it by 1). About 0
+    for a query amid its neighbours (a disc of k uniform points: ~0.16 / sqrt(k / 30) rms),
+    0.6 for a query on the straight edge of a half-plane of points, toward 1 for a query
+    beyond the points (in a hole): docs/GEOMETRY.md, "Gaps in the point cloud".
+    """
+    cxx, cxy, cxz, cyy, cyz, czz = cov
+    mx, my, mz = means
+    nx, ny, nz = vec[:, 0], vec[:, 1], vec[:, 2]
+    m_n = mx * nx + my * ny + mz * nz
+    c_nn = (cxx * nx * nx + cyy * ny * ny + czz * nz * nz
+            + 2.0 * (cxy * nx * ny + cxz * nx * nz + cyz * ny * nz))
+    m_t2 = np.maximum(mx * mx + my * my + mz * mz - m_n * m_n, 0.0)
+    second = np.maximum(cxx + cyy + czz - c_nn, 0.0) + m_t2  # E |r_t|^2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(second > 0, np.sqrt(m_t2 / second), np.nan)
 
 
 def _normals_from_covariance(cov):
@@ -881,6 +904,7 @@ def estimate_normals(
     workers: int = -1,
     morton_sort: bool = True,
     return_quality: bool = False,
+    return_support: bool = False,
 ):
     """Unit normals by kNN PCA at the query positions, oriented up (``n.z >= 0``).
 
@@ -904,12 +928,16 @@ def estimate_normals(
         caller's order). A prebuilt index keeps the cloud order it was built with.
     return_quality : bool
         Also return the surface variation.
+    return_support : bool
+        Also return the asymmetry of each neighbourhood (:func:`_asymmetry`: ~0 when the query
+        is amid its neighbours, 0.6 on the edge of a half-plane of points, toward 1 in a hole).
 
     Returns
     -------
     normals : (M, 3) float32
     variation : (M,) float32, only if ``return_quality``; lambda0 / sum of eigenvalues,
         NaN where the neighbourhood is a single repeated point.
+    asymmetry : (M,) float32, only if ``return_support`` (after ``variation`` if both).
     """
     if k < 3:
         raise ValueError(f"k must be at least 3, got {k}")
@@ -919,6 +947,7 @@ def estimate_normals(
     fill = np.empty if finite is None else (lambda shape, dtype: np.full(shape, np.nan, dtype))
     normals = fill((m_out, 3), dtype=np.float32)
     variation = fill(m_out, dtype=np.float32)
+    asymmetry = fill(m_out, dtype=np.float32) if return_support else None
 
     # Covariances per batch; eigenvectors in blocks of _SOLVE_ROWS queries (the closed-form
     # solver is some sixty numpy operations, cheaper on long arrays), one buffer per thread.
@@ -926,10 +955,12 @@ def estimate_normals(
 
     def solve(parts):
         at = np.concatenate([rows for rows, _ in parts])
-        vec, var = _normals_from_covariance(
-            [np.concatenate([cov[i] for _, cov in parts]) for i in range(6)])
+        entries = [np.concatenate([cov[i] for _, cov in parts]) for i in range(len(parts[0][1]))]
+        vec, var = _normals_from_covariance(entries[:6])
         normals[at] = vec
         variation[at] = var
+        if asymmetry is not None:
+            asymmetry[at] = _asymmetry(vec, entries[:6], entries[6:9])
         parts.clear()
 
     def handle(rows, nb, rel):
@@ -937,7 +968,8 @@ def estimate_normals(
             mine.parts, mine.rows = [], 0
             with lock:
                 buffers.append(mine.parts)
-        mine.parts.append((rows if dest is None else dest[rows], _covariance(rel, k)))
+        mine.parts.append((rows if dest is None else dest[rows],
+                           _covariance(rel, k, with_means=return_support)))
         mine.rows += rows.shape[0]
         if mine.rows >= _SOLVE_ROWS:
             solve(mine.parts)
@@ -947,4 +979,6 @@ def estimate_normals(
     for parts in buffers:
         if parts:
             solve(parts)
-    return (normals, variation) if return_quality else normals
+    out = (normals,) + ((variation,) if return_quality else ()) + (
+        (asymmetry,) if return_support else ())
+    return out if len(out) > 1 else normals

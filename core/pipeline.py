@@ -40,7 +40,7 @@ import numpy as np
 from scipy import ndimage
 
 from . import bands as bands_mod
-from . import binning, dsm, forecast, frames, normals, radiometry, sam, sensor, shadows, solar
+from . import binning, dsm, forecast, frames, gaps, normals, radiometry, sam, sensor, shadows, solar
 from . import statistics, validation
 from .brdf_models import model_from_dict
 from .errors import InputError
@@ -162,6 +162,9 @@ class GeometryRules:
     rough_max : float
         Samples rougher than this after refinement are discarded (``rough_geometry``).
     refine_ratio : float
+    max_asymmetry : float
+        A sample whose centred kNN neighbourhood is more one-sided than this
+        (:func:`.gaps.max_asymmetry`) has no measured normal (``no_point_cloud``).
     """
 
     knn: int
@@ -173,6 +176,7 @@ class GeometryRules:
     shift_m: float
     rough_max: float
     refine_ratio: float = 0.1
+    max_asymmetry: float = 1.0
 
     def to_dict(self) -> dict:
         return {k: (float(v) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
@@ -201,7 +205,8 @@ def geometry_rules(index, n_points: int, area_m2: float, knn: int,
         refine_accept=2.0 * floor + float(opt.refine_accept_variation),
         refine_tolerance_m=max(0.02, 3.0 * sigma),
         shift_m=float(opt.refine_shift_m) if opt.refine_shift_m else float(radius),
-        rough_max=float(opt.rough_variation) + 2.0 * floor, refine_ratio=float(opt.refine_ratio))
+        rough_max=float(opt.rough_variation) + 2.0 * floor, refine_ratio=float(opt.refine_ratio),
+        max_asymmetry=gaps.max_asymmetry(knn))
 
 
 def refine_normals(index, dsm_grid, dsm_transform, positions, normals0, variation0,
@@ -1000,13 +1005,18 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     spacing = math.sqrt(area / cloud.count)
     cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
     report(0.02, "building the surface model")
-    dsm_grid, dsm_transform = dsm.rasterize_dsm(cloud.xyz, cell)
+    support = gaps.CloudSupport(cloud.xyz, survey.geometry.max_point_gap_m)
+    dsm_grid, dsm_transform = dsm.rasterize_dsm(cloud.xyz, cell,
+                                                max_fill_distance_m=support.max_gap_m)
+    shadow_dsm = gaps.shadow_surface(dsm_grid)
     rules = geometry_rules(index, cloud.count, area, brdf.knn, opt)
     step_grid = None if opt.height_step_m is None else height_step_raster(dsm_grid,
                                                                          opt.height_step_m)
     say(f"point cloud: {cloud.count} points, DSM {dsm_grid.shape[0]} x {dsm_grid.shape[1]} "
         f"cells of {cell:g} m, kNN radius {rules.knn_radius_m:.3f} m, surface variation floor "
-        f"{rules.variation_floor:.2e}")
+        f"{rules.variation_floor:.2e}, point spacing {support.spacing.median_m:.3f} m "
+        f"(p95 {support.spacing.p95_m:.3f} m), gap distance {support.max_gap_m:.3f} m "
+        f"({support.source})")
 
     plan = forecast.plan_flights_for_sun(survey.flights[0].sun,
                                          n_flights=max(opt.forecast_flights))
@@ -1029,7 +1039,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                                 "sun_azimuth_deg": az, "sun_vector_enu": [float(v) for v in w_i]})
             base0 = rows_done / n_total_rows
             shadow_cache[flight.name] = shadow_raster(
-                dsm_grid, dsm_transform, w_i, opt.shadow_margin_m,
+                shadow_dsm, dsm_transform, w_i, opt.shadow_margin_m,
                 poll=lambda f: report(0.05 + 0.8 * base0, f"{flight.name}: casting shadows "
                                                           f"({100 * f:.0f} %)"))
         shadow_grid = shadow_cache[flight.name]
@@ -1051,7 +1061,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             if truth is not None else None
         ctx = _ChunkContext(
             cube=cube, origin=origin, index=index, dsm_grid=dsm_grid, dsm_transform=dsm_transform,
-            shadow_grid=shadow_grid, step_grid=step_grid, rules=rules, options=opt, w_i=w_i,
+            shadow_grid=shadow_grid, step_grid=step_grid, rules=rules, options=opt,
+            support=support, w_i=w_i,
             cos_sun=cos_sun, cos_grazing=cos_grazing, sensor_spec=swath.sensor,
             trajectory=None if job.trajectory is None else job.trajectory - origin,
             grid=grid, truth=truth, band_idx=job.band_idx, where=where, swath_name=swath.name,
@@ -1098,7 +1109,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                   "report_band_nm": float(brdf.report_band_nm)},
         "point_cloud": {"path": str(cloud.path), "points": int(cloud.count),
                         "origin": [float(v) for v in origin], "dsm_cell_m": cell},
-        "geometry": {**rules.to_dict(), "shadow_margin_m": float(opt.shadow_margin_m),
+        "geometry": {**rules.to_dict(), **support.to_dict(),
+                     "shadow_margin_m": float(opt.shadow_margin_m),
                      "height_step_m": opt.height_step_m, "refine_normals": bool(opt.refine_normals),
                      "normals_refined": int(sum(st.refined for st in states))},
         "flights": flights_out,
@@ -1151,6 +1163,7 @@ class _ChunkContext:
     step_grid: np.ndarray | None
     rules: GeometryRules
     options: PipelineOptions
+    support: gaps.CloudSupport
     w_i: np.ndarray
     cos_sun: float
     cos_grazing: float
@@ -1180,7 +1193,7 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
         sel = (reason < 0) & mask
         reason[sel] = DISCARD_REASONS.index(name)
 
-    mark(~np.isfinite(z), "no_point_cloud")
+    mark(~np.isfinite(z) | ctx.support.unsupported(xy), "no_point_cloud")
     sr, sc = _cell_of(ctx.dsm_transform, ctx.dsm_grid.shape, xy[:, 0], xy[:, 1])
     mark(ctx.shadow_grid[sr, sc], "shadow")
     if ctx.step_grid is not None:
@@ -1190,14 +1203,16 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
     refined = np.zeros(n_samples, dtype=bool)
     ok = np.nonzero(reason < 0)[0]
     if ok.size:
-        n0, sv0 = normals.estimate_normals(ctx.index, pos[ok], k=ctx.rules.knn,
-                                           return_quality=True)
+        n0, sv0, asym0 = normals.estimate_normals(ctx.index, pos[ok], k=ctx.rules.knn,
+                                                  return_quality=True, return_support=True)
         if opt.refine_normals:
             n[ok], sv[ok], refined[ok] = refine_normals(ctx.index, ctx.dsm_grid,
                                                         ctx.dsm_transform, pos[ok], n0, sv0,
                                                         ctx.rules)
         else:
             n[ok], sv[ok] = n0, sv0
+        # a neighbourhood on one side of the sample (the edge of a hole): no measured normal
+        n[ok[~(asym0 <= ctx.rules.max_asymmetry)]] = np.nan
     mark(~np.isfinite(n).all(axis=1), "no_point_cloud")
     mark(~(sv <= ctx.rules.rough_max), "rough_geometry")
     cos_i = n @ ctx.w_i

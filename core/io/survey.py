@@ -194,6 +194,18 @@ class BrdfSettings:
 
 
 @dataclass(frozen=True)
+class GeometrySettings:
+    """``[geometry]``: how far the point cloud's support reaches (docs/GEOMETRY.md, "Gaps").
+
+    ``max_point_gap_m``: a swath sample with no cloud point within this horizontal distance
+    has no geometry (discarded as ``no_point_cloud``), and the DSM does not bridge gaps wider
+    than this. None: derived from the cloud's own spacing (:func:`core.gaps.derived_max_gap_m`).
+    """
+
+    max_point_gap_m: float | None = None
+
+
+@dataclass(frozen=True)
 class TruthSpec:
     """``[truth]``: ground truth of a synthetic survey (``truth.json``)."""
 
@@ -212,6 +224,7 @@ class Survey:
     materials: tuple[Material, ...]
     brdf: BrdfSettings
     truth: TruthSpec | None = None
+    geometry: GeometrySettings = GeometrySettings()
 
     @property
     def swaths(self) -> tuple[Swath, ...]:
@@ -334,7 +347,8 @@ def _existing_path(ctx: _Ctx, key: str, value: Any) -> Path:
 # --------------------------------------------------------------------------------------------
 # Sections
 
-_TOP_KEYS = ("survey", "point_cloud", "flight", "material", "brdf", "truth")
+_TOP_KEYS = ("survey", "point_cloud", "flight", "material", "brdf", "truth", "geometry")
+_GEOMETRY_KEYS = ("max_point_gap_m",)
 _SURVEY_KEYS = ("name", "crs")
 _FLIGHT_KEYS = ("name", "sun", "swath")
 _SUN_KEYS = ("elevation_deg", "azimuth_deg", "time_utc", "latitude_deg", "longitude_deg",
@@ -579,6 +593,19 @@ def _parse_brdf(ctx: _Ctx, value: Any) -> BrdfSettings:
     return BrdfSettings(**fields)
 
 
+def _parse_geometry(ctx: _Ctx, value: Any) -> GeometrySettings:
+    table = _table(ctx, value, "geometry")
+    ctx = ctx.sub("geometry")
+    _check_keys(ctx, table, _GEOMETRY_KEYS)
+    fields: dict[str, Any] = {}
+    if "max_point_gap_m" in table:
+        gap = _number(ctx, "max_point_gap_m", table["max_point_gap_m"])
+        if not gap > 0.0:
+            raise ctx.error(f"max_point_gap_m {gap:g} must be a positive distance in metres")
+        fields["max_point_gap_m"] = gap
+    return GeometrySettings(**fields)
+
+
 def _check_unique(ctx: _Ctx, what: str, names: list[str]) -> None:
     seen: dict[str, str] = {}
     for name in names:
@@ -663,6 +690,7 @@ def load_survey(path: str | os.PathLike) -> Survey:
     _check_unique(ctx, "material", [m.name for m in materials])
 
     brdf = _parse_brdf(ctx, doc["brdf"]) if "brdf" in doc else BrdfSettings()
+    geometry = _parse_geometry(ctx, doc["geometry"]) if "geometry" in doc else GeometrySettings()
 
     truth = None
     if "truth" in doc:
@@ -671,4 +699,4 @@ def load_survey(path: str | os.PathLike) -> Survey:
         truth = TruthSpec(_existing_path(ctx.sub("truth"), "path", table["path"]))
 
     return Survey(path=survey_path, name=name, crs=crs, point_cloud=cloud, flights=flights,
-                  materials=materials, brdf=brdf, truth=truth)
+                  materials=materials, brdf=brdf, truth=truth, geometry=geometry)

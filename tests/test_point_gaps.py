@@ -1,0 +1,263 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Gaps in the point cloud (core/gaps.py, docs/GEOMETRY.md "Gaps in the point cloud").
+
+The tiny synthetic survey is run twice: as generated, and with the cloud's points removed
+from three rectangles (a 4 x 3 m and a 12 x 6 m hole on the flat artificial grass, a 4 x 3 m
+hole across the ridge of the red tile roof). Samples inside a hole must be rejected as
+``no_point_cloud``; samples 1 m outside its edge must be used as often as without the hole.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+
+import numpy as np
+import pytest
+import tomli_w
+
+from spectral_brdf.core import dsm, gaps, normals, pipeline
+from spectral_brdf.core.errors import InputError
+from spectral_brdf.core.io.cube import open_cube
+from spectral_brdf.core.io.pointcloud import PointCloud, read_point_cloud, write_las
+from spectral_brdf.core.io.survey import load_survey
+from spectral_brdf.core.synthetic.config import SurveyConfig
+from spectral_brdf.core.synthetic.generate import generate_survey
+
+# (name, xmin, ymin, xmax, ymax) in map coordinates (UTM 29N) of the tiny survey
+HOLES = (
+    ("grass 4x3", 601241.0, 4571412.0, 601245.0, 4571415.0),
+    ("grass 12x6", 601251.0, 4571403.0, 601263.0, 4571409.0),
+    ("roof 4x3", 601210.0, 4571402.8, 601214.0, 4571405.8),
+)
+
+
+class Used:
+    """The (row, col) of the samples each swath bins (``sample_hook``)."""
+
+    def __init__(self):
+        self.rc: dict[str, list] = {}
+
+    def __call__(self, swath, samples):
+        self.rc.setdefault(swath, []).append(np.column_stack([samples["row"], samples["col"]]))
+
+    def mask(self, swath, shape) -> np.ndarray:
+        out = np.zeros(shape, dtype=bool)
+        rc = np.concatenate(self.rc[swath])
+        out[rc[:, 0], rc[:, 1]] = True
+        return out
+
+
+def _absolute_survey(src, dst, edit):
+    doc = tomllib.loads((src / "survey.toml").read_text(encoding="utf-8"))
+    doc["point_cloud"]["path"] = str((src / doc["point_cloud"]["path"]).resolve())
+    for flight in doc["flight"]:
+        for swath in flight["swath"]:
+            swath["path"] = str((src / swath["path"]).resolve())
+    for m in doc["material"]:
+        m["reference"]["library"] = str((src / m["reference"]["library"]).resolve())
+    doc["truth"]["path"] = str((src / doc["truth"]["path"]).resolve())
+    edit(doc)
+    dst.mkdir(parents=True, exist_ok=True)
+    (dst / "survey.toml").write_text(tomli_w.dumps(doc), encoding="utf-8")
+    return dst / "survey.toml"
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("gaps")
+    src = base / "tiny"
+    generate_survey(src, SurveyConfig.preset("tiny", seed=0, noise=True))
+    cloud = read_point_cloud(src / "cloud.laz")
+    xy = cloud.xyz[:, :2] + cloud.origin[:2]
+    keep = np.ones(cloud.count, dtype=bool)
+    for _, x0, y0, x1, y1 in HOLES:
+        keep &= ~((xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1))
+    holed = PointCloud(xyz=cloud.xyz[keep], origin=cloud.origin,
+                       rgb=None if cloud.rgb is None else cloud.rgb[keep],
+                       classification=None if cloud.classification is None
+                       else cloud.classification[keep], path=None)
+    write_las(base / "holed.laz", holed)
+
+    def with_cloud(doc):
+        doc["point_cloud"]["path"] = str(base / "holed.laz")
+
+    holed_survey = _absolute_survey(src, base / "holed", with_cloud)
+    out = {}
+    for name, survey in (("base", src / "survey.toml"), ("holed", holed_survey)):
+        used = Used()
+        summary = pipeline.run_survey(survey, base / f"{name}-results", sample_hook=used)
+        out[name] = {"summary": summary, "used": used}
+    out["src"] = src
+    out["removed"] = int((~keep).sum())
+    return out
+
+
+def _pixel_centres(src, swath):
+    cube = open_cube(src / f"{swath}.hdr")
+    rows, cols = np.mgrid[0:cube.lines, 0:cube.samples]
+    x, y = cube.transform.pixel_to_map(cols + 0.5, rows + 0.5)
+    sunlit = open_cube(src / "truth" / f"{swath}_geometry.hdr").read_rows(0, cube.lines)[..., 5]
+    return (cube.lines, cube.samples), x, y, sunlit > 0.5
+
+
+def _distance_outside(x, y, x0, y0, x1, y1):
+    """Distance from (x, y) to the rectangle (0 inside)."""
+    dx = np.maximum(np.maximum(x0 - x, x - x1), 0.0)
+    dy = np.maximum(np.maximum(y0 - y, y - y1), 0.0)
+    return np.hypot(dx, dy)
+
+
+def _hole_figures(runs):
+    """Per hole: (sunlit samples inside used without the hole, of them used with it,
+    ring samples used without / with the hole, ring sunlit pixels)."""
+    figures = {}
+    for name, *rect in HOLES:
+        inside_base = inside_holed = ring_base = ring_holed = ring_px = 0
+        for swath in ("swath-1", "swath-2"):
+            shape, x, y, sunlit = _pixel_centres(runs["src"], swath)
+            ub = runs["base"]["used"].mask(swath, shape)
+            uh = runs["holed"]["used"].mask(swath, shape)
+            d = _distance_outside(x, y, *rect)
+            inside = (x >= rect[0]) & (x <= rect[2]) & (y >= rect[1]) & (y <= rect[3]) & sunlit
+            ring = (d >= 1.0) & (d < 1.2) & sunlit
+            inside_base += int((inside & ub).sum())
+            inside_holed += int((inside & uh).sum())
+            ring_base += int((ring & ub).sum())
+            ring_holed += int((ring & uh).sum())
+            ring_px += int(ring.sum())
+        figures[name] = (inside_base, inside_holed, ring_base, ring_holed, ring_px)
+    return figures
+
+
+def test_samples_in_holes_are_rejected_and_neighbours_kept(runs):
+    figures = _hole_figures(runs)
+    for name, (inside_base, inside_holed, ring_base, ring_holed, ring_px) in figures.items():
+        print(name, figures[name])
+        assert inside_base > 1000, name  # the hole is where samples were used before
+        assert inside_holed <= 0.05 * inside_base, (name, inside_holed, inside_base)
+        # 1 m from the edge: used at the same rate as without the hole
+        assert ring_base > 300 and ring_base > 0.8 * ring_px, name
+        assert abs(ring_holed - ring_base) <= 0.01 * ring_base, (name, ring_holed, ring_base)
+
+
+def test_holes_are_counted_as_no_point_cloud(runs):
+    figures = _hole_figures(runs)
+    lost_inside = sum(f[0] - f[1] for f in figures.values())
+
+    def npc(summary):
+        return sum(m["discarded"]["no_point_cloud"] for m in summary["materials"])
+
+    grown = npc(runs["holed"]["summary"]) - npc(runs["base"]["summary"])
+    assert grown >= 0.95 * lost_inside, (grown, lost_inside)
+    geo = runs["holed"]["summary"]["geometry"]
+    assert geo["max_point_gap_source"] == "cloud spacing"
+    # the tiny cloud is a jittered 0.1 m grid: spacing ~0.1 m, gap 3 x its p95
+    assert 0.09 < geo["point_spacing_median_m"] < 0.12
+    assert geo["max_point_gap_m"] == pytest.approx(3.0 * geo["point_spacing_p95_m"])
+    assert 0.3 < geo["max_point_gap_m"] < 0.4
+
+
+def test_demo_figures_unchanged_without_holes(runs):
+    v = runs["base"]["summary"]["validation"]
+    # the demo's targets, and the figures measured before gaps were handled (1.59 deg,
+    # 1.04 %): the edge-of-cloud samples now rejected do not move them
+    assert v["normals"]["median_deg"] <= 3.0
+    assert v["normals"]["median_deg"] == pytest.approx(1.595, abs=0.02)
+    assert v["brdf"]["median_relative_error"] <= 0.03
+    assert v["brdf"]["median_relative_error"] == pytest.approx(0.01036, abs=0.0005)
+
+
+def test_dsm_does_not_bridge_holes(runs):
+    holed = read_point_cloud(str(runs["src"].parent / "holed.laz"))
+    support = gaps.CloudSupport(holed.xyz + holed.origin)
+    grid, tr = dsm.rasterize_dsm(holed.xyz + holed.origin, 0.1,
+                                 max_fill_distance_m=support.max_gap_m)
+    _, x0, y0, x1, y1 = HOLES[1]
+    cols, rows = tr.map_to_pixel(np.array([x0 + 0.5, x1 - 0.5]), np.array([y1 - 0.5, y0 + 0.5]))
+    inner = grid[int(rows[0]):int(rows[1]), int(cols[0]):int(cols[1])]
+    assert np.isnan(inner).all()
+    # ... but fills the empty cells of the ordinary cloud (no NaN 1 m outside the hole)
+    cols, rows = tr.map_to_pixel(np.array([x0 - 1.5, x0 - 1.0]), np.array([y1, y0]))
+    assert np.isfinite(grid[int(rows[0]):int(rows[1]), int(cols[0]):int(cols[1])]).all()
+    # the old fill, kept when no distance is given, bridges the hole
+    filled, _ = dsm.rasterize_dsm(holed.xyz + holed.origin, 0.1)
+    assert np.isfinite(filled).all()
+
+
+def test_survey_gap_key_is_used_and_validated(runs, tmp_path):
+    src = runs["src"]
+
+    def gap(value):
+        def edit(doc):
+            doc["geometry"] = {"max_point_gap_m": value}
+        return edit
+
+    path = _absolute_survey(src, tmp_path / "ok", gap(0.5))
+    assert load_survey(path).geometry.max_point_gap_m == 0.5
+    survey = load_survey(src / "survey.toml")
+    assert survey.geometry.max_point_gap_m is None
+    for bad, words in ((0.0, "positive"), (-1.0, "positive"), ("1", "number"),
+                       (float("inf"), "finite")):
+        path = _absolute_survey(src, tmp_path / f"bad{abs(hash(str(bad)))}", gap(bad))
+        with pytest.raises(InputError, match=f"geometry.*max_point_gap_m.*{words}"):
+            load_survey(path)
+    doc_path = _absolute_survey(src, tmp_path / "typo", lambda d: d.update(
+        {"geometry": {"max_gap_m": 1.0}}))
+    with pytest.raises(InputError, match="max_point_gap_m"):
+        load_survey(doc_path)
+
+
+def test_shadow_surface_fills_interior_holes_at_rim_height():
+    grid = np.zeros((20, 20), dtype=np.float32)
+    grid[5:10, 5:10] = np.nan
+    grid[4, 6] = 3.0  # the highest rim cell
+    grid[0:2, 15:20] = np.nan  # touches the border: nearest
+    out = gaps.shadow_surface(grid)
+    assert np.all(out[5:10, 5:10] == 3.0)
+    assert np.all(out[0:2, 15:20] == 0.0)
+    assert np.isfinite(out).all()
+
+
+def test_asymmetry_of_neighbourhoods():
+    rng = np.random.default_rng(1)
+    g = np.mgrid[0:100, 0:100].reshape(2, -1).T * 0.1
+    pts = np.column_stack([g + rng.normal(0, 0.01, g.shape), rng.normal(0, 0.01, g.shape[0])])
+    pts = pts[pts[:, 0] < 5.0]  # a half-plane of points, edge at x = 5
+    q = np.array([[2.5, 5.0, 0.0], [5.0, 5.0, 0.0], [5.3, 5.0, 0.0]])
+    _, asym = normals.estimate_normals(pts, q, k=30, return_support=True)
+    assert asym[0] < 0.2
+    assert asym[1] == pytest.approx(0.6, abs=0.08)  # a half-disc: 4 / (3 pi) / sqrt(1/2)
+    assert asym[2] > 0.8
+    assert gaps.max_asymmetry(30) == 0.5
+    assert gaps.max_asymmetry(10) == pytest.approx(2.6 / math.sqrt(10))
+
+
+def test_gap_distance_on_real_lidar(shared_data):
+    """The derived gap distance follows the measured spacing of real airborne clouds."""
+    for path, units in ((shared_data / "classified-lidar-las14"
+                         / "file_with_both_wkt_and_geotiff_vlrs.las", "m"),
+                        (shared_data / "autzen-lidar-rgb" / "autzen_trim.laz", "ft")):
+        cloud = read_point_cloud(path, origin="auto")
+        support = gaps.CloudSupport(cloud.xyz)
+        sp = support.spacing
+        xy = cloud.xyz[:, :2]
+        nn, _ = support.tree.query(xy, k=2)
+        print(path.name, support.to_dict(), "nn p50/p99", np.percentile(nn[:, 1], [50, 99]))
+        # spacing in the range of the plain density estimate; p95 >= median; gap = 3 x p95
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        bbox_spacing = math.sqrt(float(np.prod(hi - lo)) / cloud.count)
+        assert 0.5 * bbox_spacing < sp.median_m < 1.2 * bbox_spacing
+        assert sp.median_m <= sp.p95_m < 2.5 * sp.median_m
+        assert support.max_gap_m == pytest.approx(3.0 * sp.p95_m)
+        # wider than almost every point's distance to its nearest neighbour
+        assert support.max_gap_m > 2.0 * np.percentile(nn[:, 1], 99)
+        if units == "m":
+            # the LAS 1.4 tile covers its bounding box: nowhere a gap; spacing ~0.26 m, gap ~1.5 m
+            gx, gy = np.meshgrid(np.arange(lo[0] + 1, hi[0] - 1, 0.25),
+                                 np.arange(lo[1] + 1, hi[1] - 1, 0.25))
+            assert support.unsupported(np.column_stack([gx.ravel(), gy.ravel()])).mean() < 0.001
+            assert 0.2 < sp.median_m < 0.33 and 1.2 < support.max_gap_m < 1.8
+        else:
+            # Autzen is in feet: ~1.9 ft spacing, gap ~7 ft
+            assert 1.6 < sp.median_m < 2.3 and 6.0 < support.max_gap_m < 8.5

@@ -26,6 +26,7 @@ disk-backed :class:`.binning.SampleStore` for the trimmed statistics.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -105,6 +106,12 @@ class PipelineOptions:
         A sample whose DSM cell and its 8 neighbours differ by more than this stands at a
         wall: its height (and so its neighbourhood) may be the other surface's; discarded as
         ``height_step`` (:func:`height_step_raster`). None disables the test.
+    support_checks : bool
+        Gaps in the point cloud (:mod:`.gaps`, docs/GEOMETRY.md): samples farther than the gap
+        distance from every point and samples with a one-sided kNN neighbourhood are
+        ``no_point_cloud``, the DSM does not bridge holes, holes occlude at their rim's
+        height. False restores the old behaviour (geometry invented across holes), for
+        comparisons only.
     """
 
     rows_per_chunk: int = 64
@@ -120,6 +127,7 @@ class PipelineOptions:
     refine_ratio: float = 0.1
     refine_accept_variation: float = 1e-3
     height_step_m: float | None = 0.5
+    support_checks: bool = True
 
 
 ProgressFn = Callable[[float, str], None]
@@ -1006,10 +1014,13 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
     report(0.02, "building the surface model")
     support = gaps.CloudSupport(cloud.xyz, survey.geometry.max_point_gap_m)
-    dsm_grid, dsm_transform = dsm.rasterize_dsm(cloud.xyz, cell,
-                                                max_fill_distance_m=support.max_gap_m)
-    shadow_dsm = gaps.shadow_surface(dsm_grid)
+    checks = bool(opt.support_checks)
+    dsm_grid, dsm_transform = dsm.rasterize_dsm(
+        cloud.xyz, cell, max_fill_distance_m=support.max_gap_m if checks else None)
+    shadow_dsm = gaps.shadow_surface(dsm_grid) if checks else dsm_grid
     rules = geometry_rules(index, cloud.count, area, brdf.knn, opt)
+    if not checks:
+        rules = dataclasses.replace(rules, max_asymmetry=2.0)  # above any asymmetry (<= 1)
     step_grid = None if opt.height_step_m is None else height_step_raster(dsm_grid,
                                                                          opt.height_step_m)
     say(f"point cloud: {cloud.count} points, DSM {dsm_grid.shape[0]} x {dsm_grid.shape[1]} "
@@ -1109,7 +1120,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                   "report_band_nm": float(brdf.report_band_nm)},
         "point_cloud": {"path": str(cloud.path), "points": int(cloud.count),
                         "origin": [float(v) for v in origin], "dsm_cell_m": cell},
-        "geometry": {**rules.to_dict(), **support.to_dict(),
+        "geometry": {**rules.to_dict(), **support.to_dict(), "support_checks": checks,
                      "shadow_margin_m": float(opt.shadow_margin_m),
                      "height_step_m": opt.height_step_m, "refine_normals": bool(opt.refine_normals),
                      "normals_refined": int(sum(st.refined for st in states))},
@@ -1193,7 +1204,9 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
         sel = (reason < 0) & mask
         reason[sel] = DISCARD_REASONS.index(name)
 
-    mark(~np.isfinite(z) | ctx.support.unsupported(xy), "no_point_cloud")
+    mark(~np.isfinite(z), "no_point_cloud")
+    if ctx.options.support_checks:
+        mark(ctx.support.unsupported(xy), "no_point_cloud")
     sr, sc = _cell_of(ctx.dsm_transform, ctx.dsm_grid.shape, xy[:, 0], xy[:, 1])
     mark(ctx.shadow_grid[sr, sc], "shadow")
     if ctx.step_grid is not None:

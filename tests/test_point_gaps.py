@@ -84,9 +84,13 @@ def runs(tmp_path_factory):
 
     holed_survey = _absolute_survey(src, base / "holed", with_cloud)
     out = {}
-    for name, survey in (("base", src / "survey.toml"), ("holed", holed_survey)):
+    legacy = pipeline.PipelineOptions(support_checks=False)
+    for name, survey, opt in (("base", src / "survey.toml", pipeline.PipelineOptions()),
+                              ("holed", holed_survey, pipeline.PipelineOptions()),
+                              ("legacy", src / "survey.toml", legacy)):
         used = Used()
-        summary = pipeline.run_survey(survey, base / f"{name}-results", sample_hook=used)
+        summary = pipeline.run_survey(survey, base / f"{name}-results", sample_hook=used,
+                                      options=opt)
         out[name] = {"summary": summary, "used": used}
     out["src"] = src
     out["removed"] = int((~keep).sum())
@@ -159,13 +163,24 @@ def test_holes_are_counted_as_no_point_cloud(runs):
 
 
 def test_demo_figures_unchanged_without_holes(runs):
+    """Against the same survey run without the support checks (the old behaviour): the
+    samples now rejected (the one-sided neighbourhoods at the cloud's outer edge, ~1 %) do
+    not move the validation figures (measured: 1.5945 vs 1.5947 deg, 1.0367 vs 1.0363 %)."""
     v = runs["base"]["summary"]["validation"]
-    # the demo's targets, and the figures measured before gaps were handled (1.59 deg,
-    # 1.04 %): the edge-of-cloud samples now rejected do not move them
-    assert v["normals"]["median_deg"] <= 3.0
-    assert v["normals"]["median_deg"] == pytest.approx(1.595, abs=0.02)
-    assert v["brdf"]["median_relative_error"] <= 0.03
-    assert v["brdf"]["median_relative_error"] == pytest.approx(0.01036, abs=0.0005)
+    old = runs["legacy"]["summary"]["validation"]
+    assert runs["legacy"]["summary"]["geometry"]["support_checks"] is False
+    assert v["normals"]["median_deg"] <= 3.0 and v["brdf"]["median_relative_error"] <= 0.03
+    assert v["normals"]["median_deg"] == pytest.approx(old["normals"]["median_deg"], abs=0.01)
+    assert v["normals"]["p95_deg"] == pytest.approx(old["normals"]["p95_deg"], abs=0.02)
+    assert v["brdf"]["median_relative_error"] == pytest.approx(
+        old["brdf"]["median_relative_error"], abs=2e-4)
+    assert v["segmentation"]["confusion"] == old["segmentation"]["confusion"]
+    used = sum(m["samples_used"] for m in runs["base"]["summary"]["materials"])
+    used_old = sum(m["samples_used"] for m in runs["legacy"]["summary"]["materials"])
+    assert 0.985 * used_old <= used < used_old
+    # the old behaviour never rejects for want of points
+    assert all(m["discarded"]["no_point_cloud"] == 0
+               for m in runs["legacy"]["summary"]["materials"])
 
 
 def test_dsm_does_not_bridge_holes(runs):
@@ -206,6 +221,22 @@ def test_survey_gap_key_is_used_and_validated(runs, tmp_path):
         {"geometry": {"max_gap_m": 1.0}}))
     with pytest.raises(InputError, match="max_point_gap_m"):
         load_survey(doc_path)
+
+
+def test_hole_in_a_roof_does_not_let_the_sun_through():
+    """A building whose roof has lost its points up to its western edge still shades the
+    ground west of it when the hole is taken as high as its rim."""
+    cell = 0.1
+    grid = np.zeros((200, 200), dtype=np.float32)
+    grid[80:120, 80:120] = 5.0  # a 4 x 4 m, 5 m high building, x 8-12 m
+    grid[85:115, 80:110] = np.nan  # its roof has no points from its west edge to x = 11 m
+    tr = pipeline.dsm.Affine(0.0, cell, 0.0, 20.0, 0.0, -cell)
+    e = math.radians(60.0)
+    sun = np.array([math.cos(e), 0.0, math.sin(e)])  # from the east, 60 deg up
+    # ground west of the building: the roof's shadow reaches 5 / tan 60 = 2.9 m (x > 5.1 m)
+    behind = (slice(95, 105), slice(55, 78))
+    assert not pipeline.shadow_raster(grid, tr, sun)[behind].any()  # the hole lets it through
+    assert pipeline.shadow_raster(gaps.shadow_surface(grid), tr, sun)[behind].all()
 
 
 def test_shadow_surface_fills_interior_holes_at_rim_height():

@@ -38,6 +38,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from .errors import InputError
+
 __all__ = [
     "GAP_FACTOR",
     "CloudSupport",
@@ -124,6 +126,7 @@ class CloudSupport:
     xy : (N, 2) or (N, 3) cloud coordinates (the x, y columns are used)
     max_gap_m : float or None
         The gap distance; None: derived from the cloud (:func:`derived_max_gap_m`)
+    path : the cloud's file, named in the InputError of a cloud without a spacing
 
     Attributes
     ----------
@@ -133,10 +136,13 @@ class CloudSupport:
     source : "survey" or "cloud spacing"
     """
 
-    def __init__(self, xy, max_gap_m: float | None = None):
+    def __init__(self, xy, max_gap_m: float | None = None, path=None):
         pts = np.asarray(xy, dtype=np.float64)[:, :2]
         self.tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
-        self.spacing = measure_point_spacing(self.tree)
+        try:
+            self.spacing = measure_point_spacing(self.tree)
+        except ValueError as exc:
+            raise InputError(path, f"has no measurable point spacing: {exc}") from None
         if max_gap_m is None:
             self.max_gap_m = derived_max_gap_m(self.spacing)
             self.source = "cloud spacing"

@@ -1013,7 +1013,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     spacing = math.sqrt(area / cloud.count)
     cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
     report(0.02, "building the surface model")
-    support = gaps.CloudSupport(cloud.xyz, survey.geometry.max_point_gap_m)
+    support = gaps.CloudSupport(cloud.xyz, survey.geometry.max_point_gap_m, path=cloud.path)
     checks = bool(opt.support_checks)
     dsm_grid, dsm_transform = dsm.rasterize_dsm(
         cloud.xyz, cell, max_fill_distance_m=support.max_gap_m if checks else None)

@@ -64,10 +64,16 @@ def _absolute_survey(src, dst, edit):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    base = tmp_path_factory.mktemp("gaps")
-    src = base / "tiny"
+def tiny_src(tmp_path_factory):
+    src = tmp_path_factory.mktemp("gaps-tiny")
     generate_survey(src, SurveyConfig.preset("tiny", seed=0, noise=True))
+    return src
+
+
+@pytest.fixture(scope="module")
+def runs(tiny_src, tmp_path_factory):
+    base = tmp_path_factory.mktemp("gaps")
+    src = tiny_src
     cloud = read_point_cloud(src / "cloud.laz")
     xy = cloud.xyz[:, :2] + cloud.origin[:2]
     keep = np.ones(cloud.count, dtype=bool)
@@ -184,7 +190,7 @@ def test_demo_figures_unchanged_without_holes(runs):
 
 
 def test_dsm_does_not_bridge_holes(runs):
-    holed = read_point_cloud(str(runs["src"].parent / "holed.laz"))
+    holed = read_point_cloud(runs["holed"]["summary"]["point_cloud"]["path"])
     support = gaps.CloudSupport(holed.xyz + holed.origin)
     grid, tr = dsm.rasterize_dsm(holed.xyz + holed.origin, 0.1,
                                  max_fill_distance_m=support.max_gap_m)
@@ -200,8 +206,8 @@ def test_dsm_does_not_bridge_holes(runs):
     assert np.isfinite(filled).all()
 
 
-def test_survey_gap_key_is_used_and_validated(runs, tmp_path):
-    src = runs["src"]
+def test_survey_gap_key_is_used_and_validated(tiny_src, tmp_path):
+    src = tiny_src
 
     def gap(value):
         def edit(doc):
@@ -248,6 +254,11 @@ def test_shadow_surface_fills_interior_holes_at_rim_height():
     assert np.all(out[5:10, 5:10] == 3.0)
     assert np.all(out[0:2, 15:20] == 0.0)
     assert np.isfinite(out).all()
+
+
+def test_cloud_without_spacing_is_an_input_error():
+    with pytest.raises(InputError, match="cloud.las: has no measurable point spacing"):
+        gaps.CloudSupport(np.zeros((50, 3)), path="cloud.las")
 
 
 def test_asymmetry_of_neighbourhoods():

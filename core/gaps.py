@@ -109,8 +109,9 @@ def derived_max_gap_m(spacing: PointSpacing, factor: float = GAP_FACTOR) -> floa
 def max_asymmetry(k: int) -> float:
     """Largest accepted neighbourhood asymmetry for ``k`` neighbours: ``max(0.5, 2.6/sqrt(k))``.
 
-    The asymmetry of a query amid its neighbours is noise of rms ~ ``0.85 / sqrt(k)`` (a
-    uniform random cloud; less on grids): the bound keeps ~99.95 % of such queries at k = 30.
+    The asymmetry of a query amid its neighbours is noise of rms ~ ``1 / sqrt(k)`` (a uniform
+    random cloud; less on grids): the bound rejects 0.01-0.04 % of such queries for k = 10-50
+    (measured on 100,000 queries).
     A query on the straight edge of a half-plane of points reads 0.6, one beyond it more; so
     for k >= 27 every sample beyond the edge of a hole is rejected, for fewer neighbours
     those some way beyond it.

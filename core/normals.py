@@ -775,7 +775,7 @@ def _asymmetry(vec, cov, means) -> np.ndarray:
 
     ``|m_t| / sqrt(E |r_t|^2)`` with ``r_t`` the neighbours' offsets from the query projected on
     the plane of normal ``vec`` and ``m_t`` their mean (Cauchy-Schwarz bounds it by 1). About 0
-    for a query amid its neighbours (a disc of k uniform points: ~0.16 / sqrt(k / 30) rms),
+    for a query amid its neighbours (k uniform random points: rms ~ 1 / sqrt(k)),
     0.6 for a query on the straight edge of a half-plane of points, toward 1 for a query
     beyond the points (in a hole): docs/GEOMETRY.md, "Gaps in the point cloud".
     """

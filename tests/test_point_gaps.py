@@ -303,3 +303,35 @@ def test_gap_distance_on_real_lidar(shared_data):
         else:
             # Autzen is in feet: ~1.9 ft spacing, gap ~7 ft
             assert 1.6 < sp.median_m < 2.3 and 6.0 < support.max_gap_m < 8.5
+
+
+def test_support_does_not_change_the_normals():
+    rng = np.random.default_rng(2)
+    pts = np.column_stack([rng.uniform(0, 10, (5000, 2)), rng.normal(0, 0.02, 5000)])
+    q = np.column_stack([rng.uniform(0, 10, (300, 2)), np.zeros(300)])
+    q[5] = np.nan
+    n0, sv0 = normals.estimate_normals(pts, q, k=20, return_quality=True)
+    n1, sv1, a1 = normals.estimate_normals(pts, q, k=20, return_quality=True,
+                                           return_support=True)
+    np.testing.assert_array_equal(n0, n1)
+    np.testing.assert_array_equal(sv0, sv1)
+    assert np.isnan(a1[5]) and np.isfinite(np.delete(a1, 5)).all()
+    assert ((a1[np.arange(300) != 5] >= 0) & (a1[np.arange(300) != 5] <= 1)).all()
+
+
+def test_dsm_fill_distance_on_a_grid():
+    """A 1 m grid of points (at x, y = i + 0.25) without the 6 x 6 points of x, y in 11-16
+    (a hole from 10.25 to 17.25 m), 0.5 m cells, fill distance 1.2 m: the ordinary empty cells
+    between the points are filled, the hole's cells farther than 1.2 m from its edge stay NaN."""
+    g = np.mgrid[0:30, 0:30].reshape(2, -1).T.astype(float) + 0.25
+    keep = ~((g[:, 0] > 10.5) & (g[:, 0] < 16.5) & (g[:, 1] > 10.5) & (g[:, 1] < 16.5))
+    pts = np.column_stack([g[keep], np.ones(int(keep.sum()))])
+    grid, tr = dsm.rasterize_dsm(pts, 0.5, max_fill_distance_m=1.2)
+    rows, cols = np.mgrid[0:grid.shape[0], 0:grid.shape[1]]
+    x, y = tr.pixel_to_map(cols + 0.5, rows + 0.5)
+    inner = (x > 11.75) & (x < 15.75) & (y > 11.75) & (y < 15.75)
+    outside = ~((x > 10.25) & (x < 17.25) & (y > 10.25) & (y < 17.25))
+    assert inner.sum() == 49 and np.isnan(grid[inner]).all()
+    assert np.all(grid[outside] == 1.0)
+    # without the distance the old fill bridges the hole
+    assert np.isfinite(dsm.rasterize_dsm(pts, 0.5)[0]).all()

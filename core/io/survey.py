@@ -201,6 +201,20 @@ class TruthSpec:
 
 
 @dataclass(frozen=True)
+class RadiometrySettings:
+    """``[radiometry]``: how the sky's share of the light is handled (core/sky.py).
+
+    ``sky`` is ``"estimate"`` (measure the sky term from shadowed pixels and remove it before
+    the division by ``cos i``), ``"none"`` (direct sun only, the paper's Eq. 5) or ``"auto"``
+    (the key left out: estimate where a swath has enough shadowed pixels, else none, and say
+    so in summary.json). ``min_shadow_pixels``: shadowed pixels of a material a swath needs.
+    """
+
+    sky: str = "auto"
+    min_shadow_pixels: int = 200
+
+
+@dataclass(frozen=True)
 class Survey:
     """A validated survey; every path is absolute and exists."""
 
@@ -212,6 +226,7 @@ class Survey:
     materials: tuple[Material, ...]
     brdf: BrdfSettings
     truth: TruthSpec | None = None
+    radiometry: RadiometrySettings = RadiometrySettings()
 
     @property
     def swaths(self) -> tuple[Swath, ...]:
@@ -334,7 +349,9 @@ def _existing_path(ctx: _Ctx, key: str, value: Any) -> Path:
 # --------------------------------------------------------------------------------------------
 # Sections
 
-_TOP_KEYS = ("survey", "point_cloud", "flight", "material", "brdf", "truth")
+_TOP_KEYS = ("survey", "point_cloud", "flight", "material", "brdf", "radiometry", "truth")
+_RADIOMETRY_KEYS = ("sky", "min_shadow_pixels")
+SKY_MODES = ("none", "estimate")
 _SURVEY_KEYS = ("name", "crs")
 _FLIGHT_KEYS = ("name", "sun", "swath")
 _SUN_KEYS = ("elevation_deg", "azimuth_deg", "time_utc", "latitude_deg", "longitude_deg",
@@ -591,6 +608,23 @@ def _check_unique(ctx: _Ctx, what: str, names: list[str]) -> None:
         seen[key] = name
 
 
+def _parse_radiometry(ctx: _Ctx, value: Any) -> RadiometrySettings:
+    table = _table(ctx, value, "radiometry")
+    sub = ctx.sub("radiometry")
+    _check_keys(sub, table, _RADIOMETRY_KEYS)
+    out = {}
+    if "sky" in table:
+        sky = table["sky"]
+        if sky not in SKY_MODES:
+            raise sub.error(f"sky must be one of {', '.join(repr(m) for m in SKY_MODES)}, not "
+                            f"{_show(sky)}")
+        out["sky"] = sky
+    if "min_shadow_pixels" in table:
+        out["min_shadow_pixels"] = _integer(sub, "min_shadow_pixels",
+                                            table["min_shadow_pixels"], minimum=10)
+    return RadiometrySettings(**out)
+
+
 def load_survey(path: str | os.PathLike) -> Survey:
     """Read and validate a ``survey.toml``.
 
@@ -664,6 +698,9 @@ def load_survey(path: str | os.PathLike) -> Survey:
 
     brdf = _parse_brdf(ctx, doc["brdf"]) if "brdf" in doc else BrdfSettings()
 
+    radiometry = _parse_radiometry(ctx, doc["radiometry"]) if "radiometry" in doc \
+        else RadiometrySettings()
+
     truth = None
     if "truth" in doc:
         table = _table(ctx, doc["truth"], "truth")
@@ -671,4 +708,4 @@ def load_survey(path: str | os.PathLike) -> Survey:
         truth = TruthSpec(_existing_path(ctx.sub("truth"), "path", table["path"]))
 
     return Survey(path=survey_path, name=name, crs=crs, point_cloud=cloud, flights=flights,
-                  materials=materials, brdf=brdf, truth=truth)
+                  materials=materials, brdf=brdf, truth=truth, radiometry=radiometry)

@@ -41,6 +41,8 @@ from scipy import ndimage
 
 from . import bands as bands_mod
 from . import binning, dsm, forecast, frames, normals, radiometry, sam, sensor, shadows, solar
+from . import sky as sky_mod
+from . import skyview
 from . import statistics, validation
 from .brdf_models import model_from_dict
 from .errors import InputError
@@ -333,13 +335,17 @@ def shadow_raster(dsm_grid, dsm_transform, sun_vector, margin_m: float = 0.0, *,
                                 float(tolerance_m), poll)
     else:
         raise ValueError(f"method must be 'sweep' or 'march', got {method!r}")
-    cell = float(min(dsm_transform.pixel_size_m))
-    r = float(margin_m) / cell
-    if r >= 1.0 and out.any():
-        half = int(math.floor(r))
-        yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
-        out = ndimage.binary_dilation(out, structure=(xx * xx + yy * yy) <= r * r + 1e-9)
-    return out
+    return dilate_disc(out, float(margin_m) / float(min(dsm_transform.pixel_size_m)))
+
+
+def dilate_disc(mask: np.ndarray, radius_cells: float) -> np.ndarray:
+    """``mask`` dilated by a disc of ``radius_cells`` (no change below one cell)."""
+    r = float(radius_cells)
+    if r < 1.0 or not mask.any():
+        return mask
+    half = int(math.floor(r))
+    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    return ndimage.binary_dilation(mask, structure=(xx * xx + yy * yy) <= r * r + 1e-9)
 
 
 def _shadow_sweep(dsm_grid, cell_m, sun, horizontal, tolerance_m, poll,
@@ -632,6 +638,10 @@ class _MaterialState:
     discarded: dict = field(default_factory=lambda: {r: 0 for r in DISCARD_REASONS})
     truth_acc: binning.BrdfAccumulator | None = None  # true BRDF of the validated samples
     untrue_acc: binning.BrdfAccumulator | None = None  # measured BRDF of samples with no truth
+    # With a truth and a sky correction: the BRDF without it (the naive cosine correction), and
+    # the untrue samples' share of it, for the with/without comparison of the validation.
+    naive_acc: binning.BrdfAccumulator | None = None
+    naive_untrue_acc: binning.BrdfAccumulator | None = None
     normal_err_planar: AngleHistogram | None = None
     normal_err_all: AngleHistogram | None = None
     # Per cell: mean theta_i, theta_o, cos phi_o, sin phi_o of the used samples (brdf.npz's
@@ -1008,9 +1018,17 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         f"cells of {cell:g} m, kNN radius {rules.knn_radius_m:.3f} m, surface variation floor "
         f"{rules.variation_floor:.2e}")
 
+    sky_mode = survey.radiometry.sky
+    horizon = dsm_up = None
+    if sky_mode != "none":
+        report(0.03, "sky view of the surface model")
+        horizon = skyview.horizon_elevations(dsm_grid, cell)
+        dsm_up = skyview.dsm_normals(dsm_grid, cell)
+
     plan = forecast.plan_flights_for_sun(survey.flights[0].sun,
                                          n_flights=max(opt.forecast_flights))
-    states = _new_states(survey, grid, wavelengths_used.size, scratch, truth is not None, plan)
+    states = _new_states(survey, grid, wavelengths_used.size, scratch, truth is not None, plan,
+                         with_naive=truth is not None and sky_mode != "none")
     n_classes = len(survey.materials) + 1
     confusion = np.zeros((n_classes, n_classes), dtype=np.int64)
     cos_grazing = math.cos(math.radians(opt.grazing_limit_deg))
@@ -1028,11 +1046,15 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             flights_out.append({"name": flight.name, "sun_elevation_deg": el,
                                 "sun_azimuth_deg": az, "sun_vector_enu": [float(v) for v in w_i]})
             base0 = rows_done / n_total_rows
-            shadow_cache[flight.name] = shadow_raster(
-                dsm_grid, dsm_transform, w_i, opt.shadow_margin_m,
+            raw = shadow_raster(
+                dsm_grid, dsm_transform, w_i, 0.0,
                 poll=lambda f: report(0.05 + 0.8 * base0, f"{flight.name}: casting shadows "
                                                           f"({100 * f:.0f} %)"))
-        shadow_grid = shadow_cache[flight.name]
+            margin_cells = opt.shadow_margin_m / cell
+            shadow_cache[flight.name] = (dilate_disc(raw, margin_cells),
+                                         ~dilate_disc(~raw, margin_cells + 1.0)
+                                         if sky_mode != "none" else None)
+        shadow_grid, shadow_core = shadow_cache[flight.name]
         where = f"{survey.path}: swath '{swath.name}'"
         base = rows_done / n_total_rows
         share = cube.lines / n_total_rows
@@ -1047,6 +1069,14 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                                   if all(m.display_color for m in survey.materials) else None)
         for st, c in zip(states, seg.counts):
             st.segmented += int(c)
+        sky_est = sky_mod.SkyEstimate.none(len(survey.materials), job.band_idx.size,
+                                           "[radiometry] sky = \"none\"")
+        if sky_mode != "none":
+            sky_est = _swath_sky(survey, job, seg.labels, sources, sky_mod.SkyGeometry(
+                dsm_transform=dsm_transform, origin=origin, shadow=shadow_grid,
+                shadow_core=shadow_core, horizon=horizon, normals=dsm_up, step=step_grid,
+                w_i=w_i), opt, lambda r, n: report(0.05 + 0.8 * (base + 0.1 * share * r / n),
+                                                   f"{swath.name}: measuring the sky"))
         truth_sw = truth.open_swath(swath.name, (cube.lines, cube.samples)) \
             if truth is not None else None
         ctx = _ChunkContext(
@@ -1055,7 +1085,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             cos_sun=cos_sun, cos_grazing=cos_grazing, sensor_spec=swath.sensor,
             trajectory=None if job.trajectory is None else job.trajectory - origin,
             grid=grid, truth=truth, band_idx=job.band_idx, where=where, swath_name=swath.name,
-            sample_hook=sample_hook)
+            sample_hook=sample_hook, sky=sky_est, horizon=horizon)
         for row0, block in cube.iter_row_chunks(opt.rows_per_chunk, bands=job.band_idx):
             rows = block.shape[0]
             lab = seg.labels[row0:row0 + rows]
@@ -1079,7 +1109,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                            "samples": cube.samples, "bands_used": int(job.band_idx.size),
                            "masked_pixels": int(seg.n_masked),
                            "unlabelled_pixels": int(seg.n_unlabelled),
-                           "segmented": [int(c) for c in seg.counts]})
+                           "segmented": [int(c) for c in seg.counts],
+                           "sky": sky_est.to_dict(job.wavelengths_nm)})
         del seg
 
     report(0.86, "statistics")
@@ -1110,6 +1141,36 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     return summary, states
 
 
+def _swath_sky(survey: Survey, job: "_SwathJob", labels, sources, geometry, opt,
+               progress) -> "sky_mod.SkyEstimate":
+    """The sky of one swath (core/sky.py): measured, or none with the reason.
+
+    ``[radiometry] sky`` left out ("auto"): measured where the swath has enough shadowed pixels,
+    else none (said in summary.json). ``sky = "estimate"`` and too few pixels: an InputError.
+    """
+    n_mat = len(survey.materials)
+    refs = _references_on_bands(survey, sources, job.wavelengths_nm, job.fwhm_nm)
+    sun_zenith_deg = math.degrees(math.acos(float(np.clip(geometry.w_i[2], -1.0, 1.0))))
+    options = sky_mod.SkyOptions(min_shadow_pixels=survey.radiometry.min_shadow_pixels)
+    acc = sky_mod.measure_swath_sky(
+        job.cube, job.band_idx, labels, geometry, refs, [m.threshold_rad for m in survey.materials],
+        sky_mod.prior_sky_fraction(job.wavelengths_nm, sun_zenith_deg),
+        rows_per_chunk=opt.rows_per_chunk, options=options, progress=progress)
+    est = sky_mod.estimate_sky(acc, [m.name for m in survey.materials],
+                               radiance=job.swath.quantity == "radiance", options=options)
+    if est is not None:
+        return est
+    counts = ", ".join(f"{m.name} {int(acc.shadow.count[k].sum())}"
+                       for k, m in enumerate(survey.materials))
+    reason = (f"too few shadowed pixels to measure the sky (need {options.min_shadow_pixels} "
+              f"of a material also seen sunlit; found: {counts})")
+    if survey.radiometry.sky == "estimate":
+        raise InputError(survey.path, f"[radiometry] sky = \"estimate\", but swath "
+                         f"'{job.swath.name}' has {reason}; set sky = \"none\" or lower "
+                         "min_shadow_pixels")
+    return sky_mod.SkyEstimate.none(n_mat, job.band_idx.size, reason)
+
+
 def _bad_bands(cube, survey_bad) -> np.ndarray | None:
     bad = np.zeros(cube.bands, dtype=bool)
     if cube.bad_bands is not None:
@@ -1121,7 +1182,8 @@ def _bad_bands(cube, survey_bad) -> np.ndarray | None:
     return bad
 
 
-def _new_states(survey, grid, n_bands, scratch, with_truth, plan) -> list[_MaterialState]:
+def _new_states(survey, grid, n_bands, scratch, with_truth, plan,
+                with_naive: bool = False) -> list[_MaterialState]:
     out = []
     for m in survey.materials:
         out.append(_MaterialState(
@@ -1133,6 +1195,7 @@ def _new_states(survey, grid, n_bands, scratch, with_truth, plan) -> list[_Mater
             angle_acc=binning.BrdfAccumulator(grid, 4),
             forecast=ForecastReducer(grid, plan),
             truth_acc=binning.BrdfAccumulator(grid, n_bands) if with_truth else None,
+            naive_acc=binning.BrdfAccumulator(grid, n_bands) if with_naive else None,
             normal_err_planar=AngleHistogram() if with_truth else None,
             normal_err_all=AngleHistogram() if with_truth else None))
     return out
@@ -1162,6 +1225,8 @@ class _ChunkContext:
     where: str
     swath_name: str = ""
     sample_hook: Callable | None = None
+    sky: sky_mod.SkyEstimate | None = None
+    horizon: np.ndarray | None = None
 
 
 def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance,
@@ -1230,9 +1295,18 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
     cell[ok] = ctx.grid.cell_index(ti[ok], to[ok], po[ok])
     mark(cell < 0, "outside_grid")
     f = np.full(reflectance.shape, np.nan, dtype=np.float32)
+    f_naive = None
     ok = reason < 0
     if ok.any():
-        f[ok] = radiometry.brdf_from_reflectance(reflectance[ok], ctx.cos_sun, cos_i[ok])
+        if ctx.sky is None or ctx.sky.mode == "none":
+            f[ok] = radiometry.brdf_from_reflectance(reflectance[ok], ctx.cos_sun, cos_i[ok])
+        else:
+            view = skyview.sky_view_factor(n[ok], ctx.horizon[:, sr[ok], sc[ok]].T)
+            f[ok] = ctx.sky.brdf(reflectance[ok], labels[ok], view, ctx.cos_sun, cos_i[ok])
+            if ctx.truth is not None:
+                f_naive = np.full(reflectance.shape, np.nan, dtype=np.float32)
+                f_naive[ok] = radiometry.brdf_from_reflectance(reflectance[ok], ctx.cos_sun,
+                                                               cos_i[ok])
     mark(~np.isfinite(f).all(axis=1), "nan")
     used = reason < 0
     if ctx.sample_hook is not None and used.any():
@@ -1260,13 +1334,16 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
         st.store.append(cell[sel], f_sel)
         st.normal_counts += statistics.normal_counts(ti[sel], n[sel], ctx.grid)
         st.forecast.add(n[sel].astype(np.float32), w_o[sel].astype(np.float32))
+        if st.naive_acc is not None and f_naive is not None:
+            st.naive_acc.add(cell[sel], f_naive[sel])
         if truth_rows is not None:
             _truth_for_samples(st, ctx.truth, truth_rows, rr[sel], cc[sel], n[sel], cell[sel],
-                               f_sel, ctx.band_idx)
+                               f_sel, ctx.band_idx,
+                               None if f_naive is None else f_naive[sel])
 
 
 def _truth_for_samples(st, truth, truth_rows, rows, cols, n_est, cell, f_meas,
-                       band_idx) -> None:
+                       band_idx, f_naive=None) -> None:
     """``rows`` are relative to the chunk (the rows of ``truth_rows``)."""
     t_labels, t_normals, t_geom, planar = truth_rows
     n_true = t_normals[rows, cols].astype(np.float64)
@@ -1286,6 +1363,10 @@ def _truth_for_samples(st, truth, truth_rows, rows, cols, n_est, cell, f_meas,
             if st.untrue_acc is None:
                 st.untrue_acc = binning.BrdfAccumulator(st.acc.grid, f_meas.shape[1])
             st.untrue_acc.add(cell[sel], f_meas[sel])
+            if f_naive is not None:
+                if st.naive_untrue_acc is None:
+                    st.naive_untrue_acc = binning.BrdfAccumulator(st.acc.grid, f_meas.shape[1])
+                st.naive_untrue_acc.add(cell[sel], f_naive[sel])
             continue
         w_i, w_o, z = _local_vectors(g[sel, 2], g[sel, 3], g[sel, 4])
         f_true = model.evaluate(w_i, w_o, z)
@@ -1294,13 +1375,15 @@ def _truth_for_samples(st, truth, truth_rows, rows, cols, n_est, cell, f_meas,
         st.truth_acc.add(cell[sel], f_true.astype(np.float64))
 
 
-def _paired_mean(st: _MaterialState) -> np.ndarray:
+def _paired_mean(st: _MaterialState, naive: bool = False) -> np.ndarray:
     """Mean measured BRDF per cell over the samples that have a truth (all used samples but
-    those in ``untrue_acc``), so that it pairs with ``truth_acc``."""
-    if st.untrue_acc is None:
-        return st.acc.mean()
-    count = st.acc.count - st.untrue_acc.count
-    total = st.acc.sum() - st.untrue_acc.sum()
+    those in ``untrue_acc``), so that it pairs with ``truth_acc``; ``naive``: the BRDF
+    without the sky correction."""
+    acc, untrue = (st.naive_acc, st.naive_untrue_acc) if naive else (st.acc, st.untrue_acc)
+    if untrue is None:
+        return acc.mean()
+    count = acc.count - untrue.count
+    total = acc.sum() - untrue.sum()
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(count[..., None] > 0, total / count[..., None], np.nan)
 
@@ -1352,7 +1435,31 @@ def _material_validation(st: _MaterialState, brdf) -> dict:
     out["normals"]["all_samples"] = st.normal_err_all.summary()
     out["brdf"] = validation.brdf_errors(_paired_mean(st), st.truth_acc.mean(),
                                          st.truth_acc.count, min_samples=brdf.min_cell_samples)
+    out["brdf_by_theta_i"] = _errors_by_theta_i([st], brdf)
     return out
+
+
+def _errors_by_theta_i(states, brdf) -> dict:
+    """BRDF error against the truth per theta_i range, with and (where a sky correction ran)
+    without the sky correction: ``{"with_sky_correction": [...], "without": [...]}``."""
+    def per_range(naive: bool) -> list:
+        out = []
+        n_ranges = states[0].truth_acc.count.shape[0]
+        for i in range(n_ranges):
+            means = np.concatenate([_paired_mean(st, naive)[i].reshape(-1, st.acc.n_bands)
+                                    for st in states])
+            truths = np.concatenate([st.truth_acc.mean()[i].reshape(-1, st.acc.n_bands)
+                                     for st in states])
+            counts = np.concatenate([st.truth_acc.count[i].reshape(-1) for st in states])
+            out.append(validation.brdf_errors(means, truths, counts,
+                                              min_samples=brdf.min_cell_samples))
+        return out
+
+    result = {"theta_i_edges_deg": [float(e) for e in states[0].acc.grid.theta_i_edges_deg],
+              "with_sky_correction": per_range(False)}
+    if all(st.naive_acc is not None for st in states):
+        result["without_sky_correction"] = per_range(True)
+    return result
 
 
 def _overall_validation(states, confusion, survey, brdf) -> dict:
@@ -1375,6 +1482,13 @@ def _overall_validation(states, confusion, survey, brdf) -> dict:
                                     np.concatenate([c.reshape(-1) for c in counts]),
                                     min_samples=brdf.min_cell_samples)
     brdf_v["min_samples"] = int(brdf.min_cell_samples)
+    brdf_v["by_theta_i"] = _errors_by_theta_i(states, brdf)
+    if all(st.naive_acc is not None for st in states):
+        naive = [_paired_mean(st, naive=True) for st in states]
+        brdf_v["without_sky_correction"] = validation.brdf_errors(
+            np.concatenate([m.reshape(-1, m.shape[-1]) for m in naive]),
+            np.concatenate([m.reshape(-1, m.shape[-1]) for m in truths]),
+            np.concatenate([c.reshape(-1) for c in counts]), min_samples=brdf.min_cell_samples)
     return {"segmentation": {"overall_accuracy": seg["overall_accuracy"], "kappa": seg["kappa"],
                              "mask": "truth sunlit pixels", "pixels": int(confusion.sum()),
                              "per_class": seg.get("per_class", {}),

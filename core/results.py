@@ -669,6 +669,45 @@ def _validation_row(scope: str, v: dict) -> list[str]:
             _fmt(brdf.get("p95_relative_error"), ".3f"), _fmt_int(brdf.get("cells"))]
 
 
+_SKY_REPORT_NM = (450.0, 550.0, 650.0, 750.0, 850.0)
+
+
+def _sky_section(summary: dict, thetas) -> list[str]:
+    """The sky term per swath (docs/CONVENTIONS.md, "Skylight") and, with a truth, the BRDF
+    error per incident range with and without its correction."""
+    swaths = [s for s in summary.get("swaths") or [] if s.get("sky")]
+    if not swaths:
+        return []
+    out = ["## Skylight", "",
+           "Estimated share of the sky in the horizontal irradiance, s = E_sky / (E_sun cos "
+           "theta_sun + E_sky), per band (core/sky.py).", ""]
+    rows = []
+    for sw in swaths:
+        sky = sw["sky"]
+        wl = np.asarray(sky.get("wavelengths_nm") or [], float)
+        frac = np.asarray(sky.get("sky_fraction") or [], float)
+        cells = []
+        for nm in _SKY_REPORT_NM:
+            inside = wl.size and wl[0] - 5 <= nm <= wl[-1] + 5
+            cells.append(_fmt(float(np.interp(nm, wl, frac)), ".3f")
+                         if inside and sky.get("mode") == "estimate" else "-")
+        rows.append([sw["name"], sky.get("mode", ""), *cells, sky.get("reason", "")])
+    out += _table(["Swath", "Sky", *(f"{nm:g} nm" for nm in _SKY_REPORT_NM), "How"], rows)
+    out.append("")
+    by = ((summary.get("validation") or {}).get("brdf") or {}).get("by_theta_i") or {}
+    if by.get("without_sky_correction"):
+        rows = []
+        for key, label in (("with_sky_correction", "with the sky correction"),
+                           ("without_sky_correction", "without (cosine correction only)")):
+            rows.append([label, *(_fmt(_num(e.get("median_relative_error")) * 100
+                                       if _num(e.get("median_relative_error")) is not None
+                                       else None, ".2f") for e in by[key])])
+        out += ["BRDF median relative error (%) against the ground truth per incident range:",
+                ""]
+        out += _table(["", *thetas], rows) + [""]
+    return out
+
+
 def report_markdown(summary: dict) -> str:
     """Render ``report.md`` from a summary dict: Tables 1-5 with the paper's columns (plus a
     few of ours), the validation table when there is ground truth, and the figures.
@@ -737,6 +776,8 @@ def report_markdown(summary: dict) -> str:
         out += _table(["Scope", "Overall accuracy", "Kappa", "Normal error median (°)",
                        "Normal error p95 (°)", "BRDF rel. error median", "BRDF rel. error p95",
                        "Cells"], rows) + [""]
+
+    out += _sky_section(summary, thetas)
 
     band_nm = bands.get("report_band_nm")
     band_text = f" at {band_nm:g} nm" if _num(band_nm) is not None else ""

@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import sam
+from . import sam, skyview
 
 _PRIOR_TABLE = Path(__file__).resolve().parent / "data" / "sky" / "clear_sky_fraction.csv"
 
@@ -109,6 +109,18 @@ class SkyOptions:
     brightness_window: float = 2.0
 
 
+def _group_sum(index, values, n_groups: int) -> np.ndarray:
+    """``out[g] = values[index == g].sum(axis=0)`` for (N, B) values, (n_groups, B) float64."""
+    out = np.zeros((n_groups, values.shape[1]))
+    if index.size == 0:
+        return out
+    order = np.argsort(index, kind="stable")
+    idx = index[order]
+    starts = np.concatenate([[0], np.nonzero(np.diff(idx))[0] + 1])
+    out[idx[starts]] = np.add.reduceat(np.asarray(values, np.float64)[order], starts, axis=0)
+    return out
+
+
 class _BinnedMean:
     """Per material mean spectra with outliers dropped by brightness (mergeable, bounded).
 
@@ -135,9 +147,7 @@ class _BinnedMean:
         flat = m * self.BINS + b
         n_flat = self.count.size
         self.count += np.bincount(flat, minlength=n_flat).reshape(self.count.shape)
-        v = values[ok].astype(np.float64)
-        s = self.sum.reshape(n_flat, -1)
-        np.add.at(s, flat, v)
+        self.sum += _group_sum(flat, values[ok], n_flat).reshape(self.sum.shape)
         if extra is not None:
             self.extra += np.bincount(flat, weights=np.asarray(extra, float)[ok],
                                       minlength=n_flat).reshape(self.count.shape)
@@ -185,14 +195,13 @@ class SkyAccumulator:
         m, a, c, v = labels[keep] - 1, apparent[keep].astype(np.float64), c[keep], view[keep]
         h = open_horizontal[keep]
         self.horizontal.add(m[h], a[h], extra=v[h])
-        self.n_sunlit += np.bincount(m, minlength=self.n_materials)
-        for k in np.unique(m):
-            sel = m == k
-            self.sum_ac[k] += (a[sel] * c[sel, None]).sum(axis=0)
-            self.sum_av[k] += (a[sel] * v[sel, None]).sum(axis=0)
-            self.sum_cc[k] += float((c[sel] ** 2).sum())
-            self.sum_cv[k] += float((c[sel] * v[sel]).sum())
-            self.sum_vv[k] += float((v[sel] ** 2).sum())
+        nm = self.n_materials
+        self.n_sunlit += np.bincount(m, minlength=nm)
+        self.sum_ac += _group_sum(m, a * c[:, None], nm)
+        self.sum_av += _group_sum(m, a * v[:, None], nm)
+        self.sum_cc += np.bincount(m, weights=c * c, minlength=nm)
+        self.sum_cv += np.bincount(m, weights=c * v, minlength=nm)
+        self.sum_vv += np.bincount(m, weights=v * v, minlength=nm)
 
 
 @dataclass(frozen=True)
@@ -308,15 +317,106 @@ def estimate_sky(acc: SkyAccumulator, material_names, *, radiance: bool,
     return SkyEstimate("estimate", reason, sigma, direct, fraction, correction, tuple(info))
 
 
-def label_shadowed(apparent, references, thresholds_rad, sky_shape) -> np.ndarray:
+def label_shadowed(apparent, references, thresholds_rad, sky_shape,
+                   exponents=(0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5)) -> np.ndarray:
     """SAM labels (1-based, 0 = none) of shadowed pixels against sky-tinted references.
 
-    A shadowed pixel's spectrum is its material's times the sky's (``C = sigma rho``), so the
-    references are multiplied by ``sky_shape`` (any scale) before the angles are taken.
+    A shadowed pixel's spectrum is its material's times the sky's (``C = sigma rho``). The sky
+    of a real flight is bluer or greyer than the clear-sky prior, so each reference is tried
+    with the tints ``sky_shape ** g`` for every ``g`` in ``exponents`` (0: no tint, 1: the
+    prior); a pixel takes the material of its smallest angle if that is within the
+    material's threshold.
     """
-    refs = np.asarray(references, float) * np.asarray(sky_shape, float)[None, :]
-    angles = sam.spectral_angles(np.asarray(apparent, np.float32), refs.astype(np.float32))
-    best = np.argmin(np.where(np.isfinite(angles), angles, np.inf), axis=1)
-    best_angle = angles[np.arange(angles.shape[0]), best] if angles.size else np.zeros(0)
-    ok = best_angle <= np.asarray(thresholds_rad, float)[best]
+    refs = np.asarray(references, float)
+    shape = np.clip(np.asarray(sky_shape, float), 1e-6, None)
+    m = refs.shape[0]
+    tinted = np.concatenate([refs * (shape ** g)[None, :] for g in exponents])
+    angles = sam.spectral_angles(np.asarray(apparent, np.float32), tinted.astype(np.float32))
+    if angles.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    angles = np.where(np.isfinite(angles), angles, np.inf).reshape(-1, len(exponents), m)
+    per_material = angles.min(axis=1)
+    best = np.argmin(per_material, axis=1)
+    ok = per_material[np.arange(best.size), best] <= np.asarray(thresholds_rad, float)[best]
     return np.where(ok, best + 1, 0).astype(np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class SkyGeometry:
+    """What the sky pass of one flight needs from the DSM (read-only).
+
+    ``shadow`` is the pipeline's shadow mask (dilated by its margin), ``shadow_core`` the
+    cells shadowed with the margin to spare (the raw mask eroded by margin + one cell), so
+    neither set reaches across a shadow's outline. ``horizon`` is
+    :func:`.skyview.horizon_elevations` of the DSM, ``normals`` :func:`.skyview.dsm_normals`.
+    """
+
+    dsm_transform: object
+    origin: np.ndarray
+    shadow: np.ndarray
+    shadow_core: np.ndarray
+    horizon: np.ndarray
+    normals: np.ndarray
+    step: np.ndarray | None
+    w_i: np.ndarray
+
+    def cells(self, x_local, y_local):
+        col, row = self.dsm_transform.map_to_pixel(x_local, y_local)
+        shape = self.shadow.shape
+        inside = (row >= 0) & (row < shape[0]) & (col >= 0) & (col < shape[1])
+        r = np.clip(np.floor(row).astype(np.int64), 0, shape[0] - 1)
+        c = np.clip(np.floor(col).astype(np.int64), 0, shape[1] - 1)
+        return r, c, inside
+
+    def view_factor(self, r, c, normals) -> np.ndarray:
+        """Sky view of samples in cells (r, c) with the given normals (N, 3)."""
+        return skyview.sky_view_factor(normals, self.horizon[:, r, c].T)
+
+
+def measure_swath_sky(cube, band_idx, labels, geometry: SkyGeometry, references,
+                      thresholds_rad, sky_shape, *, rows_per_chunk: int = 64,
+                      to_apparent=None, options: SkyOptions = SkyOptions(),
+                      progress=None) -> SkyAccumulator:
+    """One read pass over a swath: the sunlit and shadowed pixels of every material.
+
+    ``labels`` is the swath's SAM label raster (sunlit pixels keep it); shadowed pixels are
+    labelled by :func:`label_shadowed` with ``sky_shape``. ``to_apparent(row0, block)``
+    turns a block into apparent reflectance (identity for reflectance swaths).
+    """
+    opt = options
+    refs = np.asarray(references, float)
+    acc = SkyAccumulator(refs.shape[0], len(band_idx))
+    cos_sun = float(geometry.w_i[2])
+    cos_h = math.cos(math.radians(opt.horizontal_deg))
+    for row0, block in cube.iter_row_chunks(rows_per_chunk, bands=band_idx):
+        if to_apparent is not None:
+            block = to_apparent(row0, block)
+        rows, cols = block.shape[:2]
+        rr, cc = np.mgrid[row0:row0 + rows, 0:cols]
+        x, y = cube.transform.pixel_to_map(cc.ravel() + 0.5, rr.ravel() + 0.5)
+        r, c, inside = geometry.cells(x - geometry.origin[0], y - geometry.origin[1])
+        n = geometry.normals[r, c].astype(np.float64)
+        ok = inside & np.isfinite(n).all(axis=1)
+        if geometry.step is not None:
+            ok &= ~geometry.step[r, c]
+        cos_i = n @ geometry.w_i
+        lab = labels[row0:row0 + rows].reshape(-1).astype(np.int64)
+        a = block.reshape(-1, block.shape[2])
+        sunlit = ok & ~geometry.shadow[r, c] & (cos_i >= opt.min_cos_i) & (lab > 0)
+        shadowed = ok & (geometry.shadow_core[r, c] | (cos_i <= -opt.min_cos_i))
+        pick = np.nonzero(sunlit | shadowed)[0]
+        if pick.size:
+            v = geometry.view_factor(r[pick], c[pick], n[pick])
+            good = v >= opt.min_view_factor
+            pick, v = pick[good], v[good]
+            sun_sel = sunlit[pick]
+            i_sun, i_sh = pick[sun_sel], pick[~sun_sel]
+            horizontal = (n[i_sun, 2] >= cos_h) & (v[sun_sel] >= opt.open_view_factor)
+            acc.add_sunlit(lab[i_sun], a[i_sun], cos_i[i_sun] / cos_sun, v[sun_sel],
+                           horizontal)
+            if i_sh.size:
+                sh_labels = label_shadowed(a[i_sh], refs, thresholds_rad, sky_shape)
+                acc.add_shadowed(sh_labels, a[i_sh], v[~sun_sel])
+        if progress is not None:
+            progress(row0 + rows, cube.lines)
+    return acc

@@ -9,9 +9,8 @@ sky irradiance on an open horizontal surface), the sky irradiance it receives is
 ``V = 1`` on open horizontal ground, ``(1 + n_z) / 2`` on an unobstructed tilted facet, less next
 to walls, under trees and in street canyons. The visible sky is the part of the upper hemisphere
 above the local horizon, which :func:`horizon_elevations` finds on the DSM in ``n_azimuths``
-compass directions; :func:`sky_view_factor` integrates over it with a fixed quadrature (azimuth
-sectors x elevation rings, each ring counted by the fraction of it above the horizon), normalised
-so that open horizontal ground gives exactly 1.
+compass directions; :func:`sky_view_factor` integrates over it, analytically in elevation and by
+the midpoint rule in azimuth, so that open horizontal ground gives exactly 1.
 
 The DSM holds the top surface: overhangs and tree crowns are solid, NaN cells (holes in the cloud)
 never obstruct.
@@ -23,7 +22,7 @@ import math
 
 import numpy as np
 
-__all__ = ["horizon_elevations", "sky_view_factor", "SkyQuadrature"]
+__all__ = ["dsm_normals", "horizon_elevations", "sky_view_factor"]
 
 
 def horizon_elevations(dsm_grid, cell_m: float, *, n_azimuths: int = 16,
@@ -83,65 +82,56 @@ def horizon_elevations(dsm_grid, cell_m: float, *, n_azimuths: int = 16,
     return out
 
 
-class SkyQuadrature:
-    """Directions and weights of the sky integral: ``n_azimuths`` sectors x ``n_rings`` rings.
-
-    Sector ``k`` is centred on azimuth ``k 360 / n_azimuths`` (the directions of
-    :func:`horizon_elevations`); rings are uniform in elevation. Weight of a cell: its solid
-    angle ``dphi (sin e_hi - sin e_lo)``, divided by ``sum(weight sin e)`` so that open
-    horizontal ground integrates to exactly 1.
-    """
-
-    def __init__(self, n_azimuths: int = 16, n_rings: int = 16):
-        self.n_azimuths, self.n_rings = int(n_azimuths), int(n_rings)
-        edges = np.linspace(0.0, math.pi / 2.0, self.n_rings + 1)
-        self.ring_lo_rad, self.ring_hi_rad = edges[:-1], edges[1:]
-        e = 0.5 * (edges[:-1] + edges[1:])
-        az = 2.0 * math.pi * np.arange(self.n_azimuths) / self.n_azimuths
-        dphi = 2.0 * math.pi / self.n_azimuths
-        # directions (K, E, 3) in ENU
-        self.directions = np.stack([np.cos(e)[None, :] * np.sin(az)[:, None],
-                                    np.cos(e)[None, :] * np.cos(az)[:, None],
-                                    np.broadcast_to(np.sin(e), (self.n_azimuths, self.n_rings))],
-                                   axis=-1)
-        w = dphi * (np.sin(edges[1:]) - np.sin(edges[:-1]))
-        weights = np.broadcast_to(w, (self.n_azimuths, self.n_rings))
-        self.weights = weights / float((weights * self.directions[..., 2]).sum())
-
-
-def sky_view_factor(normals, horizons_rad, quadrature: SkyQuadrature | None = None,
-                    block: int = 8192) -> np.ndarray:
+def sky_view_factor(normals, horizons_rad, block: int = 65536) -> np.ndarray:
     """Sky-view factor ``V`` of facets with the given normals and horizons.
+
+    The integral over elevation is analytic: toward azimuth ``a`` the integrand is
+    ``(p cos e + q sin e) cos e`` with ``p = n_h . u(a)``, ``q = n_z``; from the higher of the
+    horizon ``h`` and the facet's own tangent plane ``e0 = atan2(max(0, -p), q)`` to the zenith
+    it integrates to ``p (pi/4 - h'/2 - sin(2h')/4) + q cos^2(h') / 2``. The azimuth integral
+    is the midpoint rule over the K horizon directions, so open horizontal ground gives
+    exactly 1 (an unobstructed tilted facet (1 + n_z)/2 within 0.1 % at K = 16).
 
     Parameters
     ----------
     normals : (N, 3) array
-        Unit normals (ENU).
+        Unit normals (ENU), ``n_z >= 0``.
     horizons_rad : (N, K) array
-        Horizon elevation per sample in the K directions of :func:`horizon_elevations` (its
-        raster read at the samples' cells, transposed); NaN counts as an open horizon.
-    quadrature : SkyQuadrature, optional
-        Must have ``n_azimuths == K``.
+        Horizon elevation per sample in the K directions of :func:`horizon_elevations`
+        (azimuths ``k 360 / K``); NaN counts as an open horizon.
 
     Returns
     -------
     (N,) float64 in [0, 1]; NaN where the normal is not finite.
     """
     n = np.asarray(normals, dtype=np.float64)
-    h = np.asarray(horizons_rad, dtype=np.float64)
-    q = quadrature or SkyQuadrature(n_azimuths=h.shape[1])
-    if h.shape[1] != q.n_azimuths:
-        raise ValueError(f"horizons have {h.shape[1]} directions, the quadrature "
-                         f"{q.n_azimuths}")
-    dirs = q.directions.reshape(-1, 3)                      # (K E, 3)
-    weights = q.weights.reshape(1, q.n_azimuths, q.n_rings)
-    span = q.ring_hi_rad - q.ring_lo_rad
-    out = np.full(n.shape[0], np.nan)
+    h_all = np.asarray(horizons_rad, dtype=np.float64)
+    k = h_all.shape[1]
+    az = 2.0 * math.pi * np.arange(k) / k
+    u = np.stack([np.sin(az), np.cos(az)])                  # (2, K) horizontal unit vectors
+    out = np.empty(n.shape[0])
     for s in range(0, n.shape[0], block):
         e = min(n.shape[0], s + block)
-        hb = np.nan_to_num(h[s:e], nan=0.0)[:, :, None]     # (b, K, 1)
-        visible = np.clip((q.ring_hi_rad[None, None, :] - hb) / span[None, None, :], 0.0, 1.0)
-        facing = np.maximum(n[s:e] @ dirs.T, 0.0).reshape(e - s, q.n_azimuths, q.n_rings)
-        out[s:e] = (visible * facing * weights).sum(axis=(1, 2))
+        p = n[s:e, :2] @ u                                    # (b, K)
+        q = n[s:e, 2:3]
+        h = np.nan_to_num(h_all[s:e], nan=0.0)
+        with np.errstate(invalid="ignore"):
+            h = np.maximum(h, np.arctan2(np.maximum(-p, 0.0), q))
+        term = p * (math.pi / 4.0 - h / 2.0 - np.sin(2.0 * h) / 4.0) + q * np.cos(h) ** 2 / 2.0
+        out[s:e] = term.sum(axis=1) * (2.0 / k)               # (1/pi) * dphi = 2 / K
     out[~np.isfinite(n).all(axis=1)] = np.nan
     return np.clip(out, 0.0, 1.0, out=out)
+
+
+def dsm_normals(dsm_grid, cell_m: float) -> np.ndarray:
+    """Unit normals (rows, cols, 3) ENU of a north-up DSM from its central differences.
+
+    NaN where a cell or a neighbour it needs is NaN. Coarse next to steps (a wall foot reads
+    as a steep slope): callers exclude height steps.
+    """
+    z = np.asarray(dsm_grid, dtype=np.float64)
+    dz_drow, dz_dcol = np.gradient(z, float(cell_m))
+    # rows grow southward: dz/dy = -dz/drow
+    n = np.stack([-dz_dcol, dz_drow, np.ones_like(z)], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    return n.astype(np.float32)

@@ -221,6 +221,9 @@ def survey_document(renderer: Renderer, swath_paths: dict) -> dict:
                  "theta_i_edges_deg": [0.0, 20.0, 40.0, 60.0, 80.0],
                  "theta_o_bins": 16, "phi_o_bins": 16, "bad_bands": [], "knn": 30,
                  "report_band_nm": 661.0, "min_cell_samples": 10},
+        # The demo's sky lights shadowed pixels only (render.py): sunlit pixels hold no sky
+        # term to remove, so the survey says so.
+        "radiometry": {"sky": "none"},
         "truth": {"path": "truth/truth.json"},
     }
 

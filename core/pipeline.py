@@ -1115,8 +1115,11 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             if truth_sw is not None:
                 truth_rows = truth_sw.rows(row0, row0 + rows, opt.planar_window_px)
                 t_labels, geom = truth_rows[0], truth_rows[2]
-                # scored over the truly sunlit pixels whose true class is a survey material
-                sunlit = (geom[..., 5] > 0.5) & (t_labels >= 0) & (t_labels < n_classes)
+                # scored over the truly sunlit pixels (theta_i < 80 deg: the grid's range)
+                # whose true class is a survey material
+                with np.errstate(invalid="ignore"):
+                    sunlit = ((geom[..., 5] > 0.5) & (geom[..., 2] < 80.0) & (t_labels >= 0)
+                              & (t_labels < n_classes))
                 confusion += np.bincount(
                     t_labels[sunlit] * n_classes + lab[sunlit].astype(np.int64),
                     minlength=n_classes * n_classes).reshape(n_classes, n_classes)
@@ -1518,7 +1521,8 @@ def _overall_validation(states, confusion, survey, brdf) -> dict:
             np.concatenate([m.reshape(-1, m.shape[-1]) for m in truths]),
             np.concatenate([c.reshape(-1) for c in counts]), min_samples=brdf.min_cell_samples)
     return {"segmentation": {"overall_accuracy": seg["overall_accuracy"], "kappa": seg["kappa"],
-                             "mask": "truth sunlit pixels", "pixels": int(confusion.sum()),
+                             "mask": "truth sunlit pixels, theta_i < 80 deg",
+                             "pixels": int(confusion.sum()),
                              "per_class": seg.get("per_class", {}),
                              "confusion": confusion.tolist()},
             "normals": normals_v, "brdf": brdf_v}

@@ -261,3 +261,35 @@ def resample_spectrum(src_wl_nm, src_values, dst_wl_nm, dst_fwhm_nm=None, *,
             raise InputError(source, "every destination FWHM must be a positive number of nm")
         weights = gaussian_weights(wl, dst, fwhm)
     return values @ weights.T
+
+
+def mostly_nan_bands(cube, band_idx, *, max_rows: int = 64, fraction: float = 0.5
+                     ) -> np.ndarray:
+    """Which of the bands ``band_idx`` of a cube are NaN in most of its pixels.
+
+    A band is NaN where the cube's ``data ignore value`` (or a NaN on disk) is. Counted over
+    up to ``max_rows`` rows spread evenly over the swath (the first and last included; every
+    row of a shorter swath) and over the pixels that have at least one finite band among
+    ``band_idx`` (the no-data border of an orthorectified swath does not count): a band NaN
+    in more than ``fraction`` of those is "mostly NaN". Such a band would mask nearly every
+    pixel for SAM (a pixel with a NaN in a used band is masked), so the pipeline drops it
+    instead (docs/SEGMENTATION.md, "Bad bands").
+
+    Returns
+    -------
+    bool (len(band_idx),)
+    """
+    idx = np.asarray(band_idx, dtype=np.intp)
+    lines = int(cube.lines)
+    rows = np.unique(np.linspace(0, lines - 1, min(int(max_rows), lines)).round().astype(int))
+    nan_count = np.zeros(idx.size, dtype=np.int64)
+    valid = 0
+    for r in rows.tolist():
+        block = cube.read_rows(r, r + 1, bands=idx)[0]  # (samples, nb)
+        nan = np.isnan(block)
+        some = ~nan.all(axis=1)
+        valid += int(some.sum())
+        nan_count += nan[some].sum(axis=0)
+    if valid == 0:
+        return np.zeros(idx.size, dtype=bool)
+    return nan_count > float(fraction) * valid

@@ -40,7 +40,8 @@ import numpy as np
 from scipy import ndimage
 
 from . import bands as bands_mod
-from . import binning, dsm, forecast, frames, normals, radiometry, sam, sensor, shadows, solar
+from . import binning, dsm, forecast, frames, normals, radiance, radiometry, sam, sensor
+from . import shadows, solar
 from . import statistics, validation
 from .brdf_models import model_from_dict
 from .errors import InputError
@@ -652,10 +653,20 @@ class _SourceSpectrum:
     wavelengths_nm: np.ndarray
     values: np.ndarray
     fwhm_nm: np.ndarray | None
+    # the survey's swath band indices the values are on (a swath-pixel reference read on
+    # the bands used): taken as they are, never resampled
+    band_idx: np.ndarray | None = None
 
 
-def _reference_sources(survey: Survey, cubes: dict) -> list[_SourceSpectrum]:
-    """Each material's reference spectrum on its own wavelengths (before resampling)."""
+def _reference_sources(survey: Survey, cubes: dict, band_idx=None,
+                       radiometries=None) -> list[_SourceSpectrum]:
+    """Each material's reference spectrum on its own wavelengths (before resampling).
+
+    A swath-pixel reference is the mean of its pixels on the bands ``band_idx`` (the bands
+    the survey uses, bad bands out: :func:`survey_bands`; None: its swath's own good bands),
+    as apparent reflectance for a radiance swath (``radiometries``: swath name ->
+    :class:`.radiance.SwathRadiometry` on those bands).
+    """
     out = []
     libraries: dict = {}
     for m in survey.materials:
@@ -675,18 +686,33 @@ def _reference_sources(survey: Survey, cubes: dict) -> list[_SourceSpectrum]:
                                        np.asarray(spec.reflectance, float), None))
         else:
             cube = cubes[ref.swath]
-            values = sam.reference_from_pixels(cube, ref.row, ref.col, ref.radius_px,
-                                               source=f"{where}: reference")
             if cube.wavelengths_nm is None:
                 raise InputError(cube.path, "has no 'wavelength' list; a swath reference needs one")
-            out.append(_SourceSpectrum(np.asarray(cube.wavelengths_nm, float),
-                                       np.asarray(values, float), cube.fwhm_nm))
+            idx = band_idx
+            if idx is None:
+                idx = survey_bands(survey, {ref.swath: cube}).band_idx
+            rad = (radiometries or {}).get(ref.swath)
+            values = sam.reference_from_pixels(
+                cube, ref.row, ref.col, ref.radius_px, bands=idx, source=f"{where}: reference",
+                transform=None if rad is None else rad.reflectance)
+            fwhm = None if cube.fwhm_nm is None else np.asarray(cube.fwhm_nm, float)[idx]
+            out.append(_SourceSpectrum(np.asarray(cube.wavelengths_nm, float)[idx],
+                                       np.asarray(values, float), fwhm,
+                                       band_idx=np.asarray(idx)))
     return out
 
 
-def _references_on_bands(survey: Survey, sources, wl_nm, fwhm_nm) -> np.ndarray:
+def _references_on_bands(survey: Survey, sources, wl_nm, fwhm_nm, band_idx=None) -> np.ndarray:
+    """The references on the bands ``band_idx`` (wavelengths ``wl_nm``): a swath-pixel
+    reference on the same swath bands is subset (all swaths share the sensor's bands), any
+    other source resampled from its own (good) bands with the bands' response."""
     refs = np.empty((len(sources), wl_nm.size), dtype=np.float64)
     for i, (m, s) in enumerate(zip(survey.materials, sources)):
+        if s.band_idx is not None and band_idx is not None:
+            pos = {int(b): k for k, b in enumerate(s.band_idx)}
+            if all(int(b) in pos for b in band_idx):
+                refs[i] = s.values[[pos[int(b)] for b in band_idx]]
+                continue
         same = s.wavelengths_nm.shape == wl_nm.shape and np.allclose(s.wavelengths_nm, wl_nm)
         if same:
             refs[i] = s.values
@@ -807,31 +833,115 @@ def _check_cube(swath, cube) -> None:
 
 
 def swath_bands(survey: Survey, swath, cube) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Stage 1: the band indices a swath contributes (band range, bad bands), their
-    wavelengths and FWHM (nm)."""
-    where = f"{survey.path}: swath '{swath.name}'"
-    band_idx = bands_mod.band_subset(cube.wavelengths_nm, survey.brdf.band_range_nm,
-                                     _bad_bands(cube, survey.brdf.bad_bands),
+    """Stage 1 for one swath alone: the band indices it contributes (band range, bad bands,
+    mostly-NaN bands: :func:`survey_bands`), their wavelengths and FWHM (nm)."""
+    b = survey_bands(survey, {swath.name: cube})
+    return b.band_idx, b.wavelengths_nm, b.fwhm_nm
+
+
+@dataclass(frozen=True, eq=False)
+class SurveyBands:
+    """The bands a survey works on (:func:`survey_bands`).
+
+    ``dropped`` (summary.json ``bands.dropped``): wavelengths (nm) inside the band range left
+    out, ``bad_bands_nm`` (a header's ``bbl`` or ``[brdf] bad_bands``) and
+    ``mostly_nan_nm`` (swath name -> bands NaN in most of its pixels).
+    """
+
+    band_idx: np.ndarray
+    wavelengths_nm: np.ndarray
+    fwhm_nm: np.ndarray | None
+    dropped: dict
+
+
+def survey_bands(survey: Survey, cubes: dict) -> SurveyBands:
+    """Stage 1: the bands every swath of ``cubes`` (name -> cube) contributes.
+
+    The swaths share the sensor's bands (same count, wavelengths within 0.5 nm on the bands
+    kept), and they all use the same bands: those inside ``[brdf] band_range_nm`` that no
+    swath's header marks bad (``bbl`` = 0), that ``[brdf] bad_bands`` does not list, and
+    that are not NaN in most pixels of any swath (:func:`.bands.mostly_nan_bands`). So no
+    result (SAM, references, BRDF tables, fits) ever holds a band a header marks bad, and
+    the swaths' BRDF samples share their bands.
+    """
+    names = list(cubes)
+    first = cubes[names[0]]
+    where = f"{survey.path}: swath '{names[0]}'"
+    bad = np.zeros(first.bands, dtype=bool)
+    for name in names:
+        cube = cubes[name]
+        if cube.bands != first.bands:
+            raise InputError(cube.path, f"has {cube.bands} bands, swath '{names[0]}' "
+                             f"{first.bands}; all swaths of a survey must share the sensor's bands")
+        bad |= _bad_bands(cube, survey.brdf.bad_bands)
+    candidates = bands_mod.band_subset(first.wavelengths_nm, survey.brdf.band_range_nm, bad,
+                                       source=f"{where}: brdf.band_range_nm")
+    in_range = bands_mod.band_subset(first.wavelengths_nm, survey.brdf.band_range_nm, None,
                                      source=f"{where}: brdf.band_range_nm")
-    wl = np.asarray(cube.wavelengths_nm, float)[band_idx]
-    fwhm = None if cube.fwhm_nm is None else np.asarray(cube.fwhm_nm, float)[band_idx]
-    return band_idx, wl, fwhm
+    wl_all = np.asarray(first.wavelengths_nm, float)
+    keep = np.ones(candidates.size, dtype=bool)
+    mostly_nan = {}
+    for name in names:
+        nan = bands_mod.mostly_nan_bands(cubes[name], candidates)
+        if nan.any():
+            mostly_nan[name] = [float(w) for w in wl_all[candidates[nan]]]
+        keep &= ~nan
+    if not keep.any():
+        raise InputError(cubes[names[0]].path, "every band left after the bad bands is NaN (the "
+                         "'data ignore value') in most pixels")
+    band_idx = candidates[keep]
+    wl = wl_all[band_idx]
+    for name in names[1:]:
+        other = np.asarray(cubes[name].wavelengths_nm, float)[band_idx]
+        if not np.allclose(other, wl, atol=0.5):
+            raise InputError(cubes[name].path, "its bands differ from the first swath's; all "
+                             "swaths of a survey must share the sensor's bands")
+    fwhm = None if first.fwhm_nm is None else np.asarray(first.fwhm_nm, float)[band_idx]
+    dropped = {"bad_bands_nm": [float(w) for w in wl_all[in_range[bad[in_range]]]],
+               "mostly_nan_nm": mostly_nan}
+    return SurveyBands(band_idx, wl, fwhm, dropped)
+
+
+def swath_radiometries(survey: Survey, cubes: dict, band_idx, suns=None) -> dict:
+    """Swath name -> :class:`.radiance.SwathRadiometry` on the bands ``band_idx``, for the
+    swaths in ``cubes`` (``suns``: (elevation, azimuth) per flight, computed when None)."""
+    out, cache = {}, {}
+    for k, flight in enumerate(survey.flights):
+        todo = [s for s in flight.swaths if s.name in cubes]
+        if not todo:
+            continue
+        el, az = suns[k] if suns is not None else _sun_angles(flight, survey.path)
+        cos_sun = float(solar.sun_vector(el, az)[2])
+        for s in todo:
+            out[s.name] = radiance.swath_radiometry(s, cubes[s.name], band_idx, cos_sun,
+                                                    cache=cache)
+    return out
 
 
 def segment_swath(survey: Survey, swath, cube, sources=None, *, rows_per_chunk: int = 64,
-                  progress=None):
+                  progress=None, bands: SurveyBands | None = None,
+                  radiometry: radiance.SwathRadiometry | None = None):
     """Stage 2 for one swath: SAM labels against the survey's materials.
 
-    Returns ``(SamResult, band_idx, wavelengths_nm)``; ``sources`` are the reference spectra
-    (computed from the survey when None).
+    Returns ``(SamResult, band_idx, wavelengths_nm)``; ``sources`` are the reference spectra,
+    ``bands`` the survey's bands (:func:`survey_bands`) and ``radiometry`` the swath's
+    (:func:`swath_radiometries`; SAM runs on apparent reflectance for a radiance swath), each
+    computed from the survey when None.
     """
+    if bands is None:
+        bands = survey_bands(survey, {swath.name: cube})
+    band_idx, wl, fwhm = bands.band_idx, bands.wavelengths_nm, bands.fwhm_nm
+    if radiometry is None:
+        radiometry = swath_radiometries(survey, {swath.name: cube}, band_idx)[swath.name]
     if sources is None:
-        sources = _reference_sources(survey, {s.name: open_cube(s.path) for s in survey.swaths})
-    band_idx, wl, fwhm = swath_bands(survey, swath, cube)
-    refs = _references_on_bands(survey, sources, wl, fwhm)
+        all_cubes = {s.name: open_cube(s.path) for s in survey.swaths}
+        sources = _reference_sources(survey, all_cubes, band_idx,
+                                     swath_radiometries(survey, all_cubes, band_idx))
+    refs = _references_on_bands(survey, sources, wl, fwhm, band_idx)
     seg = sam.classify(cube, refs, [m.threshold_rad for m in survey.materials], bands=band_idx,
                        rows_per_chunk=rows_per_chunk, source=f"{survey.path}: swath '{swath.name}'",
-                       material_names=[m.name for m in survey.materials], progress=progress)
+                       material_names=[m.name for m in survey.materials], progress=progress,
+                       transform=radiometry.reflectance if radiometry.is_radiance else None)
     return seg, band_idx, wl
 
 
@@ -849,7 +959,9 @@ def segment_survey(survey: Survey | str | Path, *, progress: ProgressFn | None =
     cubes = {s.name: open_cube(s.path) for s in survey.swaths}
     for s in survey.swaths:
         _check_cube(s, cubes[s.name])
-    sources = _reference_sources(survey, cubes)
+    bands = survey_bands(survey, cubes)
+    rads = swath_radiometries(survey, cubes, bands.band_idx)
+    sources = _reference_sources(survey, cubes, bands.band_idx, rads)
     total = sum(c.lines for c in cubes.values())
     done = 0
     out = {}
@@ -863,7 +975,8 @@ def segment_survey(survey: Survey | str | Path, *, progress: ProgressFn | None =
                 progress((_done + rows) / total, f"{_name}: segmenting")
 
         out[swath.name] = segment_swath(survey, swath, cube, sources,
-                                        rows_per_chunk=rows_per_chunk, progress=step)[0]
+                                        rows_per_chunk=rows_per_chunk, progress=step,
+                                        bands=bands, radiometry=rads[swath.name])[0]
         done += cube.lines
     return out
 
@@ -948,32 +1061,31 @@ class _SwathJob:
     wavelengths_nm: np.ndarray
     fwhm_nm: np.ndarray | None
     trajectory: np.ndarray | None = None
+    radiometry: radiance.SwathRadiometry | None = None
 
 
-def _preflight(survey: Survey, cubes: dict, cloud_bounds_world) -> tuple[list, list]:
+def _preflight(survey: Survey, cubes: dict, cloud_bounds_world) -> tuple[list, list, SurveyBands]:
     """Every check that needs the data opened, before any heavy work (docs/PIPELINE.md)."""
     suns = [_sun_angles(f, survey.path) for f in survey.flights]
     jobs = []
-    first_wl = None
+    for swath in survey.swaths:
+        _check_cube(swath, cubes[swath.name])
+    bands = survey_bands(survey, cubes)
+    band_idx, wl, fwhm = bands.band_idx, bands.wavelengths_nm, bands.fwhm_nm
+    rads = swath_radiometries(survey, cubes, band_idx, suns)
     for flight in survey.flights:
         for swath in flight.swaths:
             cube = cubes[swath.name]
-            _check_cube(swath, cube)
-            band_idx, wl, fwhm = swath_bands(survey, swath, cube)
-            if first_wl is None:
-                first_wl = wl
-            elif wl.shape != first_wl.shape or not np.allclose(wl, first_wl, atol=0.5):
-                raise InputError(cube.path, "its bands differ from the first swath's; all swaths "
-                                 "of a survey must share the sensor's bands")
             # A swath that misses the cloud is a user error; a partial overlap is normal (the
             # samples outside are discarded as "no_point_cloud").
             dsm.check_footprint_overlap(cube.path, cube.transform, (cube.lines, cube.samples),
                                         cloud_bounds_world, min_fraction=0.05)
-            job = _SwathJob(swath, flight, cube, band_idx, wl, fwhm)
+            job = _SwathJob(swath, flight, cube, band_idx, wl, fwhm,
+                            radiometry=rads[swath.name])
             if hasattr(swath.sensor, "path"):
                 job.trajectory = sensor.read_trajectory_csv(swath.sensor.path, n_rows=cube.lines)
             jobs.append(job)
-    return suns, jobs
+    return suns, jobs, bands
 
 
 def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOptions, report,
@@ -986,9 +1098,12 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         raise InputError(cloud.path, f"has {cloud.count} points, fewer than knn = {brdf.knn}")
     cloud_lo, cloud_hi = cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
     cubes = {s.name: open_cube(s.path) for s in survey.swaths}
-    suns, jobs = _preflight(survey, cubes, (cloud_lo[0] + origin[0], cloud_lo[1] + origin[1],
-                                            cloud_hi[0] + origin[0], cloud_hi[1] + origin[1]))
-    sources = _reference_sources(survey, cubes)
+    suns, jobs, bands = _preflight(survey, cubes, (cloud_lo[0] + origin[0],
+                                                   cloud_lo[1] + origin[1],
+                                                   cloud_hi[0] + origin[0],
+                                                   cloud_hi[1] + origin[1]))
+    sources = _reference_sources(survey, cubes, bands.band_idx,
+                                 {j.swath.name: j.radiometry for j in jobs})
     truth = _Truth.load(survey.truth.path) if survey.truth is not None else None
     grid = binning.BinGrid(tuple(brdf.theta_i_edges_deg), brdf.theta_o_bins, brdf.phi_o_bins)
     wavelengths_used = jobs[0].wavelengths_nm
@@ -1040,7 +1155,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         seg, _, _ = segment_swath(
             survey, swath, cube, sources, rows_per_chunk=opt.rows_per_chunk,
             progress=lambda r, n: report(0.05 + 0.8 * (base + 0.3 * share * r / n),
-                                         f"{swath.name}: segmenting"))
+                                         f"{swath.name}: segmenting"),
+            bands=bands, radiometry=job.radiometry)
         writer.write_label_raster(swath.name, seg.labels, transform=cube.transform,
                                   class_names=[m.name for m in survey.materials],
                                   class_colors=[m.display_color for m in survey.materials]
@@ -1055,7 +1171,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             cos_sun=cos_sun, cos_grazing=cos_grazing, sensor_spec=swath.sensor,
             trajectory=None if job.trajectory is None else job.trajectory - origin,
             grid=grid, truth=truth, band_idx=job.band_idx, where=where, swath_name=swath.name,
-            sample_hook=sample_hook)
+            sample_hook=sample_hook, radiometry=job.radiometry)
         for row0, block in cube.iter_row_chunks(opt.rows_per_chunk, bands=job.band_idx):
             rows = block.shape[0]
             lab = seg.labels[row0:row0 + rows]
@@ -1076,7 +1192,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                    f"{swath.name}: BRDF samples")
         rows_done += cube.lines
         swaths_out.append({"name": swath.name, "flight": flight.name, "lines": cube.lines,
-                           "samples": cube.samples, "bands_used": int(job.band_idx.size),
+                           "samples": cube.samples, **job.radiometry.to_dict(),
+                           "bands_used": int(job.band_idx.size),
                            "masked_pixels": int(seg.n_masked),
                            "unlabelled_pixels": int(seg.n_unlabelled),
                            "segmented": [int(c) for c in seg.counts]})
@@ -1095,7 +1212,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                  "theta_o_bins": grid.theta_o_bins, "phi_o_bins": grid.phi_o_bins},
         "bands": {"count": int(wavelengths_used.size),
                   "range_nm": [float(wavelengths_used[0]), float(wavelengths_used[-1])],
-                  "report_band_nm": float(brdf.report_band_nm)},
+                  "report_band_nm": float(brdf.report_band_nm), "dropped": bands.dropped},
         "point_cloud": {"path": str(cloud.path), "points": int(cloud.count),
                         "origin": [float(v) for v in origin], "dsm_cell_m": cell},
         "geometry": {**rules.to_dict(), "shadow_margin_m": float(opt.shadow_margin_m),
@@ -1162,11 +1279,16 @@ class _ChunkContext:
     where: str
     swath_name: str = ""
     sample_hook: Callable | None = None
+    # how the values read become BRDF values (radiance or reflectance; core/radiance.py)
+    radiometry: radiance.SwathRadiometry | None = None
 
 
 def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance,
                    truth_rows) -> None:
-    """Geometry, validity, local angles, BRDF values and binning for one chunk's samples."""
+    """Geometry, validity, local angles, BRDF values and binning for one chunk's samples.
+
+    ``reflectance`` holds the samples' values as read: reflectance, or radiance for a
+    radiance swath (``ctx.radiometry``)."""
     opt, origin = ctx.options, ctx.origin
     rows_abs = rr + row0
     x, y = ctx.cube.transform.pixel_to_map(cc + 0.5, rows_abs + 0.5)
@@ -1232,7 +1354,10 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
     f = np.full(reflectance.shape, np.nan, dtype=np.float32)
     ok = reason < 0
     if ok.any():
-        f[ok] = radiometry.brdf_from_reflectance(reflectance[ok], ctx.cos_sun, cos_i[ok])
+        if ctx.radiometry is not None:
+            f[ok] = ctx.radiometry.brdf(reflectance[ok], cos_i[ok])
+        else:
+            f[ok] = radiometry.brdf_from_reflectance(reflectance[ok], ctx.cos_sun, cos_i[ok])
     mark(~np.isfinite(f).all(axis=1), "nan")
     used = reason < 0
     if ctx.sample_hook is not None and used.any():

@@ -20,7 +20,11 @@ is formed in float64 first.
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
+
+_UNIT_TOKEN = re.compile(r"\s*(?:(/)|(\()|(\))|([A-Za-z]+)\s*(-?\d+)?)")
 
 
 def _geometric_factor(numerator, cos_i, n_samples: int) -> np.ndarray:
@@ -124,3 +128,110 @@ def radiance_from_brdf(brdf, irradiance, cos_i) -> np.ndarray:
     c = np.clip(np.asarray(cos_i, dtype=np.float64).reshape(-1), 0.0, None)
     return (f * (c[:, None] * e[None, :])).astype(np.float32)
 
+
+
+def apparent_reflectance(radiance, irradiance_normal, cos_sun_zenith) -> np.ndarray:
+    """Apparent (top-of-canopy) reflectance ``A = pi L / (E cos(theta_sun))``; float32.
+
+    What a horizontal Lambertian panel calibration (the empirical line) would read for the
+    same radiance: a horizontal Lambertian facet of albedo ``a`` lit by the sun alone gives
+    ``A = a``. SAM runs on ``A`` for radiance swaths, so reflectance references match them,
+    and ``brdf_from_reflectance(A, cos_sun, cos_i) == brdf_from_radiance(L, E, cos_i)``
+    (the ``pi / cos(theta_sun)`` cancels).
+
+    Parameters
+    ----------
+    radiance : (..., B) array_like
+        Radiance in W m-2 sr-1 nm-1 (any leading shape: pixels, or rows x samples).
+    irradiance_normal : (B,) array_like
+        Solar irradiance normal to the beam, W m-2 nm-1; bands with ``E <= 0`` give NaN.
+    cos_sun_zenith : float
+        Cosine of the sun's zenith angle, in (0, 1].
+
+    Returns
+    -------
+    (..., B) float32
+    """
+    cs = float(_check_cos_sun(cos_sun_zenith, 1))
+    return np.asarray(radiance, dtype=np.float32) * apparent_reflectance_gain(
+        irradiance_normal, cs)
+
+
+def apparent_reflectance_gain(irradiance_normal, cos_sun_zenith, unit_factor=1.0) -> np.ndarray:
+    """Per-band factor ``k = pi u / (E cos(theta_sun))`` (float32, NaN where ``E <= 0``):
+    ``A = k L_file`` for radiance ``L_file`` in a unit worth ``u`` W m-2 sr-1 nm-1."""
+    e = np.asarray(irradiance_normal, dtype=np.float64).reshape(-1)
+    cs = float(_check_cos_sun(cos_sun_zenith, 1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.where(e > 0.0, np.pi * float(unit_factor) / (e * cs), np.nan)
+    return k.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Radiance units (the survey's ``radiance_unit``)
+
+#: The radiance units a swath may be in, and what one of each is in W m-2 sr-1 nm-1 (the
+#: project's unit). Other spellings of the same units are accepted (:func:`radiance_unit`).
+RADIANCE_UNITS = {
+    "W m-2 sr-1 nm-1": 1.0,
+    "W m-2 sr-1 um-1": 1e-3,
+    "mW m-2 sr-1 nm-1": 1e-3,
+    "uW cm-2 sr-1 nm-1": 1e-2,  # Headwall, AVIRIS-NG (1 uW cm-2 = 0.01 W m-2)
+    "mW cm-2 sr-1 um-1": 1e-2,
+    "uW cm-2 sr-1 um-1": 1e-5,
+}
+DEFAULT_RADIANCE_UNIT = "W m-2 sr-1 nm-1"
+
+def _unit_powers(text: str) -> dict | None:
+    """``{"W": 1, "m": -2, "sr": -1, "nm": -1}`` for any of ``"W m-2 sr-1 nm-1"``,
+    ``"W/m2/sr/nm"``, ``"W/(m^2 sr nm)"``, ``"W·m⁻²·sr⁻¹·nm⁻¹"``...; None if unreadable."""
+    t = str(text).strip()
+    for micro in ("\u00b5", "\u03bc"):  # micro sign, Greek mu
+        t = t.replace(micro, "u")
+    sup = str.maketrans("\u207b\u00b9\u00b2\u00b3", "-123")
+    t = t.translate(sup).replace("^", "").replace("**", "")
+    t = re.sub(r"[\u00b7\u22c5*.,]", " ", t)
+    powers: dict = {}
+    group, pos, after_slash = 1, 0, False
+    while pos < len(t):
+        m = _UNIT_TOKEN.match(t, pos)
+        if m is None or m.end() == pos:
+            if t[pos:].strip():
+                return None
+            break
+        pos = m.end()
+        if m.group(1):
+            after_slash = True
+            continue
+        if m.group(2):
+            group, after_slash = (-1 if after_slash else 1), False
+            continue
+        if m.group(3):
+            group = 1
+            continue
+        name, exp = m.group(4), int(m.group(5) or 1)
+        sign = -1 if after_slash else 1
+        after_slash = False
+        powers[name] = powers.get(name, 0) + exp * sign * group
+    return {k: v for k, v in powers.items() if v != 0} or None
+
+
+def radiance_unit(text) -> tuple[str, float]:
+    """The canonical name of a radiance unit and its worth in W m-2 sr-1 nm-1.
+
+    Accepts the names of :data:`RADIANCE_UNITS` and other spellings of them: ``µW`` or
+    ``uW``, ``cm-2`` / ``cm^-2`` / ``/cm2``, ``W/(m2 sr nm)`` ...
+
+    Raises
+    ------
+    ValueError
+        With the list of supported units, for anything else (the caller names the file).
+    """
+    wanted = _unit_powers(text) if isinstance(text, str) else None
+    if wanted is not None:
+        for name, factor in RADIANCE_UNITS.items():
+            if _unit_powers(name) == wanted:
+                return name, factor
+    listed = ", ".join(f'"{n}"' for n in RADIANCE_UNITS)
+    raise ValueError(f"radiance_unit {text!r} is not supported; use one of {listed} "
+                     "(u = micro)")

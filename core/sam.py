@@ -254,7 +254,7 @@ def _chunk_best(block: np.ndarray, unit32: np.ndarray, padded32: np.ndarray):
 
 
 def classify(cube, refs, thresholds_rad, bands=None, rows_per_chunk=None, *,
-             source=None, material_names=None, progress=None) -> SamResult:
+             source=None, material_names=None, progress=None, transform=None) -> SamResult:
     """Label every pixel of a swath with its SAM material, streaming the cube by row chunks.
 
     Parameters
@@ -278,6 +278,12 @@ def classify(cube, refs, thresholds_rad, bands=None, rows_per_chunk=None, *,
         Names used in error messages.
     progress : callable, optional
         Called as ``progress(rows_done, lines)`` after each chunk.
+    transform : callable, optional
+        ``transform(block) -> block`` applied to every chunk (rows, samples, nb) as read,
+        before the angles: e.g. radiance to apparent reflectance
+        (:meth:`.radiance.SwathRadiometry.reflectance`), a per-band factor that changes the
+        angles. It must keep the shape; the result does not depend on the chunking as long
+        as it works pixel by pixel.
 
     Returns
     -------
@@ -305,6 +311,8 @@ def classify(cube, refs, thresholds_rad, bands=None, rows_per_chunk=None, *,
     n_masked = 0
     for row0, block in cube.iter_row_chunks(int(rows_per_chunk), bands=band_idx):
         rows = block.shape[0]
+        if transform is not None:
+            block = transform(block)
         best, angle, valid = _chunk_best(block, unit32, padded32)
         label = best + np.uint8(1)
         label *= angle <= thr32[best]  # False for NaN (masked)
@@ -324,7 +332,8 @@ def _valid_rows(pixels: np.ndarray) -> np.ndarray:
     return (norm2 > 0) & np.isfinite(norm2)
 
 
-def reference_from_pixels(cube, row, col, radius_px=0.0, bands=None, *, source=None) -> np.ndarray:
+def reference_from_pixels(cube, row, col, radius_px=0.0, bands=None, *, source=None,
+                          transform=None) -> np.ndarray:
     """Mean spectrum of the swath pixels within a disk, as a SAM reference.
 
     The disk holds the pixels whose centres lie within Euclidean distance ``radius_px`` (in
@@ -344,6 +353,8 @@ def reference_from_pixels(cube, row, col, radius_px=0.0, bands=None, *, source=N
         Band indices (None: every band).
     source : str, optional
         Survey key named in InputErrors (default: the cube's path).
+    transform : callable, optional
+        Applied to the pixels' spectra as read (as in :func:`classify`), before the mean.
 
     Returns
     -------
@@ -372,6 +383,8 @@ def reference_from_pixels(cube, row, col, radius_px=0.0, bands=None, *, source=N
     r0, r1 = max(0, row - reach), min(lines, row + reach + 1)
     c0, c1 = max(0, col - reach), min(samples, col + reach + 1)
     block = cube.read_rows(r0, r1, bands=band_idx)[:, c0:c1]
+    if transform is not None:
+        block = transform(block)
     dr = np.arange(r0, r1)[:, None] - row
     dc = np.arange(c0, c1)[None, :] - col
     pixels = block[dr**2 + dc**2 <= radius**2].astype(np.float64)

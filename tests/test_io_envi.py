@@ -200,3 +200,44 @@ def test_header_offset_micrometres_gain_and_data_file_search(tmp_path):
 def test_library_is_not_a_cube(shared_data):
     with pytest.raises(InputError, match="spectral library"):
         open_cube(shared_data / "berlin-urban-speclib/library_berlin.hdr")
+
+
+@pytest.mark.parametrize("interleave", ["bsq", "bil", "bip"])
+@pytest.mark.parametrize("factor_key", ["radiance scale factor", "reflectance scale factor",
+                                        None])
+def test_gain_offset_and_scale_factor_in_every_read_path(tmp_path, interleave, factor_key):
+    """value = (raw * gain + offset) / scale factor per band, the same in read_rows,
+    iter_row_chunks (positioned reads, piece by piece) and read_pixels (memory map)."""
+    rng = np.random.default_rng(3)
+    raw = rng.integers(0, 30000, size=(7, 5, 4)).astype(np.int16)  # (lines, samples, bands)
+    gain = np.array([0.5, 0.01, 2.0, 1e-3])
+    off = np.array([-1.0, 0.25, 3.0, 0.0])
+    fields = {"data gain values": gain.tolist(), "data offset values": off.tolist()}
+    div = 1.0
+    if factor_key is not None:
+        fields[factor_key] = 100.0
+        div = 100.0
+    hdr = envi.write_envi(tmp_path / f"g-{interleave}.hdr", raw, interleave=interleave,
+                          wavelengths_nm=[450, 550, 650, 750], extra_fields=fields)
+    expected = ((raw.astype(np.float64) * gain + off) / div).astype(np.float32)
+    cube = open_cube(hdr)
+    assert np.allclose(cube.read_rows(0, 7), expected, rtol=1e-6, atol=1e-6)
+    chunks = np.concatenate([b for _, b in cube.iter_row_chunks(3, bands=[3, 1])])
+    assert np.allclose(chunks, expected[..., [3, 1]], rtol=1e-6, atol=1e-6)
+    rr, cc = np.array([0, 6, 3]), np.array([4, 0, 2])
+    assert np.allclose(cube.read_pixels(rr, cc, bands=[0, 2]), expected[rr, cc][:, [0, 2]],
+                       rtol=1e-6, atol=1e-6)
+    if factor_key == "radiance scale factor":
+        assert cube.metadata["radiance_scale_factor"] == 100.0
+
+
+def test_both_scale_factors_refused(tmp_path):
+    hdr = envi.write_envi(tmp_path / "two.hdr", np.zeros((2, 2, 2), np.int16),
+                          extra_fields={"radiance scale factor": 100.0,
+                                        "reflectance scale factor": 10000.0})
+    with pytest.raises(InputError, match="both 'reflectance scale factor' and 'radiance"):
+        open_cube(hdr)
+    bad = envi.write_envi(tmp_path / "neg.hdr", np.zeros((2, 2, 2), np.int16),
+                          extra_fields={"radiance scale factor": -1.0})
+    with pytest.raises(InputError, match="'radiance scale factor' must be > 0"):
+        open_cube(bad)

@@ -94,6 +94,7 @@ class EnviHeader:
     offset: float | np.ndarray = 0.0
     reflectance_scale_factor: float | None = None
     ignore_value: float | None = None
+    radiance_scale_factor: float | None = None
     transform: georef.Affine | None = None
     map_info: str | None = None
     band_names: list[str] | None = None
@@ -266,8 +267,9 @@ def read_header(path) -> EnviHeader:
     Mandatory keys: samples, lines, bands, data type, interleave. ``byte order`` defaults to
     0 (little-endian) and ``header offset`` to 0. Wavelengths are converted to nm (see
     :func:`wavelength_factor`); ``bbl`` 0 marks a bad band. Physical values are
-    ``(raw * gain + offset) / reflectance scale factor`` where gain/offset are the optional
-    ``data gain values``/``data offset values`` (as GDAL applies them).
+    ``(raw * gain + offset) / reflectance scale factor`` (or ``/ radiance scale factor``; a
+    header giving both is refused) where gain/offset are the optional ``data gain
+    values``/``data offset values`` (as GDAL applies them).
 
     Raises
     ------
@@ -319,9 +321,15 @@ def read_header(path) -> EnviHeader:
     rsf = _float_key(hdr, f, "reflectance scale factor")
     if rsf is not None and not (np.isfinite(rsf) and rsf > 0):
         raise InputError(hdr, f"'reflectance scale factor' must be > 0, got {rsf}")
+    radsf = _float_key(hdr, f, "radiance scale factor")
+    if radsf is not None and not (np.isfinite(radsf) and radsf > 0):
+        raise InputError(hdr, f"'radiance scale factor' must be > 0, got {radsf}")
+    if rsf is not None and radsf is not None:
+        raise InputError(hdr, "gives both 'reflectance scale factor' and 'radiance scale "
+                              "factor'; a cube holds one quantity")
     gain = _float_list(hdr, f, "data gain values", bands, "bands")
     off = _float_list(hdr, f, "data offset values", bands, "bands")
-    r = 1.0 if rsf is None else rsf
+    r = rsf if rsf is not None else (1.0 if radsf is None else radsf)
     if gain is not None and np.any(gain == 0):
         raise InputError(hdr, "'data gain values' contains a zero gain")
     scale = r if gain is None else _maybe_scalar(r / gain)
@@ -352,7 +360,7 @@ def read_header(path) -> EnviHeader:
         description=None if desc is None else " ".join(str(desc).split()),
         wavelengths_nm=wl, fwhm_nm=fwhm, bad_bands=bad, wavelength_units=units,
         wavelength_rule=rule, scale=scale, offset=offset, reflectance_scale_factor=rsf,
-        ignore_value=ignore, transform=transform, map_info=map_info, band_names=band_names,
+        radiance_scale_factor=radsf, ignore_value=ignore, transform=transform, map_info=map_info, band_names=band_names,
         spectra_names=spectra_names, fields=dict(f), warnings=tuple(notes),
     )
 
@@ -433,6 +441,7 @@ class EnviCube(SpectralCube):
             "wavelength_units": header.wavelength_units,
             "wavelength_rule": header.wavelength_rule,
             "reflectance_scale_factor": header.reflectance_scale_factor,
+            "radiance_scale_factor": header.radiance_scale_factor,
             "map_info": header.map_info,
             "description": header.description,
             "warnings": list(header.warnings),

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from ..binning import BinGrid
+from ..radiometry import DEFAULT_RADIANCE_UNIT, radiance_unit
 from ..errors import InputError
 
 QUANTITIES = ("reflectance", "radiance")
@@ -117,6 +118,8 @@ class Swath:
     sensor: SensorLine | SensorTrajectory
     irradiance_csv: Path | None = None  # wavelength_nm, W m-2 nm-1 (required for radiance)
     flight: str = ""
+    # radiance swaths: the canonical unit of the values (core.radiometry.RADIANCE_UNITS)
+    radiance_unit: str | None = None
 
     @property
     def slug(self) -> str:
@@ -339,7 +342,7 @@ _SURVEY_KEYS = ("name", "crs")
 _FLIGHT_KEYS = ("name", "sun", "swath")
 _SUN_KEYS = ("elevation_deg", "azimuth_deg", "time_utc", "latitude_deg", "longitude_deg",
              "site_elevation_m")
-_SWATH_KEYS = ("name", "path", "quantity", "sensor", "irradiance")
+_SWATH_KEYS = ("name", "path", "quantity", "sensor", "irradiance", "radiance_unit")
 _LINE_KEYS = ("line_start", "line_end", "altitude_m")
 _SENSOR_KEYS = _LINE_KEYS + ("trajectory",)
 _MATERIAL_KEYS = ("name", "threshold_rad", "reference", "display_color")
@@ -454,6 +457,11 @@ def _parse_swath(ctx: _Ctx, value: dict, index: int, flight_name: str) -> Swath:
                         + (_did_you_mean(quantity, QUANTITIES) if isinstance(quantity, str) else ""))
     sensor = _parse_sensor(ctx, value["sensor"])
     irradiance = None
+    if quantity == "reflectance":
+        for key in ("irradiance", "radiance_unit"):
+            if key in value:
+                raise ctx.error(f"'{key}' is given for a reflectance swath; it applies to "
+                                "quantity = \"radiance\" only")
     if "irradiance" in value:
         table = _table(ctx, value["irradiance"], "irradiance")
         _check_keys(ctx.sub("irradiance"), table, ("csv",), ("csv",))
@@ -461,8 +469,16 @@ def _parse_swath(ctx: _Ctx, value: dict, index: int, flight_name: str) -> Swath:
     if quantity == "radiance" and irradiance is None:
         raise ctx.error("quantity 'radiance' needs the solar irradiance: add "
                         "irradiance = { csv = \"E.csv\" } (wavelength_nm, W m-2 nm-1)")
+    unit = None
+    if quantity == "radiance":
+        unit = DEFAULT_RADIANCE_UNIT
+        if "radiance_unit" in value:
+            try:
+                unit = radiance_unit(value["radiance_unit"])[0]
+            except ValueError as exc:
+                raise ctx.error(str(exc)) from None
     return Swath(name=name, path=path, quantity=quantity, sensor=sensor,
-                 irradiance_csv=irradiance, flight=flight_name)
+                 irradiance_csv=irradiance, flight=flight_name, radiance_unit=unit)
 
 
 def _parse_flight(ctx: _Ctx, value: dict, index: int) -> Flight:

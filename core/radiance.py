@@ -37,7 +37,7 @@ def irradiance_on_bands(spectrum: IrradianceSpectrum, wavelengths_nm, fwhm_nm=No
     ------
     InputError
         Naming the CSV: its wavelengths do not cover every band centre, or a band's
-        irradiance is zero.
+        irradiance is zero (below 1e-6 of the spectrum's peak).
     """
     wl = np.asarray(wavelengths_nm, dtype=np.float64).reshape(-1)
     src = spectrum.wavelengths_nm
@@ -47,7 +47,8 @@ def irradiance_on_bands(spectrum: IrradianceSpectrum, wavelengths_nm, fwhm_nm=No
                                         f"{lo:g}-{hi:g} nm (every band needs the irradiance)")
     e = bands_mod.resample_spectrum(src, spectrum.irradiance, wl, fwhm_nm,
                                     max_extrapolation_nm=0.0, source=spectrum.path)
-    zero = np.flatnonzero(~(e > 0))
+    # "zero": below 1e-6 of the spectrum's peak (the SRF's far tails are never exactly 0)
+    zero = np.flatnonzero(~(e > 1e-6 * float(spectrum.irradiance.max())))
     if zero.size:
         raise InputError(spectrum.path, f"the irradiance is zero in the band at "
                                         f"{wl[zero[0]]:g} nm ({zero.size} band(s) used); mark "

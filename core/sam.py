@@ -427,7 +427,7 @@ class MaterialCandidate:
     direction: np.ndarray
 
 
-def _sample_pixels(cube, band_idx, nb, n_sample, rng, rows_per_chunk):
+def _sample_pixels(cube, band_idx, nb, n_sample, rng, rows_per_chunk, transform=None):
     lines, samples = int(cube.lines), int(cube.samples)
     total = lines * samples
     flat = np.sort(rng.choice(total, size=min(int(n_sample), total), replace=False))
@@ -438,13 +438,14 @@ def _sample_pixels(cube, band_idx, nb, n_sample, rng, rows_per_chunk):
     for row0, block in cube.iter_row_chunks(int(rows_per_chunk), bands=band_idx):
         lo, hi = np.searchsorted(rows, [row0, row0 + block.shape[0]])
         if hi > lo:
-            out[lo:hi] = block[rows[lo:hi] - row0, cols[lo:hi]]
+            picked = block[rows[lo:hi] - row0, cols[lo:hi]]
+            out[lo:hi] = picked if transform is None else transform(picked)
     return out, rows, cols
 
 
 def propose_materials(cube, bands=None, n_max: int = 8, angle_rad: float = 0.1,
                       sample: int = 20000, *, seed: int = 0, rows_per_chunk=None,
-                      max_iter: int = 100, source=None) -> list[MaterialCandidate]:
+                      max_iter: int = 100, source=None, transform=None) -> list[MaterialCandidate]:
     """Propose candidate materials by clustering the swath's spectra in angle space.
 
     A random subsample of ``sample`` pixels (seeded, drawn without replacement and read in
@@ -472,6 +473,9 @@ def propose_materials(cube, bands=None, n_max: int = 8, angle_rad: float = 0.1,
         Lloyd rounds per restart.
     source : str, optional
         Named in InputErrors (default: the cube's path).
+    transform : callable, optional
+        Applied to the sampled spectra as read (as in :func:`classify`), e.g. radiance to
+        apparent reflectance.
 
     Returns
     -------
@@ -489,7 +493,8 @@ def propose_materials(cube, bands=None, n_max: int = 8, angle_rad: float = 0.1,
         raise InputError(src, f"n_max ({n_max}) and sample ({sample}) must be at least 1")
     check_thresholds(angle_rad, 1, source=src, material_names=["the merge angle"])
     rng = np.random.default_rng(seed)
-    pixels, rows, cols = _sample_pixels(cube, band_idx, nb, sample, rng, rows_per_chunk)
+    pixels, rows, cols = _sample_pixels(cube, band_idx, nb, sample, rng, rows_per_chunk,
+                                        transform)
     keep = _valid_rows(pixels)
     pixels, rows, cols = pixels[keep], rows[keep], cols[keep]
     if pixels.shape[0] == 0:

@@ -116,7 +116,9 @@ def reference_mean(context, pick: Pick, radius_px: int) -> tuple[float, int]:
     ob = bpy.data.objects[pick.object_name]
     path = bpy.path.abspath(ob.spectral_brdf.source_path)
     with open_cube(path) as cube:
-        spectrum = reference_from_pixels(cube, pick.row, pick.col, radius_px,
+        # the header's bad bands (bbl) are left out, as the pipeline does
+        good = None if cube.bad_bands is None else np.flatnonzero(~np.asarray(cube.bad_bands))
+        spectrum = reference_from_pixels(cube, pick.row, pick.col, radius_px, bands=good,
                                          source=f"{path}: picked reference")
     return float(np.nanmean(spectrum)), int(spectrum.size)
 

@@ -1032,7 +1032,7 @@ def propose_candidates(context, swath_name: str = "", count: int = 0, angle_rad:
     Returns ``(swath name, candidates)``.
     """
     from ..core.io.cube import open_cube
-    from ..core.pipeline import swath_bands
+    from ..core.pipeline import swath_bands, swath_radiometries
     from ..core.sam import propose_materials
 
     survey = scene_survey(context)
@@ -1051,8 +1051,10 @@ def propose_candidates(context, swath_name: str = "", count: int = 0, angle_rad:
     n_max = int(count) or int(scene_settings(context).auto_candidates)
     with open_cube(swath.path) as cube:
         band_idx, _, _ = swath_bands(survey, swath, cube)
+        rad = swath_radiometries(survey, {swath.name: cube}, band_idx)[swath.name]
         found = propose_materials(cube, bands=band_idx, n_max=n_max, angle_rad=angle_rad,
-                                  seed=seed, source=f"{survey.path}: swath '{swath_name}'")
+                                  seed=seed, source=f"{survey.path}: swath '{swath_name}'",
+                                  transform=rad.reflectance if rad.is_radiance else None)
     return swath_name, found
 
 

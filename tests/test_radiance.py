@@ -353,3 +353,35 @@ def test_segment_survey_converts_radiance(twins):
     seg = pipeline.segment_survey(twins["radiance"]["survey"])
     for s in twins["radiance"]["summary"]["swaths"]:
         assert seg[s["name"]].counts.tolist() == s["segmented"]
+
+
+@pytest.mark.parametrize("body, needle", [
+    ("wavelength_nm,irradiance\n380,1.2\n400,x\n1000,1.0\n", "line 3: '400,x': 'x' is not a number"),
+    ("wavelength_nm,irradiance\n380,1.2\n700,-1\n1000,1.0\n", "irradiance -1 is negative"),
+    ("wavelength_nm,irradiance\n450,1.2\n1000,1.0\n", "covers 450-1000 nm; the bands used span 440-900 nm"),
+    ("wavelength_nm,irradiance\n380,1.2\n639,1.2\n640,0\n690,0\n691,1.2\n1000,1.0\n",
+     "the irradiance is zero in the band at 652.663 nm"),
+])
+def test_run_refuses_a_bad_irradiance_csv(tiny, tmp_path, body, needle):
+    """The command line: exit 2, one line naming the CSV, no results folder."""
+    import contextlib
+    import io
+
+    from spectral_brdf.core import cli
+
+    csv = tmp_path / "E.csv"
+    csv.write_text(body)
+
+    def edit(doc):
+        doc["flight"][0]["swath"] = doc["flight"][0]["swath"][:1]
+        doc["flight"][0]["swath"][0].update(quantity="radiance", irradiance={"csv": str(csv)})
+
+    survey = _edited(tiny, tmp_path / "s", edit)
+    out = tmp_path / "results"
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        status = cli.main(["run", str(survey), "--out", str(out)])
+    message = err.getvalue().strip().splitlines()[-1]
+    assert status == 2 and "Traceback" not in err.getvalue()
+    assert str(csv) in message and needle in message, message
+    assert not out.exists()

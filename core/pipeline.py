@@ -653,18 +653,18 @@ class _SourceSpectrum:
     wavelengths_nm: np.ndarray
     values: np.ndarray
     fwhm_nm: np.ndarray | None
-    # the survey's swath band indices the values are on (a swath-pixel reference read on
-    # the bands used): taken as they are, never resampled
-    band_idx: np.ndarray | None = None
+    # True: the values are on the survey's bands (a swath-pixel reference read on the bands
+    # used, :func:`survey_bands`), taken as they are, never resampled
+    on_survey_bands: bool = False
 
 
-def _reference_sources(survey: Survey, cubes: dict, band_idx=None,
+def _reference_sources(survey: Survey, cubes: dict, bands: "SurveyBands | None" = None,
                        radiometries=None) -> list[_SourceSpectrum]:
     """Each material's reference spectrum on its own wavelengths (before resampling).
 
-    A swath-pixel reference is the mean of its pixels on the bands ``band_idx`` (the bands
-    the survey uses, bad bands out: :func:`survey_bands`; None: its swath's own good bands),
-    as apparent reflectance for a radiance swath (``radiometries``: swath name ->
+    A swath-pixel reference is the mean of its pixels on the survey's bands (``bands``, bad
+    bands out: :func:`survey_bands`; None: its swath's own good bands), as apparent
+    reflectance for a radiance swath (``radiometries``: swath name ->
     :class:`.radiance.SwathRadiometry` on those bands).
     """
     out = []
@@ -688,31 +688,28 @@ def _reference_sources(survey: Survey, cubes: dict, band_idx=None,
             cube = cubes[ref.swath]
             if cube.wavelengths_nm is None:
                 raise InputError(cube.path, "has no 'wavelength' list; a swath reference needs one")
-            idx = band_idx
-            if idx is None:
-                idx = survey_bands(survey, {ref.swath: cube}).band_idx
+            if bands is None:
+                bands = survey_bands(survey, {ref.swath: cube})
+            idx = bands.for_swath(ref.swath)
             rad = (radiometries or {}).get(ref.swath)
             values = sam.reference_from_pixels(
                 cube, ref.row, ref.col, ref.radius_px, bands=idx, source=f"{where}: reference",
                 transform=None if rad is None else rad.reflectance)
             fwhm = None if cube.fwhm_nm is None else np.asarray(cube.fwhm_nm, float)[idx]
             out.append(_SourceSpectrum(np.asarray(cube.wavelengths_nm, float)[idx],
-                                       np.asarray(values, float), fwhm,
-                                       band_idx=np.asarray(idx)))
+                                       np.asarray(values, float), fwhm, on_survey_bands=True))
     return out
 
 
-def _references_on_bands(survey: Survey, sources, wl_nm, fwhm_nm, band_idx=None) -> np.ndarray:
-    """The references on the bands ``band_idx`` (wavelengths ``wl_nm``): a swath-pixel
-    reference on the same swath bands is subset (all swaths share the sensor's bands), any
-    other source resampled from its own (good) bands with the bands' response."""
+def _references_on_bands(survey: Survey, sources, wl_nm, fwhm_nm) -> np.ndarray:
+    """The references on the survey's bands (wavelengths ``wl_nm``): a swath-pixel reference
+    is on them already (every swath uses the same bands, :func:`survey_bands`) and is taken
+    as it is; any other source is resampled from its own samples with the bands' response."""
     refs = np.empty((len(sources), wl_nm.size), dtype=np.float64)
     for i, (m, s) in enumerate(zip(survey.materials, sources)):
-        if s.band_idx is not None and band_idx is not None:
-            pos = {int(b): k for k, b in enumerate(s.band_idx)}
-            if all(int(b) in pos for b in band_idx):
-                refs[i] = s.values[[pos[int(b)] for b in band_idx]]
-                continue
+        if s.on_survey_bands and s.values.shape == (wl_nm.size,):
+            refs[i] = s.values
+            continue
         same = s.wavelengths_nm.shape == wl_nm.shape and np.allclose(s.wavelengths_nm, wl_nm)
         if same:
             refs[i] = s.values
@@ -843,68 +840,90 @@ def swath_bands(survey: Survey, swath, cube) -> tuple[np.ndarray, np.ndarray, np
 class SurveyBands:
     """The bands a survey works on (:func:`survey_bands`).
 
+    ``band_idx`` are the first swath's band indices, ``per_swath`` each swath's indices of
+    the same wavelengths (within 0.5 nm), ``wavelengths_nm`` / ``fwhm_nm`` the first swath's.
     ``dropped`` (summary.json ``bands.dropped``): wavelengths (nm) inside the band range left
-    out, ``bad_bands_nm`` (a header's ``bbl`` or ``[brdf] bad_bands``) and
-    ``mostly_nan_nm`` (swath name -> bands NaN in most of its pixels).
+    out, ``bad_bands_nm`` (a header's ``bbl`` or ``[brdf] bad_bands``) and ``mostly_nan_nm``
+    (swath name -> bands NaN in most of its pixels).
     """
 
     band_idx: np.ndarray
     wavelengths_nm: np.ndarray
     fwhm_nm: np.ndarray | None
     dropped: dict
+    per_swath: dict = field(default_factory=dict)
+
+    def for_swath(self, name: str) -> np.ndarray:
+        return self.per_swath.get(name, self.band_idx)
 
 
 def survey_bands(survey: Survey, cubes: dict) -> SurveyBands:
-    """Stage 1: the bands every swath of ``cubes`` (name -> cube) contributes.
+    """Stage 1: the bands every swath of ``cubes`` (name -> cube, the first one the reference)
+    contributes.
 
-    The swaths share the sensor's bands (same count, wavelengths within 0.5 nm on the bands
-    kept), and they all use the same bands: those inside ``[brdf] band_range_nm`` that no
-    swath's header marks bad (``bbl`` = 0), that ``[brdf] bad_bands`` does not list, and
-    that are not NaN in most pixels of any swath (:func:`.bands.mostly_nan_bands`). So no
-    result (SAM, references, BRDF tables, fits) ever holds a band a header marks bad, and
-    the swaths' BRDF samples share their bands.
+    Every swath uses the same wavelengths: the first swath's bands inside ``[brdf]
+    band_range_nm`` that no swath's header marks bad (``bbl`` = 0, the band of each swath
+    nearest in wavelength), that ``[brdf] bad_bands`` (0-based indices of each swath's
+    bands) does not list, and that are not NaN in most pixels of any swath
+    (:func:`.bands.mostly_nan_bands`). So no result (SAM, references, BRDF tables, fits)
+    holds a band a header marks bad, and the swaths' BRDF samples share their bands.
+
+    Raises
+    ------
+    InputError
+        A swath without a band within 0.5 nm of one of those wavelengths (the swaths must
+        come from one sensor), a band range selecting nothing, nothing left.
     """
     names = list(cubes)
     first = cubes[names[0]]
     where = f"{survey.path}: swath '{names[0]}'"
-    bad = np.zeros(first.bands, dtype=bool)
-    for name in names:
-        cube = cubes[name]
-        if cube.bands != first.bands:
-            raise InputError(cube.path, f"has {cube.bands} bands, swath '{names[0]}' "
-                             f"{first.bands}; all swaths of a survey must share the sensor's bands")
-        bad |= _bad_bands(cube, survey.brdf.bad_bands)
-    candidates = bands_mod.band_subset(first.wavelengths_nm, survey.brdf.band_range_nm, bad,
-                                       source=f"{where}: brdf.band_range_nm")
+    bad_first = _bad_bands(first, survey.brdf.bad_bands)
+    ref = bands_mod.band_subset(first.wavelengths_nm, survey.brdf.band_range_nm, bad_first,
+                                source=f"{where}: brdf.band_range_nm")
     in_range = bands_mod.band_subset(first.wavelengths_nm, survey.brdf.band_range_nm, None,
                                      source=f"{where}: brdf.band_range_nm")
     wl_all = np.asarray(first.wavelengths_nm, float)
-    keep = np.ones(candidates.size, dtype=bool)
+    wl_ref = wl_all[ref]
+    bad_nm = set(wl_all[in_range[bad_first[in_range]]].tolist())
+    keep = np.ones(ref.size, dtype=bool)
+    per = {names[0]: ref}
+    for name in names[1:]:
+        cube = cubes[name]
+        wl_c = np.asarray(cube.wavelengths_nm, float)
+        order = np.argsort(wl_c, kind="stable")
+        pos = np.clip(np.searchsorted(wl_c[order], wl_ref), 1, max(wl_c.size - 1, 1))
+        lo, hi = order[pos - 1], order[np.minimum(pos, wl_c.size - 1)]
+        j = np.where(np.abs(wl_c[lo] - wl_ref) <= np.abs(wl_c[hi] - wl_ref), lo, hi)
+        off = np.abs(wl_c[j] - wl_ref)
+        if np.any(off > 0.5):
+            k = int(np.argmax(off))
+            raise InputError(cube.path, f"has no band within 0.5 nm of {wl_ref[k]:g} nm (swath "
+                             f"'{names[0]}'); all swaths of a survey must share the sensor's "
+                             "bands")
+        bad_c = _bad_bands(cube, survey.brdf.bad_bands)[j]
+        bad_nm.update(wl_ref[bad_c].tolist())
+        keep &= ~bad_c
+        per[name] = j
     mostly_nan = {}
     for name in names:
-        nan = bands_mod.mostly_nan_bands(cubes[name], candidates)
+        nan = bands_mod.mostly_nan_bands(cubes[name], per[name]) & keep
         if nan.any():
-            mostly_nan[name] = [float(w) for w in wl_all[candidates[nan]]]
+            mostly_nan[name] = [float(w) for w in wl_ref[nan]]
         keep &= ~nan
     if not keep.any():
-        raise InputError(cubes[names[0]].path, "every band left after the bad bands is NaN (the "
-                         "'data ignore value') in most pixels")
-    band_idx = candidates[keep]
-    wl = wl_all[band_idx]
-    for name in names[1:]:
-        other = np.asarray(cubes[name].wavelengths_nm, float)[band_idx]
-        if not np.allclose(other, wl, atol=0.5):
-            raise InputError(cubes[name].path, "its bands differ from the first swath's; all "
-                             "swaths of a survey must share the sensor's bands")
+        raise InputError(first.path, "no band is left after the bad bands of every swath and "
+                         "the bands NaN (the 'data ignore value') in most pixels")
+    band_idx = ref[keep]
     fwhm = None if first.fwhm_nm is None else np.asarray(first.fwhm_nm, float)[band_idx]
-    dropped = {"bad_bands_nm": [float(w) for w in wl_all[in_range[bad[in_range]]]],
-               "mostly_nan_nm": mostly_nan}
-    return SurveyBands(band_idx, wl, fwhm, dropped)
+    dropped = {"bad_bands_nm": sorted(float(w) for w in bad_nm), "mostly_nan_nm": mostly_nan}
+    return SurveyBands(band_idx, wl_all[band_idx], fwhm, dropped,
+                       per_swath={n: np.asarray(idx)[keep] for n, idx in per.items()})
 
 
-def swath_radiometries(survey: Survey, cubes: dict, band_idx, suns=None) -> dict:
-    """Swath name -> :class:`.radiance.SwathRadiometry` on the bands ``band_idx``, for the
-    swaths in ``cubes`` (``suns``: (elevation, azimuth) per flight, computed when None)."""
+def swath_radiometries(survey: Survey, cubes: dict, bands, suns=None) -> dict:
+    """Swath name -> :class:`.radiance.SwathRadiometry` on its bands, for the swaths in
+    ``cubes``. ``bands``: a :class:`SurveyBands` or one index array for every swath;
+    ``suns``: (elevation, azimuth) per flight, computed when None."""
     out, cache = {}, {}
     for k, flight in enumerate(survey.flights):
         todo = [s for s in flight.swaths if s.name in cubes]
@@ -913,7 +932,8 @@ def swath_radiometries(survey: Survey, cubes: dict, band_idx, suns=None) -> dict
         el, az = suns[k] if suns is not None else _sun_angles(flight, survey.path)
         cos_sun = float(solar.sun_vector(el, az)[2])
         for s in todo:
-            out[s.name] = radiance.swath_radiometry(s, cubes[s.name], band_idx, cos_sun,
+            idx = bands.for_swath(s.name) if isinstance(bands, SurveyBands) else bands
+            out[s.name] = radiance.swath_radiometry(s, cubes[s.name], idx, cos_sun,
                                                     cache=cache)
     return out
 
@@ -930,14 +950,15 @@ def segment_swath(survey: Survey, swath, cube, sources=None, *, rows_per_chunk: 
     """
     if bands is None:
         bands = survey_bands(survey, {swath.name: cube})
-    band_idx, wl, fwhm = bands.band_idx, bands.wavelengths_nm, bands.fwhm_nm
+    band_idx, wl, fwhm = bands.for_swath(swath.name), bands.wavelengths_nm, bands.fwhm_nm
     if radiometry is None:
         radiometry = swath_radiometries(survey, {swath.name: cube}, band_idx)[swath.name]
     if sources is None:
         all_cubes = {s.name: open_cube(s.path) for s in survey.swaths}
-        sources = _reference_sources(survey, all_cubes, band_idx,
-                                     swath_radiometries(survey, all_cubes, band_idx))
-    refs = _references_on_bands(survey, sources, wl, fwhm, band_idx)
+        all_bands = survey_bands(survey, all_cubes)
+        sources = _reference_sources(survey, all_cubes, all_bands,
+                                     swath_radiometries(survey, all_cubes, all_bands))
+    refs = _references_on_bands(survey, sources, wl, fwhm)
     seg = sam.classify(cube, refs, [m.threshold_rad for m in survey.materials], bands=band_idx,
                        rows_per_chunk=rows_per_chunk, source=f"{survey.path}: swath '{swath.name}'",
                        material_names=[m.name for m in survey.materials], progress=progress,
@@ -960,8 +981,8 @@ def segment_survey(survey: Survey | str | Path, *, progress: ProgressFn | None =
     for s in survey.swaths:
         _check_cube(s, cubes[s.name])
     bands = survey_bands(survey, cubes)
-    rads = swath_radiometries(survey, cubes, bands.band_idx)
-    sources = _reference_sources(survey, cubes, bands.band_idx, rads)
+    rads = swath_radiometries(survey, cubes, bands)
+    sources = _reference_sources(survey, cubes, bands, rads)
     total = sum(c.lines for c in cubes.values())
     done = 0
     out = {}
@@ -1071,8 +1092,8 @@ def _preflight(survey: Survey, cubes: dict, cloud_bounds_world) -> tuple[list, l
     for swath in survey.swaths:
         _check_cube(swath, cubes[swath.name])
     bands = survey_bands(survey, cubes)
-    band_idx, wl, fwhm = bands.band_idx, bands.wavelengths_nm, bands.fwhm_nm
-    rads = swath_radiometries(survey, cubes, band_idx, suns)
+    wl, fwhm = bands.wavelengths_nm, bands.fwhm_nm
+    rads = swath_radiometries(survey, cubes, bands, suns)
     for flight in survey.flights:
         for swath in flight.swaths:
             cube = cubes[swath.name]
@@ -1080,7 +1101,7 @@ def _preflight(survey: Survey, cubes: dict, cloud_bounds_world) -> tuple[list, l
             # samples outside are discarded as "no_point_cloud").
             dsm.check_footprint_overlap(cube.path, cube.transform, (cube.lines, cube.samples),
                                         cloud_bounds_world, min_fraction=0.05)
-            job = _SwathJob(swath, flight, cube, band_idx, wl, fwhm,
+            job = _SwathJob(swath, flight, cube, bands.for_swath(swath.name), wl, fwhm,
                             radiometry=rads[swath.name])
             if hasattr(swath.sensor, "path"):
                 job.trajectory = sensor.read_trajectory_csv(swath.sensor.path, n_rows=cube.lines)
@@ -1102,7 +1123,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                                                    cloud_lo[1] + origin[1],
                                                    cloud_hi[0] + origin[0],
                                                    cloud_hi[1] + origin[1]))
-    sources = _reference_sources(survey, cubes, bands.band_idx,
+    sources = _reference_sources(survey, cubes, bands,
                                  {j.swath.name: j.radiometry for j in jobs})
     truth = _Truth.load(survey.truth.path) if survey.truth is not None else None
     grid = binning.BinGrid(tuple(brdf.theta_i_edges_deg), brdf.theta_o_bins, brdf.phi_o_bins)

@@ -170,3 +170,38 @@ def test_a_mostly_nan_band_is_dropped_not_masking_the_swath(bad_run):
     assert sum(s2["segmented"]) > 100_000
     v = summary["validation"]["segmentation"]
     assert v["overall_accuracy"] > 0.95
+
+
+def test_swaths_with_other_band_counts_share_the_wavelengths(tiny, tmp_path):
+    """Swath 1 cut to bands 5-199 (195 bands) and swath 2 whole (200): every swath uses the
+    wavelengths of the first, matched by wavelength, not index; the labels are those of the
+    whole swaths with the band range starting at band 5. A first swath with bands the others
+    lack is refused, naming the other swath's file."""
+    from spectral_brdf.core.errors import InputError
+    from spectral_brdf.core.io import envi
+
+    src = open_cube(tiny / "swath-1.hdr")
+    cut = envi.write_envi(
+        tmp_path / "swath-1-cut.hdr",
+        ((r0, b) for r0, b in src.iter_row_chunks(50, bands=np.arange(5, 200))),
+        interleave="bip", dtype=np.float32, wavelengths_nm=src.wavelengths_nm[5:],
+        fwhm_nm=src.fwhm_nm[5:], map_info=src.metadata["map_info"], lines=src.lines)
+    refs = _reference_pixels(tiny)
+    swaths = {"swath-1": cut, "swath-2": tiny / "swath-2.hdr"}
+    survey = _survey(tiny, tmp_path / "cut", swaths, refs)
+    got = pipeline.segment_survey(survey)
+
+    whole = _survey(tiny, tmp_path / "whole", {n: tiny / f"{n}.hdr" for n in swaths}, refs)
+    doc = tomllib.loads(whole.read_text())
+    doc["brdf"]["band_range_nm"] = [float(src.wavelengths_nm[5]), 900.0]
+    whole.write_text(tomli_w.dumps(doc))
+    expected = pipeline.segment_survey(whole)
+    for name in swaths:
+        assert np.array_equal(got[name].labels, expected[name].labels), name
+        assert got[name].counts.sum() > 100_000
+
+    doc = tomllib.loads(survey.read_text())
+    doc["flight"][0]["swath"].reverse()  # the whole swath first: the cut one lacks 440 nm
+    survey.write_text(tomli_w.dumps(doc))
+    with pytest.raises(InputError, match=r"swath-1-cut.hdr: has no band within 0.5 nm of 440 nm"):
+        pipeline.segment_survey(survey)

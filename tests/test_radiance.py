@@ -126,6 +126,20 @@ def test_irradiance_csv_micrometres_and_comments(tmp_path):
     assert np.allclose(s.wavelengths_nm, [400, 500]) and np.allclose(s.irradiance, [1.0, 1.5])
 
 
+def test_irradiance_per_micrometre_and_implausible_peaks(tmp_path):
+    """A column named per micrometre is divided by 1000; a spectrum whose peak no solar
+    spectrum in W m-2 nm-1 has (W m-2 um-1 or uW cm-2 nm-1 unlabelled) is refused."""
+    p = tmp_path / "E.csv"
+    p.write_text("wavelength_nm,E (W m-2 \u00b5m-1)\n400,1500\n500,1800\n")
+    assert np.allclose(read_irradiance_csv(p).irradiance, [1.5, 1.8])
+    for body in ("wavelength_nm,irradiance\n400,1500\n500,1800\n",   # W m-2 um-1
+                 "wavelength_nm,irradiance\n400,150\n500,180\n",      # uW cm-2 nm-1
+                 "wavelength_nm,irradiance\n400,1.5e-4\n500,1.8e-4\n"):  # W cm-2 nm-1
+        p.write_text(body)
+        with pytest.raises(InputError, match=r"E.csv: the irradiance peaks at .*convert it"):
+            read_irradiance_csv(p)
+
+
 def test_irradiance_must_cover_the_bands_and_be_nonzero(tmp_path):
     p = tmp_path / "E.csv"
     p.write_text("wavelength_nm,irradiance\n450,1\n800,1\n")

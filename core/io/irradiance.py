@@ -5,7 +5,15 @@ Two columns, comma, semicolon or whitespace separated, ``#`` comment lines and o
 header line: ``wavelength_nm, irradiance`` with the irradiance in W m-2 nm-1, normal to the
 sun's beam (what a pyrheliometer-type or a clear-sky model's *direct normal* spectrum gives).
 A header naming ``um`` in the first column means micrometres; without a header, values
-below 100 are taken as micrometres (the rule of :func:`.spectra.read_csv_spectrum`).
+below 100 are taken as micrometres (the rule of :func:`.spectra.read_csv_spectrum`). A
+second column whose name ends in ``um-1`` (``W m-2 um-1``, ``W/m2/um``) is per micrometre and
+divided by 1000.
+
+Plausibility: the sun's spectral irradiance at the top of the atmosphere peaks at about
+2.1 W m-2 nm-1 (near 450-500 nm), so a spectrum peaking above :data:`MAX_PEAK_W_M2_NM` is
+not in W m-2 nm-1 (W m-2 um-1 or uW cm-2 nm-1 read as such would make every BRDF 1000 or 100
+times too small), and one peaking below :data:`MIN_PEAK_W_M2_NM` is not either; both are
+refused with the peak found.
 
 The file is parsed here (not with ``numpy.loadtxt``) so that a bad value is reported with
 its line: ``E.csv: line 7: '400,x': 'x' is not a number``.
@@ -23,6 +31,13 @@ import numpy as np
 from ..errors import InputError
 
 _UM = re.compile(r"(^|[^a-z])(um|\u00b5m|\u03bcm|micro)", re.IGNORECASE)
+_PER_UM = re.compile(r"(?:u|\u00b5|\u03bc)m(?:\^?-1|\u207b\u00b9)|/\s*(?:u|\u00b5|\u03bc)m\b",
+                     re.IGNORECASE)
+
+#: Largest and smallest peak (W m-2 nm-1) an irradiance spectrum may have (the solar
+#: spectrum at the top of the atmosphere peaks at ~2.1; a low sun through haze at ~0.01).
+MAX_PEAK_W_M2_NM = 5.0
+MIN_PEAK_W_M2_NM = 1e-3
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,6 +121,14 @@ def read_irradiance_csv(path) -> IrradianceSpectrum:
         wl = wl * 1000.0
     if not (wl > 0).all():
         raise InputError(p, f"wavelength {wl[~(wl > 0)][0]:g} nm is not positive")
+    if header is not None and _PER_UM.search(header[1]):
+        e = e / 1000.0
+    peak = float(e.max())
+    if not MIN_PEAK_W_M2_NM <= peak <= MAX_PEAK_W_M2_NM:
+        raise InputError(p, f"the irradiance peaks at {peak:g}; in W m-2 nm-1 (normal to the sun "
+                            f"beam) it peaks between {MIN_PEAK_W_M2_NM:g} and "
+                            f"{MAX_PEAK_W_M2_NM:g} (about 2 at the top of the atmosphere): "
+                            "convert it (W m-2 um-1 / 1000, uW cm-2 nm-1 / 100)")
     order = np.argsort(wl, kind="stable")
     wl, e = wl[order], e[order]
     dup = np.flatnonzero(np.diff(wl) == 0)

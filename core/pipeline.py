@@ -877,6 +877,10 @@ def survey_bands(survey: Survey, cubes: dict) -> SurveyBands:
     names = list(cubes)
     first = cubes[names[0]]
     where = f"{survey.path}: swath '{names[0]}'"
+    for cube in cubes.values():
+        if cube.wavelengths_nm is None:
+            raise InputError(cube.path, "has no 'wavelength' list; the pipeline needs band "
+                                        "wavelengths")
     bad_first = _bad_bands(first, survey.brdf.bad_bands)
     ref = bands_mod.band_subset(first.wavelengths_nm, survey.brdf.band_range_nm, bad_first,
                                 source=f"{where}: brdf.band_range_nm")

@@ -89,6 +89,9 @@ def _survey(tiny: Path, dst: Path, swaths: dict, refs: dict) -> Path:
     for s in doc["flight"][0]["swath"]:
         s["path"] = str(swaths[s["name"]])
     for k, m in enumerate(doc["material"]):
+        if refs is None:  # the library references
+            m["reference"]["library"] = str((tiny / m["reference"]["library"]).resolve())
+            continue
         swath, row, col = refs[k + 1]
         m["reference"] = {"swath": swath, "row": row, "col": col, "radius_px": 1}
     dst.mkdir(parents=True, exist_ok=True)
@@ -107,6 +110,7 @@ def surveys(tiny, tmp_path_factory):
                                nan_band=nan_band and n == "swath-2")
                   for n in ("swath-1", "swath-2")}
         out[kind] = _survey(tiny, base / kind, swaths, refs)
+        out[f"{kind}-library"] = _survey(tiny, base / f"{kind}-library", swaths, None)
     clean = {n: tiny / f"{n}.hdr" for n in ("swath-1", "swath-2")}
     out["clean"] = _survey(tiny, base / "clean", clean, refs)
     return out
@@ -125,6 +129,16 @@ def test_swath_references_with_garbage_in_bad_bands_find_their_pixels(surveys):
         assert np.all(np.abs(c - ref) <= 0.01 * ref + 5), (name, c, ref)
     total = sum(with_fwhm[n].counts for n in with_fwhm)
     assert np.all(total > 1000), total
+
+
+def test_library_references_fwhm_on_off_give_the_same_labels(surveys):
+    """Library references resampled with the Gaussian SRF (fwhm) or linearly (none): on the
+    demo's 1 nm library and 6 nm bands, the same labels, bad bands holding garbage."""
+    with_fwhm = pipeline.segment_survey(surveys["fwhm-library"])
+    without = pipeline.segment_survey(surveys["no-fwhm-library"])
+    for name in ("swath-1", "swath-2"):
+        assert np.array_equal(with_fwhm[name].labels, without[name].labels)
+        assert with_fwhm[name].counts.sum() > 100_000
 
 
 @pytest.fixture(scope="module")

@@ -41,7 +41,8 @@ import numpy as np
 from scipy import ndimage
 
 from . import bands as bands_mod
-from . import binning, dsm, forecast, frames, gaps, normals, radiometry, sam, sensor, shadows, solar
+from . import binning, dsm, forecast, frames, gaps, normals, radiance, radiometry, sam
+from . import sensor, shadows, solar
 from . import sky as sky_mod
 from . import skyview
 from . import statistics, validation
@@ -675,10 +676,20 @@ class _SourceSpectrum:
     wavelengths_nm: np.ndarray
     values: np.ndarray
     fwhm_nm: np.ndarray | None
+    # True: the values are on the survey's bands (a swath-pixel reference read on the bands
+    # used, :func:`survey_bands`), taken as they are, never resampled
+    on_survey_bands: bool = False
 
 
-def _reference_sources(survey: Survey, cubes: dict) -> list[_SourceSpectrum]:
-    """Each material's reference spectrum on its own wavelengths (before resampling)."""
+def _reference_sources(survey: Survey, cubes: dict, bands: "SurveyBands | None" = None,
+                       radiometries=None) -> list[_SourceSpectrum]:
+    """Each material's reference spectrum on its own wavelengths (before resampling).
+
+    A swath-pixel reference is the mean of its pixels on the survey's bands (``bands``, bad
+    bands out: :func:`survey_bands`; None: its swath's own good bands), as apparent
+    reflectance for a radiance swath (``radiometries``: swath name ->
+    :class:`.radiance.SwathRadiometry` on those bands).
+    """
     out = []
     libraries: dict = {}
     for m in survey.materials:
@@ -698,18 +709,30 @@ def _reference_sources(survey: Survey, cubes: dict) -> list[_SourceSpectrum]:
                                        np.asarray(spec.reflectance, float), None))
         else:
             cube = cubes[ref.swath]
-            values = sam.reference_from_pixels(cube, ref.row, ref.col, ref.radius_px,
-                                               source=f"{where}: reference")
             if cube.wavelengths_nm is None:
                 raise InputError(cube.path, "has no 'wavelength' list; a swath reference needs one")
-            out.append(_SourceSpectrum(np.asarray(cube.wavelengths_nm, float),
-                                       np.asarray(values, float), cube.fwhm_nm))
+            if bands is None:
+                bands = survey_bands(survey, {ref.swath: cube})
+            idx = bands.for_swath(ref.swath)
+            rad = (radiometries or {}).get(ref.swath)
+            values = sam.reference_from_pixels(
+                cube, ref.row, ref.col, ref.radius_px, bands=idx, source=f"{where}: reference",
+                transform=None if rad is None else rad.reflectance)
+            fwhm = None if cube.fwhm_nm is None else np.asarray(cube.fwhm_nm, float)[idx]
+            out.append(_SourceSpectrum(np.asarray(cube.wavelengths_nm, float)[idx],
+                                       np.asarray(values, float), fwhm, on_survey_bands=True))
     return out
 
 
 def _references_on_bands(survey: Survey, sources, wl_nm, fwhm_nm) -> np.ndarray:
+    """The references on the survey's bands (wavelengths ``wl_nm``): a swath-pixel reference
+    is on them already (every swath uses the same bands, :func:`survey_bands`) and is taken
+    as it is; any other source is resampled from its own samples with the bands' response."""
     refs = np.empty((len(sources), wl_nm.size), dtype=np.float64)
     for i, (m, s) in enumerate(zip(survey.materials, sources)):
+        if s.on_survey_bands and s.values.shape == (wl_nm.size,):
+            refs[i] = s.values
+            continue
         same = s.wavelengths_nm.shape == wl_nm.shape and np.allclose(s.wavelengths_nm, wl_nm)
         if same:
             refs[i] = s.values
@@ -830,31 +853,143 @@ def _check_cube(swath, cube) -> None:
 
 
 def swath_bands(survey: Survey, swath, cube) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Stage 1: the band indices a swath contributes (band range, bad bands), their
-    wavelengths and FWHM (nm)."""
-    where = f"{survey.path}: swath '{swath.name}'"
-    band_idx = bands_mod.band_subset(cube.wavelengths_nm, survey.brdf.band_range_nm,
-                                     _bad_bands(cube, survey.brdf.bad_bands),
+    """Stage 1 for one swath alone: the band indices it contributes (band range, bad bands,
+    mostly-NaN bands: :func:`survey_bands`), their wavelengths and FWHM (nm)."""
+    b = survey_bands(survey, {swath.name: cube})
+    return b.band_idx, b.wavelengths_nm, b.fwhm_nm
+
+
+@dataclass(frozen=True, eq=False)
+class SurveyBands:
+    """The bands a survey works on (:func:`survey_bands`).
+
+    ``band_idx`` are the first swath's band indices, ``per_swath`` each swath's indices of
+    the same wavelengths (within 0.5 nm), ``wavelengths_nm`` / ``fwhm_nm`` the first swath's.
+    ``dropped`` (summary.json ``bands.dropped``): wavelengths (nm) inside the band range left
+    out, ``bad_bands_nm`` (a header's ``bbl`` or ``[brdf] bad_bands``) and ``mostly_nan_nm``
+    (swath name -> bands NaN in most of its pixels).
+    """
+
+    band_idx: np.ndarray
+    wavelengths_nm: np.ndarray
+    fwhm_nm: np.ndarray | None
+    dropped: dict
+    per_swath: dict = field(default_factory=dict)
+
+    def for_swath(self, name: str) -> np.ndarray:
+        return self.per_swath.get(name, self.band_idx)
+
+
+def survey_bands(survey: Survey, cubes: dict) -> SurveyBands:
+    """Stage 1: the bands every swath of ``cubes`` (name -> cube, the first one the reference)
+    contributes.
+
+    Every swath uses the same wavelengths: the first swath's bands inside ``[brdf]
+    band_range_nm`` that no swath's header marks bad (``bbl`` = 0, the band of each swath
+    nearest in wavelength), that ``[brdf] bad_bands`` (0-based indices of each swath's
+    bands) does not list, and that are not NaN in most pixels of any swath
+    (:func:`.bands.mostly_nan_bands`). So no result (SAM, references, BRDF tables, fits)
+    holds a band a header marks bad, and the swaths' BRDF samples share their bands.
+
+    Raises
+    ------
+    InputError
+        A swath without a band within 0.5 nm of one of those wavelengths (the swaths must
+        come from one sensor), a band range selecting nothing, nothing left.
+    """
+    names = list(cubes)
+    first = cubes[names[0]]
+    where = f"{survey.path}: swath '{names[0]}'"
+    for cube in cubes.values():
+        if cube.wavelengths_nm is None:
+            raise InputError(cube.path, "has no 'wavelength' list; the pipeline needs band "
+                                        "wavelengths")
+    bad_first = _bad_bands(first, survey.brdf.bad_bands)
+    ref = bands_mod.band_subset(first.wavelengths_nm, survey.brdf.band_range_nm, bad_first,
+                                source=f"{where}: brdf.band_range_nm")
+    in_range = bands_mod.band_subset(first.wavelengths_nm, survey.brdf.band_range_nm, None,
                                      source=f"{where}: brdf.band_range_nm")
-    wl = np.asarray(cube.wavelengths_nm, float)[band_idx]
-    fwhm = None if cube.fwhm_nm is None else np.asarray(cube.fwhm_nm, float)[band_idx]
-    return band_idx, wl, fwhm
+    wl_all = np.asarray(first.wavelengths_nm, float)
+    wl_ref = wl_all[ref]
+    bad_nm = set(wl_all[in_range[bad_first[in_range]]].tolist())
+    keep = np.ones(ref.size, dtype=bool)
+    per = {names[0]: ref}
+    for name in names[1:]:
+        cube = cubes[name]
+        wl_c = np.asarray(cube.wavelengths_nm, float)
+        order = np.argsort(wl_c, kind="stable")
+        pos = np.clip(np.searchsorted(wl_c[order], wl_ref), 1, max(wl_c.size - 1, 1))
+        lo, hi = order[pos - 1], order[np.minimum(pos, wl_c.size - 1)]
+        j = np.where(np.abs(wl_c[lo] - wl_ref) <= np.abs(wl_c[hi] - wl_ref), lo, hi)
+        off = np.abs(wl_c[j] - wl_ref)
+        if np.any(off > 0.5):
+            k = int(np.argmax(off))
+            raise InputError(cube.path, f"has no band within 0.5 nm of {wl_ref[k]:g} nm (swath "
+                             f"'{names[0]}'); all swaths of a survey must share the sensor's "
+                             "bands")
+        bad_c = _bad_bands(cube, survey.brdf.bad_bands)[j]
+        bad_nm.update(wl_ref[bad_c].tolist())
+        keep &= ~bad_c
+        per[name] = j
+    mostly_nan = {}
+    for name in names:
+        nan = bands_mod.mostly_nan_bands(cubes[name], per[name]) & keep
+        if nan.any():
+            mostly_nan[name] = [float(w) for w in wl_ref[nan]]
+        keep &= ~nan
+    if not keep.any():
+        raise InputError(first.path, "no band is left after the bad bands of every swath and "
+                         "the bands NaN (the 'data ignore value') in most pixels")
+    band_idx = ref[keep]
+    fwhm = None if first.fwhm_nm is None else np.asarray(first.fwhm_nm, float)[band_idx]
+    dropped = {"bad_bands_nm": sorted(float(w) for w in bad_nm), "mostly_nan_nm": mostly_nan}
+    return SurveyBands(band_idx, wl_all[band_idx], fwhm, dropped,
+                       per_swath={n: np.asarray(idx)[keep] for n, idx in per.items()})
+
+
+def swath_radiometries(survey: Survey, cubes: dict, bands, suns=None) -> dict:
+    """Swath name -> :class:`.radiance.SwathRadiometry` on its bands, for the swaths in
+    ``cubes``. ``bands``: a :class:`SurveyBands` or one index array for every swath;
+    ``suns``: (elevation, azimuth) per flight, computed when None."""
+    out, cache = {}, {}
+    for k, flight in enumerate(survey.flights):
+        todo = [s for s in flight.swaths if s.name in cubes]
+        if not todo:
+            continue
+        el, az = suns[k] if suns is not None else _sun_angles(flight, survey.path)
+        cos_sun = float(solar.sun_vector(el, az)[2])
+        for s in todo:
+            idx = bands.for_swath(s.name) if isinstance(bands, SurveyBands) else bands
+            out[s.name] = radiance.swath_radiometry(s, cubes[s.name], idx, cos_sun,
+                                                    cache=cache)
+    return out
 
 
 def segment_swath(survey: Survey, swath, cube, sources=None, *, rows_per_chunk: int = 64,
-                  progress=None):
+                  progress=None, bands: SurveyBands | None = None,
+                  radiometry: radiance.SwathRadiometry | None = None):
     """Stage 2 for one swath: SAM labels against the survey's materials.
 
-    Returns ``(SamResult, band_idx, wavelengths_nm)``; ``sources`` are the reference spectra
-    (computed from the survey when None).
+    Returns ``(SamResult, band_idx, wavelengths_nm)``; ``sources`` are the reference spectra,
+    ``bands`` the survey's bands (:func:`survey_bands`) and ``radiometry`` the swath's
+    (:func:`swath_radiometries`; SAM runs on apparent reflectance for a radiance swath), each
+    computed from the survey when None.
     """
+    if bands is None:
+        bands = survey_bands(survey, {swath.name: cube})
+    band_idx, wl, fwhm = bands.for_swath(swath.name), bands.wavelengths_nm, bands.fwhm_nm
+    if radiometry is None:
+        radiometry = swath_radiometries(survey, {swath.name: cube}, band_idx)[swath.name]
     if sources is None:
-        sources = _reference_sources(survey, {s.name: open_cube(s.path) for s in survey.swaths})
-    band_idx, wl, fwhm = swath_bands(survey, swath, cube)
+        all_cubes = {s.name: open_cube(s.path) for s in survey.swaths}
+        all_bands = survey_bands(survey, all_cubes)
+        sources = _reference_sources(survey, all_cubes, all_bands,
+                                     swath_radiometries(survey, all_cubes, all_bands))
     refs = _references_on_bands(survey, sources, wl, fwhm)
     seg = sam.classify(cube, refs, [m.threshold_rad for m in survey.materials], bands=band_idx,
                        rows_per_chunk=rows_per_chunk, source=f"{survey.path}: swath '{swath.name}'",
-                       material_names=[m.name for m in survey.materials], progress=progress)
+                       material_names=[m.name for m in survey.materials], progress=progress,
+                       transform=radiometry.reflectance if radiometry.is_radiance else None)
     return seg, band_idx, wl
 
 
@@ -872,7 +1007,9 @@ def segment_survey(survey: Survey | str | Path, *, progress: ProgressFn | None =
     cubes = {s.name: open_cube(s.path) for s in survey.swaths}
     for s in survey.swaths:
         _check_cube(s, cubes[s.name])
-    sources = _reference_sources(survey, cubes)
+    bands = survey_bands(survey, cubes)
+    rads = swath_radiometries(survey, cubes, bands)
+    sources = _reference_sources(survey, cubes, bands, rads)
     total = sum(c.lines for c in cubes.values())
     done = 0
     out = {}
@@ -886,7 +1023,8 @@ def segment_survey(survey: Survey | str | Path, *, progress: ProgressFn | None =
                 progress((_done + rows) / total, f"{_name}: segmenting")
 
         out[swath.name] = segment_swath(survey, swath, cube, sources,
-                                        rows_per_chunk=rows_per_chunk, progress=step)[0]
+                                        rows_per_chunk=rows_per_chunk, progress=step,
+                                        bands=bands, radiometry=rads[swath.name])[0]
         done += cube.lines
     return out
 
@@ -971,32 +1109,31 @@ class _SwathJob:
     wavelengths_nm: np.ndarray
     fwhm_nm: np.ndarray | None
     trajectory: np.ndarray | None = None
+    radiometry: radiance.SwathRadiometry | None = None
 
 
-def _preflight(survey: Survey, cubes: dict, cloud_bounds_world) -> tuple[list, list]:
+def _preflight(survey: Survey, cubes: dict, cloud_bounds_world) -> tuple[list, list, SurveyBands]:
     """Every check that needs the data opened, before any heavy work (docs/PIPELINE.md)."""
     suns = [_sun_angles(f, survey.path) for f in survey.flights]
     jobs = []
-    first_wl = None
+    for swath in survey.swaths:
+        _check_cube(swath, cubes[swath.name])
+    bands = survey_bands(survey, cubes)
+    wl, fwhm = bands.wavelengths_nm, bands.fwhm_nm
+    rads = swath_radiometries(survey, cubes, bands, suns)
     for flight in survey.flights:
         for swath in flight.swaths:
             cube = cubes[swath.name]
-            _check_cube(swath, cube)
-            band_idx, wl, fwhm = swath_bands(survey, swath, cube)
-            if first_wl is None:
-                first_wl = wl
-            elif wl.shape != first_wl.shape or not np.allclose(wl, first_wl, atol=0.5):
-                raise InputError(cube.path, "its bands differ from the first swath's; all swaths "
-                                 "of a survey must share the sensor's bands")
             # A swath that misses the cloud is a user error; a partial overlap is normal (the
             # samples outside are discarded as "no_point_cloud").
             dsm.check_footprint_overlap(cube.path, cube.transform, (cube.lines, cube.samples),
                                         cloud_bounds_world, min_fraction=0.05)
-            job = _SwathJob(swath, flight, cube, band_idx, wl, fwhm)
+            job = _SwathJob(swath, flight, cube, bands.for_swath(swath.name), wl, fwhm,
+                            radiometry=rads[swath.name])
             if hasattr(swath.sensor, "path"):
                 job.trajectory = sensor.read_trajectory_csv(swath.sensor.path, n_rows=cube.lines)
             jobs.append(job)
-    return suns, jobs
+    return suns, jobs, bands
 
 
 def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOptions, report,
@@ -1009,9 +1146,12 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         raise InputError(cloud.path, f"has {cloud.count} points, fewer than knn = {brdf.knn}")
     cloud_lo, cloud_hi = cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
     cubes = {s.name: open_cube(s.path) for s in survey.swaths}
-    suns, jobs = _preflight(survey, cubes, (cloud_lo[0] + origin[0], cloud_lo[1] + origin[1],
-                                            cloud_hi[0] + origin[0], cloud_hi[1] + origin[1]))
-    sources = _reference_sources(survey, cubes)
+    suns, jobs, bands = _preflight(survey, cubes, (cloud_lo[0] + origin[0],
+                                                   cloud_lo[1] + origin[1],
+                                                   cloud_hi[0] + origin[0],
+                                                   cloud_hi[1] + origin[1]))
+    sources = _reference_sources(survey, cubes, bands,
+                                 {j.swath.name: j.radiometry for j in jobs})
     truth = _Truth.load(survey.truth.path) if survey.truth is not None else None
     grid = binning.BinGrid(tuple(brdf.theta_i_edges_deg), brdf.theta_o_bins, brdf.phi_o_bins)
     wavelengths_used = jobs[0].wavelengths_nm
@@ -1083,7 +1223,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         seg, _, _ = segment_swath(
             survey, swath, cube, sources, rows_per_chunk=opt.rows_per_chunk,
             progress=lambda r, n: report(0.05 + 0.8 * (base + 0.3 * share * r / n),
-                                         f"{swath.name}: segmenting"))
+                                         f"{swath.name}: segmenting"),
+            bands=bands, radiometry=job.radiometry)
         writer.write_label_raster(swath.name, seg.labels, transform=cube.transform,
                                   class_names=[m.name for m in survey.materials],
                                   class_colors=[m.display_color for m in survey.materials]
@@ -1107,7 +1248,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             cos_sun=cos_sun, cos_grazing=cos_grazing, sensor_spec=swath.sensor,
             trajectory=None if job.trajectory is None else job.trajectory - origin,
             grid=grid, truth=truth, band_idx=job.band_idx, where=where, swath_name=swath.name,
-            sample_hook=sample_hook, sky=sky_est, horizon=horizon)
+            sample_hook=sample_hook, radiometry=job.radiometry, sky=sky_est,
+            horizon=horizon)
         for row0, block in cube.iter_row_chunks(opt.rows_per_chunk, bands=job.band_idx):
             rows = block.shape[0]
             lab = seg.labels[row0:row0 + rows]
@@ -1131,7 +1273,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                    f"{swath.name}: BRDF samples")
         rows_done += cube.lines
         swaths_out.append({"name": swath.name, "flight": flight.name, "lines": cube.lines,
-                           "samples": cube.samples, "bands_used": int(job.band_idx.size),
+                           "samples": cube.samples, **job.radiometry.to_dict(),
+                           "bands_used": int(job.band_idx.size),
                            "masked_pixels": int(seg.n_masked),
                            "unlabelled_pixels": int(seg.n_unlabelled),
                            "segmented": [int(c) for c in seg.counts],
@@ -1151,7 +1294,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                  "theta_o_bins": grid.theta_o_bins, "phi_o_bins": grid.phi_o_bins},
         "bands": {"count": int(wavelengths_used.size),
                   "range_nm": [float(wavelengths_used[0]), float(wavelengths_used[-1])],
-                  "report_band_nm": float(brdf.report_band_nm)},
+                  "report_band_nm": float(brdf.report_band_nm), "dropped": bands.dropped},
         "point_cloud": {"path": str(cloud.path), "points": int(cloud.count),
                         "origin": [float(v) for v in origin], "dsm_cell_m": cell},
         "geometry": {**rules.to_dict(), **support.to_dict(), "support_checks": checks,
@@ -1181,9 +1324,10 @@ def _swath_sky(survey: Survey, job: "_SwathJob", labels, sources, geometry, opt,
     acc = sky_mod.measure_swath_sky(
         job.cube, job.band_idx, labels, geometry, refs, [m.threshold_rad for m in survey.materials],
         sky_mod.prior_sky_fraction(job.wavelengths_nm, sun_zenith_deg),
-        rows_per_chunk=opt.rows_per_chunk, options=options, progress=progress)
+        rows_per_chunk=opt.rows_per_chunk, options=options, progress=progress,
+        to_apparent=job.radiometry.reflectance if job.radiometry.is_radiance else None)
     est = sky_mod.estimate_sky(acc, [m.name for m in survey.materials],
-                               radiance=job.swath.quantity == "radiance", options=options)
+                               radiance=job.radiometry.is_radiance, options=options)
     if est is not None:
         return est
     counts = ", ".join(f"{m.name} {int(acc.shadow.count[k].sum())}"
@@ -1252,13 +1396,18 @@ class _ChunkContext:
     where: str
     swath_name: str = ""
     sample_hook: Callable | None = None
+    # how the values read become BRDF values (radiance or reflectance; core/radiance.py)
+    radiometry: radiance.SwathRadiometry | None = None
     sky: sky_mod.SkyEstimate | None = None
     horizon: np.ndarray | None = None
 
 
 def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance,
                    truth_rows) -> None:
-    """Geometry, validity, local angles, BRDF values and binning for one chunk's samples."""
+    """Geometry, validity, local angles, BRDF values and binning for one chunk's samples.
+
+    ``reflectance`` holds the samples' values as read: reflectance, or radiance for a
+    radiance swath (``ctx.radiometry``)."""
     opt, origin = ctx.options, ctx.origin
     rows_abs = rr + row0
     x, y = ctx.cube.transform.pixel_to_map(cc + 0.5, rows_abs + 0.5)
@@ -1329,15 +1478,17 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
     f_naive = None
     ok = reason < 0
     if ok.any():
+        rad = ctx.radiometry or radiance.SwathRadiometry("reflectance", ctx.cos_sun)
         if ctx.sky is None or ctx.sky.mode == "none":
-            f[ok] = radiometry.brdf_from_reflectance(reflectance[ok], ctx.cos_sun, cos_i[ok])
+            f[ok] = rad.brdf(reflectance[ok], cos_i[ok])
         else:
             view = skyview.sky_view_factor(n[ok], ctx.horizon[:, sr[ok], sc[ok]].T)
-            f[ok] = ctx.sky.brdf(reflectance[ok], labels[ok], view, ctx.cos_sun, cos_i[ok])
+            f[ok] = rad.brdf(reflectance[ok], cos_i[ok],
+                             sky_apparent=ctx.sky.term(labels[ok], view),
+                             direct_share=ctx.sky.direct_share)
             if ctx.truth is not None:
                 f_naive = np.full(reflectance.shape, np.nan, dtype=np.float32)
-                f_naive[ok] = radiometry.brdf_from_reflectance(reflectance[ok], ctx.cos_sun,
-                                                               cos_i[ok])
+                f_naive[ok] = rad.brdf(reflectance[ok], cos_i[ok])
     mark(~np.isfinite(f).all(axis=1), "nan")
     used = reason < 0
     if ctx.sample_hook is not None and used.any():

@@ -227,6 +227,11 @@ class SkyEstimate:
                    np.zeros((n_materials, n_bands)),
                    tuple({"correction": "none"} for _ in range(n_materials)))
 
+    def term(self, labels, view) -> np.ndarray:
+        """The sky's part ``V C[label]`` (N, B) of samples, in apparent-reflectance units."""
+        return (np.asarray(view, float)[:, None]
+                * self.correction[np.asarray(labels) - 1]).astype(np.float32)
+
     def brdf(self, apparent, labels, view, cos_sun_zenith: float, cos_i) -> np.ndarray:
         """``f = (A - V C[label]) cos theta_sun / (pi d cos i)``, float32 (N, B); NaN where
         ``cos i <= 0``. ``labels`` are 1-based; ``view`` may be None in mode ``"none"``."""
@@ -380,8 +385,8 @@ def measure_swath_sky(cube, band_idx, labels, geometry: SkyGeometry, references,
     """One read pass over a swath: the sunlit and shadowed pixels of every material.
 
     ``labels`` is the swath's SAM label raster (sunlit pixels keep it); shadowed pixels are
-    labelled by :func:`label_shadowed` with ``sky_shape``. ``to_apparent(row0, block)``
-    turns a block into apparent reflectance (identity for reflectance swaths).
+    labelled by :func:`label_shadowed` with ``sky_shape``. ``to_apparent(block)`` turns a
+    block into apparent reflectance (None for reflectance swaths).
     """
     opt = options
     refs = np.asarray(references, float)
@@ -390,7 +395,7 @@ def measure_swath_sky(cube, band_idx, labels, geometry: SkyGeometry, references,
     cos_h = math.cos(math.radians(opt.horizontal_deg))
     for row0, block in cube.iter_row_chunks(rows_per_chunk, bands=band_idx):
         if to_apparent is not None:
-            block = to_apparent(row0, block)
+            block = to_apparent(block)
         rows, cols = block.shape[:2]
         rr, cc = np.mgrid[row0:row0 + rows, 0:cols]
         x, y = cube.transform.pixel_to_map(cc.ravel() + 0.5, rr.ravel() + 0.5)

@@ -143,3 +143,27 @@ def test_shadowed_pixels_match_their_material_only_with_the_sky_tint():
     tinted = sky.label_shadowed(shadowed, refs, [0.15, 0.15], s)
     assert list(plain) == [0, 1]           # SAM alone misses one and mislabels the other
     assert list(tinted) == [1, 2]
+
+
+@pytest.mark.parametrize("radiance", [False, True])
+def test_the_pipeline_brdf_with_the_sky_term_equals_the_estimate_s(radiance):
+    """SwathRadiometry.brdf(values, sky_apparent=..., direct_share=...) on the values as read
+    (radiance in uW cm-2 sr-1 nm-1, or reflectance) equals SkyEstimate.brdf on A."""
+    from spectral_brdf.core.radiance import SwathRadiometry
+
+    sc = _scene(radiance)
+    acc = sky.SkyAccumulator(2, sc["wl"].size)
+    acc.add_sunlit(sc["labels"], sc["sunlit"], sc["c"], sc["view"], sc["horizontal"])
+    acc.add_shadowed(sc["labels"], sc["shadowed"], sc["shadow_view"])
+    est = sky.estimate_sky(acc, ["a", "b"], radiance=radiance)
+    e = np.linspace(1.2, 1.9, sc["wl"].size)                      # W m-2 nm-1, direct normal
+    if radiance:
+        rad = SwathRadiometry("radiance", sc["cos_ts"], "uW cm-2 sr-1 nm-1", 0.01, e)
+        values = (sc["sunlit"] * e * sc["cos_ts"] / math.pi / 0.01).astype(np.float32)
+        np.testing.assert_allclose(rad.reflectance(values), sc["sunlit"], rtol=1e-5)
+    else:
+        rad = SwathRadiometry("reflectance", sc["cos_ts"])
+        values = sc["sunlit"].astype(np.float32)
+    f = rad.brdf(values, sc["cos_i"], sky_apparent=est.term(sc["labels"], sc["view"]),
+                 direct_share=est.direct_share)
+    np.testing.assert_allclose(f, sc["rho"][sc["labels"] - 1] / math.pi, rtol=2e-4)

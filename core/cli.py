@@ -30,7 +30,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .synthetic.generate import run_demo
 
     return run_demo(args.outdir, size=args.size, seed=args.seed, noise=not args.no_noise,
-                    run_pipeline=not args.generate_only)
+                    run_pipeline=not args.generate_only, realistic=args.realistic)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -65,6 +65,10 @@ def build_parser(prog: str = "spectral-brdf") -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--no-noise", action="store_true", help="switch all simulated noise off")
     p.add_argument("--generate-only", action="store_true", help="write the survey, do not run it")
+    p.add_argument("--realistic", action="store_true",
+                   help="the variant written as a real survey: physical sky, two flights timed "
+                        "by the clock, radiance and reflectance int16 BIP swaths with bad bands "
+                        "and ignored pixels, a trajectory, holes in the cloud")
     p.set_defaults(handler=_cmd_demo)
 
     p = sub.add_parser("run", help="run the acquisition pipeline on a survey.toml")

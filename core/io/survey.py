@@ -31,6 +31,8 @@ from ..binning import BinGrid
 from ..errors import InputError
 
 QUANTITIES = ("reflectance", "radiance")
+#: Radiance units of a radiance swath (``radiance_unit``) and their factor to W m-2 sr-1 nm-1.
+RADIANCE_UNITS = {"W m-2 sr-1 nm-1": 1.0, "uW cm-2 sr-1 nm-1": 0.01}
 
 
 def slug(name: str) -> str:
@@ -117,6 +119,7 @@ class Swath:
     sensor: SensorLine | SensorTrajectory
     irradiance_csv: Path | None = None  # wavelength_nm, W m-2 nm-1 (required for radiance)
     flight: str = ""
+    radiance_unit: str = "W m-2 sr-1 nm-1"  # a key of RADIANCE_UNITS (radiance swaths)
 
     @property
     def slug(self) -> str:
@@ -339,7 +342,7 @@ _SURVEY_KEYS = ("name", "crs")
 _FLIGHT_KEYS = ("name", "sun", "swath")
 _SUN_KEYS = ("elevation_deg", "azimuth_deg", "time_utc", "latitude_deg", "longitude_deg",
              "site_elevation_m")
-_SWATH_KEYS = ("name", "path", "quantity", "sensor", "irradiance")
+_SWATH_KEYS = ("name", "path", "quantity", "sensor", "irradiance", "radiance_unit")
 _LINE_KEYS = ("line_start", "line_end", "altitude_m")
 _SENSOR_KEYS = _LINE_KEYS + ("trajectory",)
 _MATERIAL_KEYS = ("name", "threshold_rad", "reference", "display_color")
@@ -461,8 +464,19 @@ def _parse_swath(ctx: _Ctx, value: dict, index: int, flight_name: str) -> Swath:
     if quantity == "radiance" and irradiance is None:
         raise ctx.error("quantity 'radiance' needs the solar irradiance: add "
                         "irradiance = { csv = \"E.csv\" } (wavelength_nm, W m-2 nm-1)")
+    unit = "W m-2 sr-1 nm-1"
+    if "radiance_unit" in value:
+        if quantity != "radiance":
+            raise ctx.error("radiance_unit is given for a reflectance swath (it belongs to "
+                            "quantity = \"radiance\")")
+        unit = value["radiance_unit"]
+        if unit not in RADIANCE_UNITS:
+            choices = ", ".join(f"'{u}'" for u in RADIANCE_UNITS)
+            raise ctx.error(f"radiance_unit {_show(unit)} is not one of {choices}"
+                            + (_did_you_mean(unit, RADIANCE_UNITS) if isinstance(unit, str)
+                               else ""))
     return Swath(name=name, path=path, quantity=quantity, sensor=sensor,
-                 irradiance_csv=irradiance, flight=flight_name)
+                 irradiance_csv=irradiance, flight=flight_name, radiance_unit=unit)
 
 
 def _parse_flight(ctx: _Ctx, value: dict, index: int) -> Flight:

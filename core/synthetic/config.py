@@ -1,8 +1,11 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Configuration of the synthetic survey: size presets, sensor, sun, sky, noise.
 
-``SurveyConfig.preset("tiny" | "demo" | "paper", seed=0, noise=True, **overrides)`` gives the
-three sizes; every field can be overridden. All lengths in metres, angles in degrees.
+``SurveyConfig.preset("tiny" | "demo" | "paper", seed=0, noise=True, realistic=False,
+**overrides)`` gives the three sizes; every field can be overridden. All lengths in metres,
+angles in degrees. ``realistic=True`` is the variant written as a real survey would be
+(docs/SYNTHETIC.md, "The realistic variant"): physical sky, two flights whose suns come from
+their times, radiance and reflectance int16 BIP swaths, a trajectory, holes in the cloud.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 SIZES = ("tiny", "demo", "paper")
+SKIES = ("mild", "physical", "none")
 
 # Along-track length of the repeated layout block and number of blocks per size. The paper's
 # swaths are 640 x ~10,000 px (Table 1: 5,000-136,000 samples per material).
@@ -56,8 +60,23 @@ class SurveyConfig:
     # --- sun and sky -------------------------------------------------------------------
     sun_elevation_deg: float = 54.62   # the paper's flight
     sun_azimuth_deg: float = 137.51    # compass, clockwise from north
-    sky_fraction_550: float = 0.12     # sky irradiance / calibration irradiance at 550 nm
-    sky_angstrom: float = 0.15         # spectral slope: (wavelength / 550 nm) ** -angstrom
+    sky: str = "mild"                  # "mild" | "physical" | "none" (docs/SYNTHETIC.md)
+    sky_fraction_550: float = 0.12     # mild sky: sky irradiance / calibration irradiance
+    sky_angstrom: float = 0.15         # mild sky: spectral slope (wavelength / 550) ** -angstrom
+    # physical sky: pvlib.spectrum.spectrl2 (Bird & Riordan 1984) clear-sky inputs
+    day_of_year: int = 195             # 14 July (sun-earth distance), when no time is given
+    precipitable_water_cm: float = 1.42
+    ozone_atm_cm: float = 0.34
+    aerosol_turbidity_500nm: float = 0.1
+    ground_albedo: float = 0.2         # spectrally flat, for the ground-sky multiple scattering
+    skyview_azimuths: int = 24         # sky-view quadrature: azimuth sectors x elevation cells
+    skyview_elevations: int = 8
+    skyview_max_distance_m: float = 60.0
+    # --- the realistic variant ---------------------------------------------------------
+    realistic: bool = False
+    site_latitude_deg: float = 41.29   # near Vila Real, PT (the paper's site)
+    site_longitude_deg: float = -7.74
+    flight_times_utc: tuple[str, str] = ("2021-07-14T09:40:00Z", "2021-07-14T12:50:00Z")
     # --- noise (all off when noise=False) ----------------------------------------------
     electrons_per_unit_reflectance: float = 3.0e5   # at the most sensitive band
     read_noise_electrons: float = 40.0
@@ -79,6 +98,11 @@ class SurveyConfig:
             raise ValueError("blocks and block_length_m must be positive")
         if not 0.0 < self.sun_elevation_deg <= 90.0:
             raise ValueError("sun_elevation_deg must be in (0, 90]")
+        if self.sky not in SKIES:
+            raise ValueError(f"sky must be one of {', '.join(SKIES)}, got {self.sky!r}")
+        if self.realistic and self.sky != "physical":
+            raise ValueError("the realistic variant needs sky='physical' (its radiance swaths "
+                             "are made with the spectral irradiance of that sky)")
         rows = self.block_length_m / self.gsd_m
         if abs(rows - round(rows)) > 1e-6:
             raise ValueError("block_length_m must be a whole number of pixels")
@@ -88,11 +112,15 @@ class SurveyConfig:
 
     @classmethod
     def preset(cls, size: str = "demo", seed: int = 0, noise: bool = True,
-               **overrides) -> "SurveyConfig":
-        """The configuration of a named size, with optional field overrides."""
+               realistic: bool = False, **overrides) -> "SurveyConfig":
+        """The configuration of a named size, with optional field overrides.
+
+        ``realistic=True`` also sets ``sky="physical"`` (unless overridden)."""
         if size not in SIZES:
             raise ValueError(f"size must be one of {', '.join(SIZES)}, got {size!r}")
         fields = dict(_SIZE_FIELDS[size], size=size, seed=int(seed), noise=bool(noise))
+        if realistic:
+            fields.update(realistic=True, sky="physical")
         fields.update(overrides)
         return cls(**fields)
 
@@ -147,7 +175,7 @@ class SurveyConfig:
         return np.array([np.cos(e) * np.sin(a), np.cos(e) * np.cos(a), np.sin(e)])
 
     def sky_fraction(self) -> np.ndarray:
-        """Sky irradiance on a horizontal surface / calibration irradiance, per band (B,)."""
+        """Mild sky: sky irradiance on a horizontal surface / calibration irradiance (B,)."""
         return self.sky_fraction_550 * (self.wavelengths_nm / 550.0) ** (-self.sky_angstrom)
 
     def response(self) -> np.ndarray:

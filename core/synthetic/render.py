@@ -5,16 +5,22 @@ For every pixel centre of an orthorectified north-up swath the analytic scene gi
 surface point p, its normal n and material; the sensor is on the swath's flight line at the
 foot of the perpendicular from p, at ``altitude_m`` (absolute z), and ``w_o`` points to it.
 
-* Sunlit pixels (``w_i . n > 0`` and no cast shadow): ``R = pi f(w_i, w_o, n) (w_i . n) /
-  cos(theta_sun)``, the inverse of the project's reflectance-to-BRDF convention, so a
-  horizontal Lambertian facet reads its albedo from any view.
-* Shadowed pixels (cast shadow, or facing away from the sun) see only the sky: an isotropic
-  sky whose horizontal irradiance is ``k(lambda) = sky_fraction_550 (lambda / 550 nm) **
-  -sky_angstrom`` of the calibration irradiance, of which a tilted facet sees the fraction
-  ``(1 + n_z) / 2``: ``R = k(lambda) (1 + n_z)/2 rho_hd(theta_o, lambda)``, with ``rho_hd`` the
-  material's hemispherical-directional reflectance (by reciprocity its directional-
-  hemispherical reflectance at the view angle; exact quadrature of the model). Sunlit pixels
-  get no sky term (the empirical-line calibration against horizontal panels absorbs it).
+* Sky ``"mild"`` (the plain demo's default, ``SurveyConfig.sky``). Sunlit pixels (``w_i . n
+  > 0`` and no cast shadow): ``R = pi f(w_i, w_o, n) (w_i . n) / cos(theta_sun)``, the inverse
+  of the project's reflectance-to-BRDF convention, so a horizontal Lambertian facet reads its
+  albedo from any view. Shadowed pixels (cast shadow, or facing away from the sun) see only
+  the sky: an isotropic sky whose horizontal irradiance is ``k(lambda) = sky_fraction_550
+  (lambda / 550 nm) ** -sky_angstrom`` of the calibration irradiance, of which a tilted facet
+  sees the fraction ``(1 + n_z) / 2``: ``R = k(lambda) (1 + n_z)/2 rho_hd(theta_o, lambda)``,
+  with ``rho_hd`` the material's hemispherical-directional reflectance (by reciprocity its
+  directional-hemispherical reflectance at the view angle; exact quadrature of the model).
+  Sunlit pixels get no sky term.
+* Sky ``"physical"`` (core.synthetic.sky): radiance ``L = f E_d (w_i . n) [sunlit] + rho_hd
+  E_s V / pi`` with the clear-sky spectral irradiances of the flight and the sky-view factor
+  V of the analytic scene; reflectance against horizontal open panels ``R = pi L / (E_d
+  cos(theta_sun) + E_s) = (1 - s) pi f (w_i . n) / cos(theta_sun) [sunlit] + s V rho_hd``,
+  ``s`` the sky fraction. Sky ``"none"``: the sunlit term only.
+* A swath may be flown on a trajectory (one sensor position per row) instead of a line.
 * Noise (core.synthetic.noise), then uint16 ``round(R * 10000)``.
 
 Truth per pixel (the generator's own geometry code, not the pipeline's): label, normal,
@@ -33,6 +39,7 @@ from .config import SurveyConfig
 from .materials import load_materials
 from .noise import NoiseModel
 from .scene import build_scene
+from .sky import Sky, SkyView, make_sky, sky_view_block
 
 GEOMETRY_BANDS = ("height_m", "cos_theta_i", "theta_i_deg", "theta_o_deg", "phi_o_deg", "sunlit")
 
@@ -50,6 +57,8 @@ class SwathSpec:
     transform: Affine
     rows: int
     cols: int
+    trajectory: np.ndarray | None = None   # (rows, 3) world sensor position per row, or None
+    flight: int = 0                        # index of the flight (its sun and sky)
 
 
 def swath_specs(config: SurveyConfig) -> tuple[SwathSpec, ...]:
@@ -99,26 +108,57 @@ class Chunk:
     """Rows ``row0:row1`` of one swath, all as (rows, samples, bands)."""
 
     row0: int
-    dn: np.ndarray          # uint16 reflectance x 10000
+    dn: np.ndarray          # uint16 reflectance x 10000 (realistic: float32 noisy reflectance)
     clean: np.ndarray       # float32 noise-free reflectance
     labels: np.ndarray      # uint8 (rows, samples, 1)
     normals: np.ndarray     # float32 (rows, samples, 3)
     geometry: np.ndarray    # float32 (rows, samples, 6), GEOMETRY_BANDS
+    skyview: np.ndarray | None = None   # float32 (rows, samples, 1), physical sky only
+
+
+def sun_vector(elevation_deg: float, azimuth_deg: float) -> np.ndarray:
+    """Unit vector toward the sun, ``(cos e sin a, cos e cos a, sin e)`` (ENU)."""
+    e, a = np.radians(elevation_deg), np.radians(azimuth_deg)
+    return np.array([np.cos(e) * np.sin(a), np.cos(e) * np.cos(a), np.sin(e)])
 
 
 class Renderer:
-    """Scene, materials and noise of one configuration; renders row chunks of swaths."""
+    """Scene, materials, sun, sky and noise of one configuration (or of one flight of it);
+    renders row chunks of swaths.
 
-    def __init__(self, config: SurveyConfig):
+    ``sun=(elevation_deg, azimuth_deg)`` overrides the configuration's sun (a flight of the
+    realistic variant); ``scene``, ``materials``, ``sky_view`` and ``swaths`` let several
+    flights share what does not depend on the sun; ``sky`` overrides the flight's sky.
+    """
+
+    def __init__(self, config: SurveyConfig, *, sun=None, scene=None, materials=None,
+                 sky: Sky | None = None, sky_view: SkyView | None = None, swaths=None,
+                 day_of_year: int | None = None):
         self.config = config
-        self.scene = build_scene(config)
-        self.materials = load_materials(config.wavelengths_nm, config.fwhm_array_nm)
-        self.swaths = swath_specs(config)
-        self.sun = config.sun_vector
+        self.scene = scene if scene is not None else build_scene(config)
+        self.materials = (materials if materials is not None
+                          else load_materials(config.wavelengths_nm, config.fwhm_array_nm))
+        self.swaths = tuple(swaths) if swaths is not None else swath_specs(config)
+        elevation, azimuth = (config.sun_elevation_deg, config.sun_azimuth_deg) if sun is None \
+            else (float(sun[0]), float(sun[1]))
+        self.sun_elevation_deg, self.sun_azimuth_deg = elevation, azimuth
+        self.sun = config.sun_vector if sun is None else sun_vector(elevation, azimuth)
         self.cos_sun_zenith = float(self.sun[2])
-        self.sky = config.sky_fraction()
-        self.noise = tuple(NoiseModel.for_swath(config, s.index) for s in self.swaths)
+        self.sky_model = sky if sky is not None else make_sky(config, elevation, day_of_year)
+        self.sky = self.sky_model.fraction
+        self._sky_view = sky_view
+        self.noise = {s.index: NoiseModel.for_swath(config, s.index) for s in self.swaths}
         self._buffers: dict = {}
+
+    @property
+    def sky_view(self) -> SkyView | None:
+        """Sky-view factors of the block (computed on first use; physical sky only)."""
+        if self._sky_view is None and self.sky_model.uses_sky_view:
+            self._sky_view = sky_view_block(
+                self.scene, self.config.gsd_m, self.config.scene_width_m,
+                n_azimuth=self.config.skyview_azimuths, n_elevation=self.config.skyview_elevations,
+                max_distance_m=self.config.skyview_max_distance_m)
+        return self._sky_view
 
     def pixel_centres(self, swath: SwathSpec, row0: int, row1: int):
         cols = np.arange(swath.cols) + 0.5
@@ -128,10 +168,14 @@ class Renderer:
         return np.ravel(x), np.ravel(y)
 
     def reflectance(self, surf, w_o: np.ndarray, sunlit: np.ndarray, cos_i: np.ndarray,
-                    theta_o_deg: np.ndarray) -> np.ndarray:
-        """Noise-free reflectance (N, B) of surface samples (see the module docstring)."""
+                    theta_o_deg: np.ndarray, skyview: np.ndarray | None = None) -> np.ndarray:
+        """Noise-free reflectance (N, B) of surface samples (see the module docstring).
+
+        ``skyview`` (N,) is the sky-view factor (physical sky only)."""
         n = surf.normal
+        model = self.sky_model.model
         out = np.zeros((n.shape[0], self.config.bands), dtype=np.float32)
+        s = self.sky.astype(np.float32)
         for mat in self.materials:
             m = surf.label == mat.label
             if not np.any(m):
@@ -140,8 +184,15 @@ class Renderer:
             if lit.size:
                 out[lit] = mat.brdf(self.sun, w_o[lit], n[lit],
                                     scale=np.pi * cos_i[lit] / self.cos_sun_zenith)
+            if model == "physical":
+                if lit.size:
+                    out[lit] *= (np.float32(1.0) - s)[None, :]
+                sel = np.nonzero(m)[0]
+                out[sel] += (s[None, :] * skyview[sel, None].astype(np.float32)
+                             * mat.sky_reflectance(theta_o_deg[sel]).astype(np.float32))
+                continue
             dark = np.nonzero(m & ~sunlit)[0]
-            if dark.size:
+            if dark.size and model == "mild":
                 view = 0.5 * (1.0 + n[dark, 2])
                 out[dark] = (self.sky[None, :] * view[:, None]
                              * mat.sky_reflectance(theta_o_deg[dark]))
@@ -154,7 +205,10 @@ class Renderer:
         surf = self.scene.surface(x, y)
         n = surf.normal
         p = np.stack([x, y, surf.z], axis=-1)
-        w_o = sensor_positions(x, y, swath.line_start, swath.line_end, swath.altitude_m) - p
+        if swath.trajectory is not None:
+            w_o = np.repeat(swath.trajectory[row0:row1], cols, axis=0) - p
+        else:
+            w_o = sensor_positions(x, y, swath.line_start, swath.line_end, swath.altitude_m) - p
         w_o /= np.linalg.norm(w_o, axis=1, keepdims=True)
         cos_i, theta_i, theta_o, phi_o = local_angles(self.sun, w_o, n)
         facing = cos_i > 0.0
@@ -162,15 +216,22 @@ class Renderer:
         idx = np.nonzero(facing)[0]
         shadow[idx] = self.scene.cast_shadow(x[idx], y[idx], surf.z[idx], self.sun)
         sunlit = facing & ~shadow
-        clean = self.reflectance(surf, w_o, sunlit, cos_i, theta_o).reshape(rows, cols, -1)
+        view = self.sky_view.at(x, y) if self.sky_model.uses_sky_view else None
+        clean = self.reflectance(surf, w_o, sunlit, cos_i, theta_o,
+                                 view).reshape(rows, cols, -1)
         rng = np.random.Generator(np.random.SFC64([int(self.config.seed), 0x7E5, swath.index,
                                                    chunk_index]))
-        dn = self.noise[swath.index].apply_dn(clean, rng, self._buffers)
+        if self.config.realistic:
+            dn = self.noise[swath.index].apply(clean, rng)   # float32 noisy reflectance
+        else:
+            dn = self.noise[swath.index].apply_dn(clean, rng, self._buffers)
         geometry = np.stack([surf.z, cos_i, theta_i, theta_o, phi_o, sunlit.astype(np.float64)],
                             axis=-1).astype(np.float32).reshape(rows, cols, len(GEOMETRY_BANDS))
         return Chunk(row0=row0, dn=dn, clean=clean,
                      labels=surf.label.reshape(rows, cols, 1),
-                     normals=n.astype(np.float32).reshape(rows, cols, 3), geometry=geometry)
+                     normals=n.astype(np.float32).reshape(rows, cols, 3), geometry=geometry,
+                     skyview=None if view is None else
+                     view.astype(np.float32).reshape(rows, cols, 1))
 
     def chunks(self, swath: SwathSpec):
         """All chunks of a swath, north to south."""

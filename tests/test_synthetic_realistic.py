@@ -317,3 +317,47 @@ def test_radiance_unit_is_validated(real, tmp_path):
     plain = tmp_path / "plain.toml"
     plain.write_text(text.replace('radiance_unit = "uW cm-2 sr-1 nm-1"\n', ""))
     assert load_survey(plain).swaths[0].radiance_unit == "W m-2 sr-1 nm-1"
+
+
+def test_sunlit_pixels_are_segmentable_with_spectral_python_sam(real, truth):
+    """Spectral Python's SAM over the good bands, against the survey's references (library
+    spectra interpolated to the bands; the 3 x 3 swath-pixel mean for the artificial grass)
+    with the survey's thresholds: OA >= 0.98 on sunlit pixels (theta_i < 80 deg) of both
+    swaths, the radiance swath taken as pi L / E_tot with the flight's truth irradiance."""
+    import spectral
+
+    from spectral_brdf.core.io.spectra import read_envi_library
+
+    survey = load_survey(real / "survey.toml")
+    lib = read_envi_library(real / "speclib.hdr")
+    data = {}
+    for entry, flight in zip(truth["swaths"], truth["flights"]):
+        cube = open_cube(real / f"{entry['name']}.hdr")
+        x = cube.read_rows(0, cube.lines).astype(np.float64)
+        if entry["product"]["quantity"] == "radiance":
+            x = np.pi * x * 0.01 / np.asarray(flight["sky"]["total_horizontal_w_m2_nm"])
+        data[entry["name"]] = (cube, x)
+    good = ~open_cube(survey.swaths[0].path).bad_bands
+    refs = []
+    for m in survey.materials:
+        if m.reference.kind == "swath":
+            cube, x = data[m.reference.swath]
+            r, c = m.reference.row, m.reference.col
+            refs.append(x[r - 1:r + 2, c - 1:c + 2].reshape(-1, x.shape[2]).mean(axis=0))
+        else:
+            refs.append(np.interp(cube.wavelengths_nm, lib.wavelengths_nm,
+                                  lib.get(m.reference.spectrum).reflectance))
+    refs = np.array(refs)[:, good]
+    thr = np.array([m.threshold_rad for m in survey.materials])
+    assert thr[4] == pytest.approx(0.14)                   # the zinc roof (see generate.py)
+    for name, (cube, x) in data.items():
+        lab = open_cube(real / "truth" / f"{name}_labels.hdr").read_rows(0, cube.lines)[..., 0]
+        geo = open_cube(real / "truth" / f"{name}_geometry.hdr").read_rows(0, cube.lines)
+        ok = ~np.isnan(x[..., 0])
+        ang = spectral.spectral_angles(np.where(ok[..., None], x, 1.0)[..., good], refs)
+        best = ang.argmin(axis=2)
+        pred = np.where(np.take_along_axis(ang, best[..., None], 2)[..., 0] <= thr[best],
+                        best + 1, 0)
+        lit = ok & (geo[..., 5] == 1) & (geo[..., 2] < 80.0)
+        oa = np.mean(pred[lit] == lab[lit])
+        assert oa >= 0.98, (name, oa)

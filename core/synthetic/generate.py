@@ -46,7 +46,7 @@ from ..io.envi import write_envi
 from ..io.pointcloud import PointCloud, write_las, write_ply
 from ..io.spectra import SpectralLibrary, write_envi_library
 from .config import SurveyConfig
-from .materials import TURF
+from .materials import METAL, TURF
 from .render import GEOMETRY_BANDS, Renderer, swath_specs
 from .scene import describe_scene
 
@@ -54,6 +54,18 @@ GENERATOR_VERSION = 2
 IGNORE_VALUE = -9999
 RADIANCE_GAIN = 0.002          # uW cm-2 sr-1 nm-1 per DN of the realistic radiance swath
 RADIANCE_UNIT = "uW cm-2 sr-1 nm-1"
+# SAM thresholds of the realistic variant that differ from the plain demo's: under the physical
+# sky the zinc roof, whose light off the specular lobe is mostly reflected sky, lies 0.09-0.13
+# rad from its library spectrum in the morning flight (its nearest other material, ceramic
+# tile, is 0.22 rad away).
+REALISTIC_THRESHOLDS_RAD = {METAL: 0.14}
+
+
+def threshold_rad(config: SurveyConfig, material) -> float:
+    """The SAM threshold a material gets in the survey of ``config``."""
+    if config.realistic:
+        return float(REALISTIC_THRESHOLDS_RAD.get(material.label, material.spec.threshold_rad))
+    return float(material.spec.threshold_rad)
 _END = object()
 
 
@@ -489,7 +501,7 @@ def survey_document(renderer: Renderer | list, swath_paths: dict, extra: dict | 
         if ref_pixel is not None and m.label == TURF:
             ref = {"swath": ref_pixel[0], "row": int(ref_pixel[1]), "col": int(ref_pixel[2]),
                    "radius_px": 1}
-        materials.append({"name": m.name, "threshold_rad": float(m.spec.threshold_rad),
+        materials.append({"name": m.name, "threshold_rad": threshold_rad(cfg, m),
                           "reference": ref,
                           "display_color": [float(c) for c in m.display_color]})
     kind = ", realistic" if cfg.realistic else ""
@@ -570,7 +582,7 @@ def truth_document(renderer: Renderer | list, swath_paths: dict, counts: dict,
         "materials": [{"label": m.label, "name": m.name, "model": m.model.to_dict(),
                        "reference": {"library": "../speclib.sli", "spectrum": m.spec.library_name,
                                      "source": m.spec.source, "csv": m.spec.csv},
-                       "threshold_rad": m.spec.threshold_rad,
+                       "threshold_rad": threshold_rad(cfg, m),
                        "display_color": list(m.display_color),
                        "pixels": {s: counts[s]["pixels"][m.name] for s in counts},
                        "sunlit_pixels": {s: counts[s]["sunlit"][m.name] for s in counts}}

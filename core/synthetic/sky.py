@@ -264,23 +264,31 @@ def sky_view_block(scene, gsd_m: float, width_m: float, n_azimuth: int = 24,
     # Per azimuth, the steepest rise of the surface above the receiver's own tangent plane
     # (so a plane never hides itself, whatever the rounding of the samples to cells), then
     # the horizon's tangent: the plane's slope along the azimuth plus that excess.
-    tan_h = np.empty((n_azimuth, nv, nu), dtype=np.float32)
-    tmp = np.empty((nv, nu), dtype=np.float32)
+    tan_h = np.full((n_azimuth, nv, nu), -np.inf, dtype=np.float32)
+    offsets = [_offsets((math.sin(a), math.cos(a)), max_cells) for a in az]
+    rows_per_block = max(1, 32768 // max(nu, 1))       # a few arrays of this fit in cache
+    for j0 in range(0, nv, rows_per_block):
+        j1 = min(nv, j0 + rows_per_block)
+        zc_b, gu_b, gv_b = zc[j0:j1], gu[j0:j1], gv[j0:j1]
+        t = np.empty((j1 - j0, nu), dtype=np.float32)
+        w = np.empty((j1 - j0, nu), dtype=np.float32)
+        for a in range(n_azimuth):
+            h = tan_h[a, j0:j1]
+            for du, dv in offsets[a]:
+                c0, c1 = max(0, -du - npad), min(nu, nu + npad - du)
+                if c0 >= c1:
+                    continue
+                tt, ww = t[:, c0:c1], w[:, c0:c1]
+                np.subtract(zt[r0 + j0 + dv:r0 + j1 + dv, npad + du + c0:npad + du + c1],
+                            zc_b[:, c0:c1], out=tt)
+                np.multiply(gu_b[:, c0:c1], np.float32(du), out=ww)
+                tt -= ww
+                np.multiply(gv_b[:, c0:c1], np.float32(dv), out=ww)
+                tt -= ww
+                tt *= np.float32(1.0 / (math.hypot(du, dv) * gsd_m))
+                np.maximum(h[:, c0:c1], tt, out=h[:, c0:c1])
     for a in range(n_azimuth):
-        h = tan_h[a]
-        h.fill(-np.inf)
-        for du, dv in _offsets((math.sin(az[a]), math.cos(az[a])), max_cells):
-            c0, c1 = max(0, -du - npad), min(nu, nu + npad - du)
-            if c0 >= c1:
-                continue
-            shifted = zt[r0 + dv:r0 + dv + nv, npad + du + c0:npad + du + c1]
-            t = tmp[:, c0:c1]
-            np.subtract(shifted, zc[:, c0:c1], out=t)
-            t -= gu[:, c0:c1] * np.float32(du)
-            t -= gv[:, c0:c1] * np.float32(dv)
-            t *= np.float32(1.0 / (math.hypot(du, dv) * gsd_m))
-            np.maximum(h[:, c0:c1], t, out=h[:, c0:c1])
-        h += (gu * np.float32(math.sin(az[a])) + gv * np.float32(math.cos(az[a]))) \
+        tan_h[a] += (gu * np.float32(math.sin(az[a])) + gv * np.float32(math.cos(az[a]))) \
             / np.float32(gsd_m)
     horizon = np.arctan(tan_h)                              # (A, nv, nu), -pi/2 if nothing
 

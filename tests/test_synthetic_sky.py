@@ -138,7 +138,7 @@ def test_open_horizontal_lambertian_ground_reads_its_albedo_whatever_the_sky(sky
 
 def test_shadowed_open_horizontal_lambertian_reads_albedo_times_sky_fraction():
     cfg = SurveyConfig.preset("tiny", noise=False, sky="physical")
-    renderer = Renderer(cfg, scene=_flat_scene(cfg), sky_view=object())  # sky view given below
+    renderer = Renderer(cfg, scene=_flat_scene(cfg))   # the sky view is passed to reflectance
     pavement = renderer.materials[PAVEMENT - 1]
     n = 5
     surf = SurfaceSample(z=np.full(n, cfg.ground_z_m), dzdx=np.zeros(n), dzdy=np.zeros(n),

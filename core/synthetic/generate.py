@@ -49,6 +49,7 @@ from .config import SurveyConfig
 from .materials import METAL, TURF
 from .render import GEOMETRY_BANDS, Renderer, swath_specs
 from .scene import describe_scene
+from .sky import no_sky
 
 GENERATOR_VERSION = 2
 IGNORE_VALUE = -9999
@@ -337,7 +338,7 @@ def plan_flights(config: SurveyConfig) -> list[FlightPlan]:
     variant's two flights, "morning" (swath-1, on a trajectory) and "midday" (swath-2)."""
     if not config.realistic:
         return [FlightPlan("morning", Renderer(config))]
-    base = Renderer(config, sky=_placeholder_sky(config))
+    base = Renderer(config, sky=no_sky(config, 1.0))   # only its scene, materials, swaths
     specs = swath_specs(config)
     s1 = dataclasses.replace(specs[0], flight=0)
     s1 = dataclasses.replace(s1, trajectory=realistic_trajectory(config, s1))
@@ -352,12 +353,6 @@ def plan_flights(config: SurveyConfig) -> list[FlightPlan]:
         view = r.sky_view
         out.append(FlightPlan(name, r, t))
     return out
-
-
-def _placeholder_sky(config):
-    from .sky import no_sky
-
-    return no_sky(config, 1.0)
 
 
 def _products(config: SurveyConfig, flights: list[FlightPlan], ref_pixel) -> dict:
@@ -457,7 +452,7 @@ def _write_text(path: Path, text: str) -> None:
         tmp.write_text(text, encoding="utf-8")
 
 
-def _swath_table(s, swath_paths: dict, flight: FlightPlan, extra: dict) -> dict:
+def _swath_table(s, swath_paths: dict, extra: dict) -> dict:
     table = {"name": s.name, "path": swath_paths[s.name]["swath"].name}
     table.update(extra.get(s.name, {"quantity": "reflectance"}))
     if s.trajectory is not None:
@@ -493,7 +488,7 @@ def survey_document(renderer: Renderer | list, swath_paths: dict, extra: dict | 
                    "longitude_deg": float(cfg.site_longitude_deg),
                    "site_elevation_m": float(cfg.ground_z_m)}
         flight_tables.append({"name": fp.name, "sun": sun,
-                              "swath": [_swath_table(s, swath_paths, fp, extra)
+                              "swath": [_swath_table(s, swath_paths, extra)
                                         for s in r.swaths]})
     materials = []
     for m in first.materials:

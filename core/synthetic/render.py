@@ -21,11 +21,13 @@ foot of the perpendicular from p, at ``altitude_m`` (absolute z), and ``w_o`` po
   cos(theta_sun) + E_s) = (1 - s) pi f (w_i . n) / cos(theta_sun) [sunlit] + s V rho_hd``,
   ``s`` the sky fraction. Sky ``"none"``: the sunlit term only.
 * A swath may be flown on a trajectory (one sensor position per row) instead of a line.
-* Noise (core.synthetic.noise), then uint16 ``round(R * 10000)``.
+* Noise (core.synthetic.noise), then uint16 ``round(R * 10000)``; the realistic variant
+  keeps the noisy reflectance as float32 and encodes it itself (``generate.Product``).
 
 Truth per pixel (the generator's own geometry code, not the pipeline's): label, normal,
 height, ``cos_theta_i``, ``theta_i``, ``theta_o``, ``phi_o`` in the DESIGN.md local frame
-(x = projection of w_i on the tangent plane), sunlit flag.
+(x = projection of w_i on the tangent plane), sunlit flag, and with the physical sky the
+sky-view factor.
 """
 
 from __future__ import annotations

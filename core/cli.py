@@ -47,6 +47,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return status
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .export import export_results
+
+    written = export_results(args.results, args.format, args.out, material=args.material,
+                             band_nm=args.band)
+    for path in written:
+        print(path)
+    return EXIT_OK
+
+
 def build_parser(prog: str = "spectral-brdf") -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=prog,
@@ -74,6 +84,20 @@ def build_parser(prog: str = "spectral-brdf") -> argparse.ArgumentParser:
     p.add_argument("--blend", metavar="FILE",
                    help="also save a .blend with the imported survey and results (Blender only)")
     p.set_defaults(handler=_cmd_run)
+
+    p = sub.add_parser("export", help="export the measured BRDFs of a results folder "
+                                      "(tekari, merl, mitsuba, materialx, usd; docs/EXPORT.md)")
+    p.add_argument("results", help="results folder (spectral-brdf run ... --out DIR)")
+    # Not argparse choices: an unknown format is an InputError (one line, exit 2) like any
+    # other bad input, and the list lives in core.export.FORMATS (imported lazily).
+    p.add_argument("--format", required=True, metavar="FORMAT",
+                   help="tekari, merl, mitsuba, materialx or usd")
+    p.add_argument("--material", metavar="NAME", help="one material (name or slug); default all")
+    p.add_argument("--band", type=float, metavar="NM",
+                   help="tekari: one-band files at this band instead of luminance; "
+                        "merl: a grey table of this band")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    p.set_defaults(handler=_cmd_export)
     return parser
 
 

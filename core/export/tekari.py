@@ -1,0 +1,8 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Export to tekari (docs/EXPORT.md)."""
+
+from __future__ import annotations
+
+
+def export(materials, out_dir, *, band_nm=None, progress):
+    raise NotImplementedError("tekari export is not implemented yet")

@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from spectral_brdf.core import cli
+from spectral_brdf.core.fitting import fit_results_dir, read_fit, write_fits
 
 _CACHE: dict[str, Path] = {}
 
@@ -17,5 +18,14 @@ def demo_results(tmp_path_factory) -> Path:
         root = tmp_path_factory.mktemp("export_demo")
         assert cli.main(["demo", str(root / "survey"), "--size", "tiny", "--generate-only"]) == 0
         assert cli.main(["run", str(root / "survey" / "survey.toml"), "--out", str(root / "res")]) == 0
+        # The fits the exporters use (diffuse_ggx), written once as fit.json (the exporters
+        # fit on the fly without it; tests/test_export_cli.py checks that path).
+        fits = fit_results_dir(root / "res", models=("diffuse_ggx",))
+        write_fits(root / "res", fits)
         _CACHE["res"] = root / "res"
     return _CACHE["res"]
+
+
+def demo_fit(results: Path, slug: str):
+    """The diffuse_ggx FitResult of a material of :func:`demo_results`."""
+    return read_fit(results / "materials" / slug, "diffuse_ggx")

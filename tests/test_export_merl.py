@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import merl_reader
-from export_demo import demo_results
+from export_demo import demo_fit, demo_results
 from spectral_brdf.core.brdf_models import Lambertian
 from spectral_brdf.core.export import export_results
 from spectral_brdf.core.export.common import (ExportMaterial, cell_angles_deg, local_direction,
@@ -117,9 +117,7 @@ def test_every_measured_entry_lies_in_its_cell_and_the_rest_is_the_fit(results, 
                  & (th_b < t_edges[t + 1]) & (p_edges[p] <= ph) & (ph < p_edges[p + 1]))
     assert hits.all()
     # Filled entries: the diffuse_ggx fit at the entry's direction (R channel, exact model).
-    from spectral_brdf.core.fitting import fit_material
-
-    fit = fit_material(table, "diffuse_ggx")
+    fit = demo_fit(results, "granite")
     fill = np.flatnonzero(source == FROM_FIT)[::997]
     spectra = fit.model.evaluate(w_in[fill], w_out[fill], np.array([0.0, 0.0, 1.0]))
     rgb = np.maximum(spectra_to_rgb(spectra, true_colour_weights(table["wavelengths_nm"])), 0)

@@ -73,7 +73,12 @@ def export_results(results_dir, fmt: str, out_dir, *, material: str | None = Non
     from . import common
 
     materials = common.select_materials(results_dir, material)
-    out = common.prepare_out_dir(out_dir)
+    if band_nm is not None:  # every bad input is refused before anything is created
+        for m in materials:
+            common.band_index(m.table["wavelengths_nm"], band_nm, m.source)
     module = importlib.import_module(f".{fmt}", __name__)
+    if hasattr(module, "import_dependency"):
+        module.import_dependency()
+    out = common.prepare_out_dir(out_dir)
     return module.export(materials, out, band_nm=band_nm,
                          progress=progress or (lambda fraction, message: None))

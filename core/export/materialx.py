@@ -28,6 +28,7 @@ FILE_NAME = "spectral_brdf_materials.mtlx"
 
 
 def import_materialx():
+    """The optional dependency, or InputError naming the extra that installs it."""
     try:
         import MaterialX as mx
     except ImportError:
@@ -86,3 +87,6 @@ def export(materials, out_dir: Path, *, band_nm=None, progress) -> list[Path]:
     with atomic_output(path) as (tmp,):
         tmp.write_text(mx.writeToXmlString(doc), encoding="utf-8")
     return [path]
+
+
+import_dependency = import_materialx

@@ -53,6 +53,7 @@ MITSUBA_RANGE_NM = (360.0, 830.0)
 
 
 def import_mitsuba():
+    """The optional dependency, or InputError naming the extra that installs it."""
     try:
         import mitsuba  # noqa: F401
     except ImportError:
@@ -150,3 +151,6 @@ def export(materials, out_dir: Path, *, band_nm=None, progress) -> list[Path]:
             tmp.write_text(_scene(bsdfs, ids, title), encoding="utf-8")
         written.append(path)
     return written
+
+
+import_dependency = import_mitsuba

@@ -37,6 +37,7 @@ OPENPBR_ID = "ND_open_pbr_surface_surfaceshader"
 
 
 def import_pxr():
+    """The optional dependency, or InputError naming the extra that installs it."""
     try:
         from pxr import Gf, Sdf, Tf, Usd, UsdGeom, UsdShade
     except ImportError:
@@ -112,3 +113,6 @@ def export(materials, out_dir: Path, *, band_nm=None, progress) -> list[Path]:
         if not stage.GetRootLayer().Export(str(tmp)):
             raise InputError(path, "cannot write the USD stage")
     return [path]
+
+
+import_dependency = import_pxr

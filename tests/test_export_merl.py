@@ -76,9 +76,9 @@ def test_lookups_at_the_measured_cells_mean_angles_give_the_tables_rgb(results, 
         brdf = merl_reader.read_brdf(path)
         source = np.load(out / f"{entry['slug']}.binary.mask.npy").reshape(-1)
         ok = measured_mask(table)
-        th_i, th_o, ph_o = (np.radians(np.float64(a[ok])) for a in cell_angles_deg(table))
+        th_i, th_o, ph_o = (np.radians(np.asarray(a[ok], dtype=np.float64)) for a in cell_angles_deg(table))
         flat = np.flatnonzero(ok.reshape(-1))
-        rgb_cells = np.maximum(spectra_to_rgb(np.float64(table["mean"]).reshape(ok.size, -1),
+        rgb_cells = np.maximum(spectra_to_rgb(np.asarray(table["mean"], dtype=np.float64).reshape(ok.size, -1),
                                               true_colour_weights(table["wavelengths_nm"])), 0.0)
         ind = merl_reader.lookup_index(th_i, 0 * th_i, th_o, ph_o)
         got = merl_reader.lookup_brdf_val(brdf, th_i, 0 * th_i, th_o, ph_o)
@@ -136,5 +136,5 @@ def test_band_table_is_grey(results, tmp_path):
     b = int(np.argmin(np.abs(table["wavelengths_nm"] - 661)))
     sel = source >= 0
     np.testing.assert_allclose(brdf[1, sel] * scales[1],
-                               np.float64(table["mean"].reshape(-1, table["mean"].shape[-1])[source[sel], b]),
+                               table["mean"].reshape(-1, table["mean"].shape[-1])[source[sel], b].astype(np.float64),
                                rtol=1e-12)

@@ -31,7 +31,7 @@ def _cells(table, i):
     ok = measured_mask(table)[i]
     _, th_o, ph_o = cell_angles_deg(table)
     t, p = np.nonzero(ok)
-    return t, p, np.float32(th_o[i][t, p]), np.float32(ph_o[i][t, p])
+    return t, p, th_o[i][t, p].astype(np.float32), ph_o[i][t, p].astype(np.float32)
 
 
 def test_every_material_and_range_reads_back_exactly(results, tekari_out):
@@ -56,10 +56,10 @@ def test_every_material_and_range_reads_back_exactly(results, tekari_out):
             n_files += 2
             s = read_tekari(spectral)
             assert s.spectral and s.duplicates == 0 and s.sample_name == entry["name"]
-            np.testing.assert_array_equal(s.wavelengths, np.float32(table["wavelengths_nm"]))
+            np.testing.assert_array_equal(s.wavelengths, table["wavelengths_nm"].astype(np.float32))
             assert s.points_in_file == t.size
             c = table["count"][i][t, p]
-            inc = np.sum(c * np.float64(table["theta_i_mean_deg"][i][t, p])) / c.sum()
+            inc = np.sum(c * table["theta_i_mean_deg"][i][t, p].astype(np.float64)) / c.sum()
             assert s.incident_angle[0] == pytest.approx(inc, abs=1e-5) and s.incident_angle[1] == 0
             assert edges[i] <= s.incident_angle[0] < edges[i + 1]
             # Each cell once, at its mean angles, with its float32 mean exactly.
@@ -70,7 +70,7 @@ def test_every_material_and_range_reads_back_exactly(results, tekari_out):
             lum_data = read_tekari(lum)
             assert not lum_data.spectral and lum_data.points_in_file == t.size
             assert lum_data.incident_angle == s.incident_angle
-            y = spectra_to_rgb(np.float64(table["mean"][i][t, p]), weights) @ y_row
+            y = spectra_to_rgb(table["mean"][i][t, p].astype(np.float64), weights) @ y_row
             got_y = dict(zip(zip(lum_data.theta.tolist(), lum_data.phi.tolist()), lum_data.values))
             for a, b, yy in zip(th.tolist(), ph.tolist(), y):
                 assert got_y[(a, b)] == pytest.approx(np.float32(yy), rel=2e-7)

@@ -128,3 +128,71 @@ def test_measured_table_interpolates_and_fills_from_the_fit(results, mitsuba_out
     wrap = tab.spectrum(ci[1], co[3], cp[-1] + 0.5 * (cp[1] - cp[0]))
     np.testing.assert_allclose(wrap, 0.5 * (tab.brdf[1, 3, -1] + tab.brdf[1, 3, 0]), rtol=1e-6)
     assert tab.value(ci[1], co[3], cp[5], [300.0])[0] == pytest.approx(tab.brdf[1, 3, 5, 0])
+
+
+def _plugin_bsdf(out, slug):
+    return mi.load_dict({"type": "spectral_brdf_measured",
+                         "filename": str(out / f"{slug}.measured.npz")})
+
+
+def test_measured_plugin_samples_from_the_fit_consistently(variant, results, mitsuba_out):
+    from spectral_brdf.core.brdf_models import _hemisphere_quadrature
+    from spectral_brdf.core.export.mitsuba_measured import sampling_lobe
+
+    out, _ = mitsuba_out
+    fit = demo_fit(results, "metal-roof")
+    q, alpha = sampling_lobe(fit.model.to_dict())
+    assert q == 0.95 and alpha == pytest.approx(fit.model.roughness ** 2)
+    assert sampling_lobe(demo_fit(results, "red-roof-tile").model.to_dict())[0] == 0.0
+    bsdf = _plugin_bsdf(out, "metal-roof")
+    ctx = mi.BSDFContext()
+    si = mi.SurfaceInteraction3f()
+    si.wavelengths = mi.Spectrum(500.0, 600.0, 661.0, 800.0)
+    rng = np.random.default_rng(3)
+    dirs, weights = _hemisphere_quadrature(64, 64)
+    for theta in (0.0, 35.0, 70.0):
+        si.wi = mi.Vector3f(*_dir(theta, 40.0))
+        for _ in range(50):  # sample(): its pdf is pdf(), its weight eval / pdf
+            bs, w = bsdf.sample(ctx, si, float(rng.random()), mi.Point2f(*rng.random(2)))
+            if bs.pdf == 0:
+                continue
+            assert bs.pdf == pytest.approx(bsdf.pdf(ctx, si, bs.wo), rel=1e-5)
+            np.testing.assert_allclose(np.array(w) * bs.pdf, np.array(bsdf.eval(ctx, si, bs.wo)), rtol=1e-5)
+        # The pdf integrates (Gauss-Legendre in cos theta) to the probability that a sample is
+        # above the horizon: 1 - q + q P(mirrored visible normal above the horizon). At normal
+        # incidence that is GGX's P(tan^2 theta_h < 1) = 1 / (1 + alpha^2); else counted.
+        total = sum(wt * bsdf.pdf(ctx, si, mi.Vector3f(*d)) / d[2] for d, wt in zip(dirs, weights))
+        if theta == 0.0:
+            above = 1.0 / (1.0 + alpha ** 2)
+        else:
+            lobe = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, alpha, True)
+            u = rng.random((20000, 2))
+            above = np.mean([mi.reflect(si.wi, lobe.sample(si.wi, mi.Point2f(*x))[0])[2] > 0 for x in u])
+        assert total == pytest.approx(1.0 - q + q * above, abs=0.01), theta
+
+
+def test_measured_plugin_under_a_uniform_sky_by_bsdf_sampling(variant, results, mitsuba_out):
+    # BSDF sampling only (no emitter sampling): the nadir radiance under a uniform sky of
+    # radiance L is L times the table's hemispherical-directional reflectance.
+    from spectral_brdf.core.brdf_models import _hemisphere_quadrature
+
+    out, _ = mitsuba_out
+    tab = MeasuredTable(out / "metal-roof.measured.npz")
+    wl = tab.wavelengths_nm
+    b = int(np.argmin(np.abs(wl - 661.0)))
+    dirs, weights = _hemisphere_quadrature(48, 48)
+    rho = sum(wt * tab.spectrum(np.arccos(d[2]), 0.0, -np.arctan2(d[1], d[0]))[b]
+              for d, wt in zip(dirs, weights))
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "direct", "emitter_samples": 0, "bsdf_samples": 64},
+        "sensor": {"type": "orthographic",
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 5], target=[0, 0, 0], up=[0, 1, 0])
+                   @ mi.ScalarTransform4f().scale([0.05, 0.05, 1]),
+                   "film": {"type": "specfilm", "width": 4, "height": 4, "rfilter": {"type": "box"},
+                            "band": {"type": "spectrum", "value": [(wl[b] - 0.5, 1.0), (wl[b] + 0.5, 1.0)]}},
+                   "sampler": {"type": "independent", "sample_count": 16}},
+        "sky": {"type": "constant", "radiance": {"type": "spectrum", "value": IRRADIANCE}},
+        "plane": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale([50, 50, 1]),
+                  "bsdf": _plugin_bsdf(out, "metal-roof")}})
+    got = float(np.array(mi.render(scene, seed=2)).mean())
+    assert got == pytest.approx(rho * IRRADIANCE, rel=0.02)

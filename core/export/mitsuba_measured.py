@@ -22,9 +22,13 @@ with every empty cell filled from the fit (:func:`measured_table`).
 * **Directions**: Mitsuba's ``si.wi`` (toward the camera) is the table's ``w_o`` (toward the
   sensor) and the BSDF's ``wo`` (toward the light) is the table's ``w_i`` (toward the sun), in
   the shading frame (``phi_o`` is measured from the light's azimuth); radiance transport.
-* **Sampling**: cosine-weighted hemisphere sampling (pdf ``cos(theta)/pi``), not the fit's
-  lobe: simple and unbiased for any table; glossy tables converge more slowly under
-  environment light (a directional sun is sampled by the emitter).
+* **Sampling** from the fit: a one-sample mixture of the fit's GGX lobe (visible normals of
+  ``alpha = roughness**2`` from ``si.wi``, mirrored; Mitsuba's ``MicrofacetDistribution``)
+  with probability ``q`` and a cosine-weighted hemisphere otherwise; ``pdf = q pdf_GGX +
+  (1 - q) cos/pi`` and the weight is ``f cos / pdf`` (unbiased for any table). ``q`` is the
+  fit's specular share at normal incidence, ``f0 / (f0 + (1 - metallic)(1 - f0) albedo)``
+  (band means), kept in [0.05, 0.95] so the cosine part covers what the table holds beyond
+  the fit; 0 for a Lambertian or RPV fit (cosine sampling only). :func:`sampling_lobe`.
 * Works in every variant whose spectra are 4 wavelengths (``scalar_spectral``) or RGB
   (``scalar_rgb``: the table is then evaluated at 612, 549 and 465 nm, Rec.709 primaries'
   dominant wavelengths: a rough preview only). Scalar variants only (per-call numpy).
@@ -91,6 +95,7 @@ class MeasuredTable:
                 self.brdf = np.asarray(z["brdf"], dtype=np.float64)
                 self.measured = np.asarray(z["measured"], dtype=bool)
                 self.material_name = str(z["material_name"])
+                self.fit_model = json.loads(str(z["fit_model"])) if "fit_model" in z.files else None
         except (OSError, KeyError, ValueError) as exc:
             raise InputError(p, f"is not a spectral_brdf_measured table ({exc})") from None
 
@@ -133,6 +138,22 @@ class MeasuredTable:
                          self.spectrum(theta_i, theta_o, phi_o))
 
 
+def sampling_lobe(model_dict) -> tuple[float, float]:
+    """(q, alpha): the GGX share of the plugin's sampling mixture and the lobe's width, from
+    the fit's ``to_dict()`` (module docstring); (0, 1) without a GGX lobe."""
+    if not model_dict or model_dict.get("type") != "DiffuseGGX":
+        return 0.0, 1.0
+    albedo = float(np.mean(model_dict["albedo"]))
+    metallic = float(model_dict.get("metallic", 0.0))
+    f0_dielectric = float(model_dict.get("specular_f0", 0.04))
+    f0 = (1.0 - metallic) * f0_dielectric + metallic * albedo
+    diffuse = (1.0 - metallic) * (1.0 - f0_dielectric) * albedo
+    if f0 <= 0.0:
+        return 0.0, 1.0
+    q = min(0.95, max(0.05, f0 / (f0 + diffuse))) if f0 + diffuse > 0 else 0.95
+    return q, max(1e-3, float(model_dict["roughness"]) ** 2)
+
+
 def register() -> None:
     """Register ``spectral_brdf_measured`` with Mitsuba 3 (a variant must be set first)."""
     import mitsuba as mi
@@ -150,6 +171,8 @@ def register() -> None:
             self.m_flags = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide
             self.m_components = [self.m_flags]
             self._spectral = mi.is_spectral
+            self.q, alpha = sampling_lobe(self.table.fit_model)
+            self.lobe = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, alpha, True)
 
         def _f(self, si, wo):
             # si.wi: toward the camera = the table's w_o; wo: toward the light = its w_i.
@@ -169,7 +192,16 @@ def register() -> None:
         def pdf(self, ctx, si, wo, active=True):
             if si.wi[2] <= 0.0 or wo[2] <= 0.0:
                 return 0.0
-            return mi.warp.square_to_cosine_hemisphere_pdf(wo)
+            p = (1.0 - self.q) * mi.warp.square_to_cosine_hemisphere_pdf(wo)
+            if self.q > 0.0:
+                h = si.wi + wo
+                norm = math.sqrt(float(h[0]) ** 2 + float(h[1]) ** 2 + float(h[2]) ** 2)
+                if norm > 0.0:
+                    h = h / norm
+                    cos_oh = float(wo[0] * h[0] + wo[1] * h[1] + wo[2] * h[2])
+                    if cos_oh > 0.0:
+                        p += self.q * float(self.lobe.pdf(si.wi, h)) / (4.0 * cos_oh)
+            return float(p)
 
         def eval_pdf(self, ctx, si, wo, active=True):
             return self.eval(ctx, si, wo, active), self.pdf(ctx, si, wo, active)
@@ -178,15 +210,20 @@ def register() -> None:
             bs = mi.BSDFSample3f()
             if si.wi[2] <= 0.0:
                 return bs, mi.Spectrum(0.0)
-            wo = mi.warp.square_to_cosine_hemisphere(sample2)
+            if sample1 < self.q:
+                m, _ = self.lobe.sample(si.wi, sample2)
+                wo = mi.reflect(si.wi, m)
+            else:
+                wo = mi.warp.square_to_cosine_hemisphere(sample2)
             bs.wo = wo
-            bs.pdf = mi.warp.square_to_cosine_hemisphere_pdf(wo)
             bs.eta = 1.0
             bs.sampled_type = int(mi.BSDFFlags.GlossyReflection)
             bs.sampled_component = 0
-            f, cos_light = self._f(si, wo)
-            if bs.pdf <= 0.0 or cos_light <= 0.0:
+            bs.pdf = self.pdf(ctx, si, wo)
+            if bs.pdf <= 0.0 or wo[2] <= 0.0:
+                bs.pdf = 0.0
                 return bs, mi.Spectrum(0.0)
+            f, cos_light = self._f(si, wo)
             return bs, mi.Spectrum(*(f * cos_light / bs.pdf).tolist())
 
         def traverse(self, callback):

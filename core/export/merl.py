@@ -145,7 +145,8 @@ def export(materials, out_dir: Path, *, band_nm=None, progress) -> list[Path]:
     written = []
     for m in common.each_material(materials, progress):
         brdf, source = merl_table(m, band_nm)
-        suffix = "" if band_nm is None else f"_band_{float(band_nm):g}nm"
+        suffix = "" if band_nm is None else \
+            f"_band_{m.table['wavelengths_nm'][common.band_index(m.table['wavelengths_nm'], band_nm, m.source)]:g}nm"
         path = out_dir / f"{m.slug}{suffix}.binary"
         mask = out_dir / f"{m.slug}{suffix}.binary.mask.npy"
         with atomic_output(mask) as (tmp,):

@@ -44,7 +44,8 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["PLUGIN_NAME", "measured_table", "write_measured_table", "MeasuredTable", "register"]
+__all__ = ["PLUGIN_NAME", "measured_table", "write_measured_table", "MeasuredTable", "sampling_lobe",
+           "register"]
 
 PLUGIN_NAME = "spectral_brdf_measured"
 _RGB_NM = (612.0, 549.0, 465.0)

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +11,7 @@ import merl_reader
 from export_demo import demo_fit, demo_results
 from spectral_brdf.core.brdf_models import Lambertian
 from spectral_brdf.core.export import export_results
-from spectral_brdf.core.export.common import (ExportMaterial, cell_angles_deg, local_direction,
-                                              measured_mask)
+from spectral_brdf.core.export.common import ExportMaterial, cell_angles_deg, measured_mask
 from spectral_brdf.core.export.merl import FROM_FIT, BELOW_HORIZON, entry_directions, merl_table, write_merl
 from spectral_brdf.core.preview import spectra_to_rgb, true_colour_weights
 from spectral_brdf.core.results import read_material_brdf, read_summary
@@ -40,8 +38,8 @@ def _flat_table(albedo, bands=8):
 
 
 def test_a_fully_measured_grey_table_has_the_published_layout_and_scales(tmp_path):
-    m = ExportMaterial("grey", "grey", tmp_path, _flat_table(np.full(8, 0.5)))
-    m._fit.append(type("Fit", (), {"model": Lambertian(np.full(8, 0.5))})())
+    fit = type("Fit", (), {"model": Lambertian(np.full(8, 0.5))})()
+    m = ExportMaterial("grey", "grey", tmp_path, _flat_table(np.full(8, 0.5)), fit_result=fit)
     brdf, source = merl_table(m)
     above = source != BELOW_HORIZON
     assert np.all(source[above] >= 0)  # every direction above the horizon is a measured cell

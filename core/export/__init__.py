@@ -10,7 +10,6 @@ by their exporter; a missing one is an :class:`~core.errors.InputError`.
 from __future__ import annotations
 
 import importlib
-import os
 from pathlib import Path
 from typing import Callable
 

@@ -30,13 +30,15 @@ class ExportMaterial:
         ``materials/<slug>``.
     table : dict
         :func:`core.results.read_material_brdf` of its ``brdf.npz``.
+    fit_result : FitResult, optional
+        The fit to use; default (None): found or made on first use (:attr:`fit`).
     """
 
     name: str
     slug: str
     folder: Path
     table: Mapping[str, Any]
-    _fit: list = dataclasses.field(default_factory=list, repr=False)
+    fit_result: Any = dataclasses.field(default=None, repr=False)
 
     @property
     def source(self) -> Path:
@@ -46,17 +48,16 @@ class ExportMaterial:
     def fit(self):
         """The :class:`core.fitting.FitResult` of ``diffuse_ggx``: fit.json's when it has one,
         else fitted now (cached), as Blender's Build Materials does."""
-        if not self._fit:
+        if self.fit_result is None:
             from .. import fitting
 
             fit = None
             if (self.folder / fitting.FIT_JSON).is_file():
-                fits = fitting.read_fits(self.folder)
-                fit = fits.get(FIT_MODEL)
+                fit = fitting.read_fits(self.folder).get(FIT_MODEL)
             if fit is None:
                 fit = fitting.fit_material(self.table, FIT_MODEL, source=self.source)
-            self._fit.append(fit)
-        return self._fit[0]
+            object.__setattr__(self, "fit_result", fit)  # a cache: frozen otherwise
+        return self.fit_result
 
 
 def select_materials(results_dir, material: str | None = None) -> list[ExportMaterial]:

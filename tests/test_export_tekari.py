@@ -73,7 +73,7 @@ def test_every_material_and_range_reads_back_exactly(results, tekari_out):
             y = spectra_to_rgb(table["mean"][i][t, p].astype(np.float64), weights) @ y_row
             got_y = dict(zip(zip(lum_data.theta.tolist(), lum_data.phi.tolist()), lum_data.values))
             for a, b, yy in zip(th.tolist(), ph.tolist(), y):
-                assert got_y[(a, b)] == pytest.approx(np.float32(yy), rel=2e-7)
+                assert got_y[(a, b)] == np.float32(yy)  # the float32 Tekari reads, exactly
     assert n_files == len(written) > 0
 
 

@@ -93,7 +93,7 @@ def material_files(m: common.ExportMaterial, out_dir: Path, band_nm: float | Non
         spectral += [f"{_g(a)} {_g(b)} " + " ".join(_g(v) for v in row)
                      for a, b, row in zip(theta, phi, rows)]
         files[out_dir / f"{m.slug}_{label}_spectral.txt"] = "\n".join(spectral) + "\n"
-        values = single[i][t_idx, p_idx]
+        values = np.asarray(single[i][t_idx, p_idx], dtype=np.float32)  # Tekari reads float
         standard = [f"#{single_kind} data written by {generator} from {m.source}", *head, *about,
                     single_note]
         standard += [f"{_g(a)} {_g(b)} {_g(v)}" for a, b, v in zip(theta, phi, values)]

@@ -31,3 +31,13 @@ def test_same_numbers_as_blenders_fitted_mode(model):
 def test_rpv_has_no_principled_equivalent():
     with pytest.raises(InputError, match="no Principled BSDF equivalent"):
         principled_parameters(RPV(_ALBEDO, 0.8, -0.1, 0.7), WL)
+
+
+def test_blender_cli_export_refuses_a_missing_results_folder(registration, tmp_path, capsys):
+    # ``blender --command spectral_brdf export ...`` is core.cli's handler: one line, status 2.
+    status = registration.cli_command(["export", str(tmp_path / "nothing"), "--format", "usd",
+                                       "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.splitlines()
+    assert status == 2 and len(err) == 1
+    assert err[0].startswith("blender --command spectral_brdf: error: ") and "nothing" in err[0]
+    assert not (tmp_path / "out").exists()

@@ -22,8 +22,9 @@
   (Mitsuba's irregular spectra are 0 outside their points; the project's colour conversion
   holds the end bands, and so does this).
   The scene renders as is: a rectangle of 1 m x 1 m per material in a row along x, a
-  directional sun of irradiance 1 W/m^2 per nm (flat spectrum) at 30 deg zenith in the x-z
-  plane, an orthographic nadir camera, the ``path`` integrator and an ``hdrfilm``.
+  directional sun at 30 deg zenith in the x-z plane of irradiance ``pi / cos(30 deg)`` (so a
+  Lambertian albedo ``a`` renders near ``a``; the flat sun spectrum is illuminant E, not D65), an orthographic nadir
+  camera, the ``path`` integrator and an ``hdrfilm``.
 
 * ``spectral_brdf_measured.xml``: the same scene with ``spectral_brdf_measured`` BSDFs (the
   Python plugin of :mod:`core.export.mitsuba_measured`; register it before loading), each
@@ -113,7 +114,7 @@ def _scene(bsdfs: list[str], ids: list[str], title: str) -> str:
              '    </sensor>',
              '    <emitter type="directional">',
              f'        <vector name="direction" x="{-np.sin(sun):.9g}" y="0" z="{-np.cos(sun):.9g}"/>',
-             '        <spectrum name="irradiance" value="1"/>',
+             f'        <spectrum name="irradiance" value="{np.pi / np.cos(sun):.9g}"/>',
              '    </emitter>']
     lines += bsdfs
     for k, bid in enumerate(ids):

@@ -23,8 +23,8 @@
   holds the end bands, and so does this).
   The scene renders as is: a rectangle of 1 m x 1 m per material in a row along x, a
   directional sun at 30 deg zenith in the x-z plane of irradiance ``pi / cos(30 deg)`` (so a
-  Lambertian albedo ``a`` renders near ``a``; the flat sun spectrum is illuminant E, not D65), an orthographic nadir
-  camera, the ``path`` integrator and an ``hdrfilm``.
+  Lambertian albedo ``a`` renders near ``a``; the flat sun spectrum is illuminant E, not
+  D65), an orthographic nadir camera, the ``path`` integrator and an ``hdrfilm``.
 
 * ``spectral_brdf_measured.xml``: the same scene with ``spectral_brdf_measured`` BSDFs (the
   Python plugin of :mod:`core.export.mitsuba_measured`; register it before loading), each

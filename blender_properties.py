@@ -32,6 +32,7 @@ OBJECT_KINDS = (
     ("SUN", "Sun", "The sun of a flight"),
     ("FLIGHT_LINE", "Flight line", "A sensor flight line at flight altitude"),
     ("PREVIEW", "Preview", "A material preview object"),
+    ("LOBES", "BRDF lobes", "A BRDF lobe of the lobe viewer (or one of its arrows)"),
 )
 
 

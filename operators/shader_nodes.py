@@ -484,7 +484,20 @@ def material(name: str, group, slug: str, shading: FittedShading) -> bpy.types.M
         cycles.emission_sampling = "NONE"
     mat[_VERSION_KEY] = _VERSION
     mat["spectral_brdf_slug"] = slug
+    mark_asset(mat, f"Measured spectral BRDF of '{name}' (Spectral BRDF Capture)")
     return mat
+
+
+def mark_asset(block, description: str) -> None:
+    """Mark a datablock as an asset (it shows in the Asset Browser's Current File library and,
+    being an asset, survives saving with no user), with a description and tags."""
+    if block.asset_data is None:
+        block.asset_mark()
+    data = block.asset_data
+    data.description = description
+    for tag in ("Spectral BRDF", "measured"):
+        if tag not in data.tags:
+            data.tags.new(tag)
 
 
 def group_node(mat) -> bpy.types.Node | None:

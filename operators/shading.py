@@ -164,11 +164,22 @@ def _can_hold_material(ob) -> bool:
                        "VOLUME"} and ob.data is not None
 
 
+def is_survey_object(ob) -> bool:
+    """True for the add-on's own objects (point cloud, swaths, sun, flight lines, previews,
+    lobes): tagged with a ``spectral_brdf.kind``, or made by the preview / lobe viewer."""
+    kind = getattr(getattr(ob, "spectral_brdf", None), "kind", "NONE")
+    return kind != "NONE" or ob.name.startswith(PREVIEW_OBJECT) or "spectral_brdf_lobes" in ob
+
+
 def assign_material(objects, mat) -> list:
-    """Put ``mat`` in the active slot of each object (a first slot when it has none)."""
+    """Put ``mat`` in the active slot of each object (a first slot when it has none).
+
+    The add-on's own objects (:func:`is_survey_object`) are never assigned: a fresh Load Demo
+    leaves the point cloud selected.
+    """
     done = []
     for ob in objects:
-        if not _can_hold_material(ob):
+        if not _can_hold_material(ob) or is_survey_object(ob):
             continue
         if len(ob.material_slots) == 0:
             ob.data.materials.append(mat)
@@ -232,9 +243,14 @@ class SPECTRAL_BRDF_OT_build_materials(bpy.types.Operator):
         selected = list(getattr(context, "selected_objects", None) or [])
         assigned = assign_material(selected, chosen.material)
         built = f"Built {len(result.built)} materials"
+        skipped = sum(1 for ob in selected if is_survey_object(ob))
         if assigned:
             self.report({"INFO"}, f"{built}; assigned '{chosen.material.name}' to "
                                   f"{len(assigned)} selected object(s)")
+        elif skipped:
+            self.report({"INFO"}, f"{built}; the selected objects are the survey's own (point "
+                                  "cloud, swaths, sun, ...), so none was assigned: select your "
+                                  "objects and build again")
         else:
             self.report({"INFO"}, f"{built}; no object selected, so none was assigned "
                                   "(select objects and build again, or use the material slots)")

@@ -7,7 +7,8 @@
   +Z: a lamp shines along its local -Z) and its light's ``energy``. Drivers without an expression
   need no Python, so they work with auto-run scripts disabled and in background renders.
 * ``"Spectral BRDF - <material>"``: one per acquired material. Inputs ``Mode`` (0 Fitted,
-  1 Measured, 2 Band, 3 False colour, 4 Albedo), ``Band`` (nm), ``Exposure`` (stops); output
+  1 Measured, 2 Band, 3 False colour, 4 Albedo, 5 Measured + fit), ``Band`` (nm), ``Exposure``
+  (stops), ``Fill Tint`` (colour of the fit's part in Measured + fit); output
   ``Shader``.
 * The material ``"Spectral BRDF - <material>"`` holds a group node of it and the output.
 
@@ -31,13 +32,22 @@ GROUP_PREFIX = "Spectral BRDF - "
 SUN_GROUP = "Spectral BRDF Sun"
 ATLAS_IMAGE_PREFIX = "Spectral BRDF Atlas - "
 GROUP_NODE = "Spectral BRDF"
-MODES = ("Fitted", "Measured", "Band", "False colour", "Albedo")
-MODE_FITTED, MODE_MEASURED, MODE_BAND, MODE_FALSE_COLOUR, MODE_ALBEDO = range(len(MODES))
+MODES = ("Fitted", "Measured", "Band", "False colour", "Albedo", "Measured + fit")
+(MODE_FITTED, MODE_MEASURED, MODE_BAND, MODE_FALSE_COLOUR, MODE_ALBEDO,
+ MODE_MEASURED_FIT) = range(len(MODES))
 MODE_INPUT, BAND_INPUT, EXPOSURE_INPUT = "Mode", "Band", "Exposure"
-_VERSION = 1
+FILL_TINT_INPUT = "Fill Tint"
+_VERSION = 2
 _VERSION_KEY = "spectral_brdf_version"
 # Below this length the tangent projection of w_i counts as zero (sun along the normal).
 _DEGENERATE = 1e-6
+
+
+def mode_identifier(mode: str) -> str:
+    """An enum identifier of a mode name: "Measured + fit" -> "MEASURED_FIT"."""
+    import re
+
+    return re.sub(r"[^A-Z0-9]+", "_", mode.upper())
 
 
 @dataclass(frozen=True)
@@ -178,6 +188,14 @@ class _Graph:
         if operation in ("DOT_PRODUCT", "LENGTH", "DISTANCE"):
             return n.outputs["Value"]
         return n.outputs["Vector"]
+
+    def node_mix_colour(self, a, b, name: str | None = None):
+        """The product of two colours (a Mix node, Multiply, factor 1)."""
+        n = self.node("ShaderNodeMix", name, data_type="RGBA", blend_type="MULTIPLY")
+        n.inputs["Factor"].default_value = 1.0
+        self.feed(n.inputs[6], a)  # A (colour)
+        self.feed(n.inputs[7], b)  # B (colour)
+        return n.outputs[2]
 
     def combine(self, x, y, z, name: str | None = None):
         n = self.node("ShaderNodeCombineXYZ", name)
@@ -366,7 +384,7 @@ def _measured_colour(g: _Graph, group_in, sun_out, image, layout):
     flag = g.vmath("SCALE", tuple(FLAG_RGB), scale=g.math("SUBTRACT", 1.0, valid))
     front = g.mul(g.math("GREATER_THAN", cos_i, 0.0), g.math("GREATER_THAN", cos_o, 0.0))
     g.next_column()
-    return g.vmath("SCALE", g.vmath("ADD", lit, flag), scale=front, name="measured radiance")
+    return g.vmath("SCALE", g.vmath("ADD", lit, flag), scale=front, name="measured radiance"), valid
 
 
 def material_node_group(name: str, shading: FittedShading, image, layout,
@@ -399,6 +417,10 @@ def material_node_group(name: str, shading: FittedShading, image, layout,
     band.description = "Wavelength of the Band mode, nm (the nearest band of the table)"
     exposure = _ensure_socket(ng, EXPOSURE_INPUT, "INPUT", "NodeSocketFloat")
     exposure.description = "Stops applied to the Measured, Band and False colour modes"
+    tint = _ensure_socket(ng, FILL_TINT_INPUT, "INPUT", "NodeSocketColor")
+    tint.default_value = (1.0, 1.0, 1.0, 1.0)
+    tint.description = ("Measured + fit mode: colour multiplying the fit where the grid has no "
+                        "measurement (white: none)")
     _ensure_socket(ng, "Shader", "OUTPUT", "NodeSocketShader")
 
     g = _Graph(ng)
@@ -406,7 +428,7 @@ def material_node_group(name: str, shading: FittedShading, image, layout,
     sun = g.node("ShaderNodeGroup", "Sun")
     sun.node_tree = sun_node_group()
     g.next_column()
-    measured = _measured_colour(g, group_in, sun, image, layout)
+    measured, valid = _measured_colour(g, group_in, sun, image, layout)
     emission = g.node("ShaderNodeEmission", "Measured emission")
     g.feed(emission.inputs["Color"], measured)
     emission.inputs["Strength"].default_value = 1.0
@@ -423,16 +445,31 @@ def material_node_group(name: str, shading: FittedShading, image, layout,
                        ("Emission Strength", 0.0), ("Alpha", 1.0)):
         if key in inputs:  # Diffuse Roughness is Blender 4.3+
             inputs[key].default_value = value
+    # Measured + fit: the fit where no cell is measured, as a Principled of the same settings
+    # whose base and specular colours are multiplied by the Fill Tint
+    fill = g.node("ShaderNodeBsdfPrincipled", "Fit fill", distribution="GGX")
+    for socket in principled.inputs:
+        if socket.name in fill.inputs and hasattr(socket, "default_value") \
+                and socket.name not in ("Base Color", "Specular Tint"):
+            try:
+                fill.inputs[socket.name].default_value = socket.default_value
+            except (TypeError, AttributeError):
+                pass
+    g.feed(fill.inputs["Base Color"], g.node_mix_colour(
+        (*shading.base_colour, 1.0), group_in.outputs[FILL_TINT_INPUT]))
+    g.feed(fill.inputs["Specular Tint"], group_in.outputs[FILL_TINT_INPUT])
     albedo = g.node("ShaderNodeBsdfDiffuse", "Albedo")
     albedo.inputs["Color"].default_value = (*shading.albedo_colour, 1.0)
     albedo.inputs["Roughness"].default_value = 0.0
     light_path = g.node("ShaderNodeLightPath", "Light path")
     g.next_column()
     mode_value = group_in.outputs[MODE_INPUT]
+    camera = light_path.outputs["Is Camera Ray"]
     emissive = g.mul(g.mul(g.math("GREATER_THAN", mode_value, MODE_FITTED + 0.5),
-                           g.math("LESS_THAN", mode_value, MODE_FALSE_COLOUR + 0.5)),
-                     light_path.outputs["Is Camera Ray"])
-    is_albedo = g.math("GREATER_THAN", mode_value, MODE_FALSE_COLOUR + 0.5)
+                           g.math("LESS_THAN", mode_value, MODE_FALSE_COLOUR + 0.5)), camera)
+    is_albedo = g.math("COMPARE", mode_value, float(MODE_ALBEDO), 0.5)
+    is_fill = g.math("COMPARE", mode_value, float(MODE_MEASURED_FIT), 0.5)
+    measured_here = g.mul(valid, camera)
     g.next_column()
     mix_measured = g.node("ShaderNodeMixShader", "Fitted or measured")
     g.feed(mix_measured.inputs[0], emissive)
@@ -442,9 +479,18 @@ def material_node_group(name: str, shading: FittedShading, image, layout,
     g.feed(mix_albedo.inputs[0], is_albedo)
     g.feed(mix_albedo.inputs[1], mix_measured.outputs[0])
     g.feed(mix_albedo.inputs[2], albedo.outputs[0])
+    mix_fill = g.node("ShaderNodeMixShader", "Measured or fit")
+    g.feed(mix_fill.inputs[0], measured_here)
+    g.feed(mix_fill.inputs[1], fill.outputs[0])
+    g.feed(mix_fill.inputs[2], emission.outputs[0])
+    g.next_column()
+    mix_mode = g.node("ShaderNodeMixShader", "Or measured + fit")
+    g.feed(mix_mode.inputs[0], is_fill)
+    g.feed(mix_mode.inputs[1], mix_albedo.outputs[0])
+    g.feed(mix_mode.inputs[2], mix_fill.outputs[0])
     g.next_column()
     out = g.node("NodeGroupOutput", "Output")
-    g.feed(out.inputs["Shader"], mix_albedo.outputs[0])
+    g.feed(out.inputs["Shader"], mix_mode.outputs[0])
     ng[_VERSION_KEY] = _VERSION
     ng["spectral_brdf_model"] = shading.model_name
     return ng

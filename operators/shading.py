@@ -303,6 +303,10 @@ def _preview_mesh(shape: str) -> bpy.types.Mesh:
     return mesh
 
 
+_MODE_ITEMS = [("KEEP", "Keep", "Leave the material's Mode as it is")] + [
+    (shader_nodes.mode_identifier(m), m, f"Set the material's Mode to {m}") for m in shader_nodes.MODES]
+
+
 class SPECTRAL_BRDF_OT_preview_material(bpy.types.Operator):
     """Show one acquired material on a plane or a sphere at the 3D cursor, lit by the survey's sun"""
 
@@ -317,9 +321,7 @@ class SPECTRAL_BRDF_OT_preview_material(bpy.types.Operator):
                     "material list")
     mode: bpy.props.EnumProperty(
         name="Mode", default="KEEP",
-        items=[("KEEP", "Keep", "Leave the material's Mode as it is")]
-        + [(m.upper().replace(" ", "_"), m, f"Set the material's Mode to {m}")
-           for m in shader_nodes.MODES])
+        items=_MODE_ITEMS)
 
     def execute(self, context):
         from ..core.results import read_summary
@@ -356,7 +358,7 @@ class SPECTRAL_BRDF_OT_preview_material(bpy.types.Operator):
         if self.mode != "KEEP":
             node = shader_nodes.group_node(chosen.material)
             node.inputs[shader_nodes.MODE_INPUT].default_value = \
-                [m.upper().replace(" ", "_") for m in shader_nodes.MODES].index(self.mode)
+                [shader_nodes.mode_identifier(m) for m in shader_nodes.MODES].index(self.mode)
         lit = f"lit by the new '{sun.name}' (from the survey's sun)" if made else f"lit by '{sun.name}'"
         self.report({"INFO"}, f"Previewing '{chosen.material.name}' on a {self.shape.lower()}, {lit}")
         return {"FINISHED"}

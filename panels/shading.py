@@ -53,5 +53,5 @@ class SPECTRAL_BRDF_PT_shading(bpy.types.Panel):
         box.label(text=context.active_object.active_material.name, icon="MATERIAL")
         box.label(text="  ".join(f"{k} {m}" for k, m in enumerate(shader_nodes.MODES)))
         for name in (shader_nodes.MODE_INPUT, shader_nodes.BAND_INPUT,
-                     shader_nodes.EXPOSURE_INPUT):
+                     shader_nodes.EXPOSURE_INPUT, shader_nodes.FILL_TINT_INPUT):
             box.prop(node.inputs[name], "default_value", text=name)

@@ -20,7 +20,8 @@ from test_pipeline_ops import Reports, core_results_path, data_counts
 from test_panels import draw
 
 GROUP_SOCKETS = [("INPUT", "Mode", "NodeSocketInt"), ("INPUT", "Band", "NodeSocketFloat"),
-                 ("INPUT", "Exposure", "NodeSocketFloat"), ("OUTPUT", "Shader", "NodeSocketShader")]
+                 ("INPUT", "Exposure", "NodeSocketFloat"), ("INPUT", "Fill Tint", "NodeSocketColor"),
+                 ("OUTPUT", "Shader", "NodeSocketShader")]
 
 
 @pytest.fixture(scope="session")
@@ -329,4 +330,5 @@ def test_shading_panel_draws_before_and_after_building(scene_with_results, resul
     assert ("label", "Spectral BRDF - metal roof") in log
     assert [e for e in log if e[0] == "prop"] == [("prop", "NodeSocketInt", "default_value"),
                                                   ("prop", "NodeSocketFloat", "default_value"),
-                                                  ("prop", "NodeSocketFloat", "default_value")]
+                                                  ("prop", "NodeSocketFloat", "default_value"),
+                                                  ("prop", "NodeSocketColor", "default_value")]

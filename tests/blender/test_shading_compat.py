@@ -89,7 +89,7 @@ SCRIPT = textwrap.dedent(
             node.inputs["Strength"].default_value = 0.0
     node = shader_nodes.group_node(mat)
     worst = {}
-    for mode in (0, 1, 2, 3, 4):
+    for mode in (0, 1, 2, 3, 4, 5):
         node.inputs["Mode"].default_value = mode
         node.inputs["Band"].default_value = 640.0
         for k in range(6):
@@ -109,9 +109,13 @@ SCRIPT = textwrap.dedent(
             got = np.array(rendered.pixels[:]).reshape(4, 4, 4)[0, 0, :3]
             bpy.data.images.remove(rendered)
             n = np.array([0.0, 0.0, 1.0])
+            fit = DiffuseGGX(base, 0.6, 0.04, 1.0).evaluate(w_i, w_o, n)[0] * 2.0 * w_i[2]
             if mode == 0:
-                f = DiffuseGGX(base, 0.6, 0.04, 1.0).evaluate(w_i, w_o, n)[0]
-                expected = f * 2.0 * w_i[2]
+                expected = fit
+            elif mode == 5:  # Measured + fit: the cell where it has data, else the fit
+                expected = shade_measured(atlas, w_i, w_o, n, 2.0, 0)[0]
+                if np.array_equal(expected, [1.0, 0.0, 1.0]):
+                    expected = fit
             elif mode == 4:
                 expected = np.array(metal.albedo_colour) / math.pi * 2.0 * w_i[2]
             else:
@@ -137,7 +141,7 @@ def test_node_math_on_other_blenders(tmp_path, venv, version):
     assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = json.loads(lines[-1][len("RESULT "):])
     assert out["version"][:2] == version
-    # Measured, Band, False colour (exact table lookups), Albedo (Lambert) and Fitted metal
-    # (Schlick GGX, the model exactly): float32 rounding only
-    assert set(out["worst"]) == {"0", "1", "2", "3", "4"}
+    # Measured, Band, False colour (exact table lookups), Albedo (Lambert), Fitted metal
+    # (Schlick GGX, the model exactly) and Measured + fit: float32 rounding only
+    assert set(out["worst"]) == {"0", "1", "2", "3", "4", "5"}
     assert max(out["worst"].values()) < 1e-4, out["worst"]

@@ -44,6 +44,12 @@ def _normals_colour_changed(props, _context) -> None:
     show_normal_colours_in_scene(props.id_data, props.show_normals_colour)
 
 
+def _lobe_setting_changed(props, _context) -> None:
+    """Update of the lobe viewer's settings: tag the scene, so the drivers of the lobes'
+    modifier inputs see the new value (setting a property does not tag its scene)."""
+    props.id_data.update_tag()
+
+
 class SPECTRAL_BRDF_PG_material(bpy.types.PropertyGroup):
     """One material to segment and measure (a ``[[material]]`` of the survey)."""
 
@@ -103,6 +109,21 @@ class SPECTRAL_BRDF_PG_scene(bpy.types.PropertyGroup):
     phi_o_bins: IntProperty(name="Phi_o bins", default=16, min=1, max=360)
     report_band_nm: FloatProperty(name="Report band", default=661.0, min=0.0,
                                   description="Band of the BRDF band maps (Figure 10), nm")
+
+    # BRDF lobe viewer (spectral_brdf.show_lobes): drivers of the lobes' modifier inputs
+    lobe_band_nm: FloatProperty(
+        name="Lobe band", default=661.0, min=0.0, update=_lobe_setting_changed,
+        description="Band of the lobe viewer, nm (the nearest band of the table); scrubbing it "
+                    "reshapes the lobes at once")
+    lobe_luminance: BoolProperty(
+        name="Luminance", default=False, update=_lobe_setting_changed,
+        description="Lobes of the luminance instead of one band")
+    lobe_log: BoolProperty(
+        name="Log radius", default=False, update=_lobe_setting_changed,
+        description="Radius by decades of the BRDF (3 decades) instead of linear in the BRDF")
+    lobe_theta_i_range: IntProperty(
+        name="Incident range", default=-1, min=-1, max=31, update=_lobe_setting_changed,
+        description="The theta_i range shown (0: the first); -1: every range")
 
     # Results
     results_dir: StringProperty(name="Results", subtype="DIR_PATH",

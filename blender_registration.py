@@ -15,7 +15,7 @@ from .operators import demo
 from .operators import pick, pipeline_ops
 from .operators import importers
 from .panels import main as main_panel
-from .operators import shading
+from .operators import lobes, shading
 from .panels import shading as shading_panel
 
 CLASSES: tuple[type, ...] = (
@@ -42,6 +42,7 @@ CLASSES: tuple[type, ...] = (
     importers.SPECTRAL_BRDF_MT_import,
     shading.SPECTRAL_BRDF_OT_build_materials,
     shading.SPECTRAL_BRDF_OT_preview_material,
+    lobes.SPECTRAL_BRDF_OT_show_lobes,
     # panels
     main_panel.SPECTRAL_BRDF_UL_materials,
     main_panel.SPECTRAL_BRDF_PT_main,

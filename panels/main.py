@@ -213,6 +213,15 @@ class SPECTRAL_BRDF_PT_brdf(_Sub, bpy.types.Panel):
         row.prop(props, "phi_o_bins")
         col.prop(props, "report_band_nm")
         layout.operator("spectral_brdf.compute_brdf", icon="PLAY")
+        box = layout.box()
+        box.label(text="Lobe viewer (the active material)")
+        box.operator("spectral_brdf.show_lobes", icon="SPHERE")
+        col = box.column(align=True)
+        col.prop(props, "lobe_band_nm")
+        row = col.row(align=True)
+        row.prop(props, "lobe_luminance")
+        row.prop(props, "lobe_log")
+        col.prop(props, "lobe_theta_i_range")
         summary = scene_summary(context.scene)
         if not summary.get("materials"):
             return

@@ -15,7 +15,7 @@ grey by the viewer) or 0 and lose their faces (``empty="gap"``). The zenith vert
 count-weighted mean of the measured top ring (the fit at the zenith, or 0, when none is).
 
 The bands are put on the uniform grid of the table's first and last band with as many bands
-(linear interpolation; exact for the uniform grids the pipeline writes), so that a band's index
+(linear interpolation; a grid uniform to 0.1 % of its step, as the pipeline writes, is kept), so that a band's index
 follows from its wavelength: ``k = round((nm - first_nm) / step_nm)``, as the shading atlas does.
 
 Everything is arrays; nothing here knows Blender (operators/lobes.py turns it into meshes).
@@ -230,7 +230,8 @@ def build_lobes(table: Mapping[str, Any], fit_model=None, *, fit_wavelengths_nm=
     to_edges = np.asarray(table["theta_o_edges_deg"], dtype=np.float64)
     po_edges = np.asarray(table["phi_o_edges_deg"], dtype=np.float64)
     first, step, grid = _uniform_bands(wl)
-    if wl.size > 1 and not np.allclose(grid, wl, rtol=0, atol=1e-9 * wl[-1]):
+    # a grid uniform to 0.1 % of its step (wavelengths are stored rounded) is taken as it is
+    if wl.size > 1 and not np.all(np.abs(np.diff(wl) - step) <= 1e-3 * step):
         mean = np.apply_along_axis(lambda s: np.interp(grid, wl, s), -1, mean)
     directions, face_sizes, face_vertices = hemisphere_grid(to_edges, po_edges)
     T, P = to_edges.size - 1, po_edges.size - 1

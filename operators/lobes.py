@@ -377,7 +377,7 @@ def show_lobes(context, lobe_set, material: str, *, anchor=None, size_m: float =
         props.lobe_band_nm = float(wl[len(wl) // 2])
     band = band_index(props.lobe_band_nm, lobe_set.first_nm, lobe_set.step_nm, lobe_set.bands)
     base = np.asarray(anchor if anchor is not None else scene.cursor.location, dtype=np.float64)
-    step = np.array([math.cos(yaw_rad + math.pi / 2), math.sin(yaw_rad + math.pi / 2), 0.0])
+    step = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])  # along the frames' x axis
     made = []
     for k, lobe in enumerate(lobe_set.lobes):
         name = lobe_object_name(material, *lobe.theta_i_range_deg)
@@ -480,18 +480,19 @@ def _placement(context, size_m: float):
     """(anchor, yaw): beside the preview object (else the 3D cursor), x toward the sun."""
     from .shading import PREVIEW_OBJECT
 
-    preview = bpy.data.objects.get(PREVIEW_OBJECT)
-    if preview is not None and preview.name in context.scene.objects:
-        centre = np.array(preview.matrix_world.translation)
-        anchor = centre + np.array([1.0 + 1.6 * size_m, 0.0, 0.0])
-    else:
-        anchor = np.array(context.scene.cursor.location)
     sun = shader_nodes.find_sun(context.scene)
     yaw = 0.0
     if sun is not None:
         w_i = np.array(sun.matrix_world.col[2][:3])  # a lamp shines along its local -Z
         if math.hypot(w_i[0], w_i[1]) > 1e-6:
             yaw = math.atan2(w_i[1], w_i[0])
+    preview = bpy.data.objects.get(PREVIEW_OBJECT)
+    if preview is not None and preview.name in context.scene.objects:
+        # the preview's radius is 1 m: the first lobe starts a lobe's width beyond it
+        centre = np.array(preview.matrix_world.translation)
+        anchor = centre + (1.0 + 1.6 * size_m) * np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    else:
+        anchor = np.array(context.scene.cursor.location)
     return anchor, yaw
 
 

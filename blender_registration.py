@@ -15,7 +15,7 @@ from .operators import demo
 from .operators import pick, pipeline_ops
 from .operators import importers
 from .panels import main as main_panel
-from .operators import lobes, shading
+from .operators import export, lobes, shading
 from .panels import shading as shading_panel
 
 CLASSES: tuple[type, ...] = (
@@ -43,6 +43,8 @@ CLASSES: tuple[type, ...] = (
     shading.SPECTRAL_BRDF_OT_build_materials,
     shading.SPECTRAL_BRDF_OT_preview_material,
     lobes.SPECTRAL_BRDF_OT_show_lobes,
+    export.SPECTRAL_BRDF_OT_export_results,
+    export.SPECTRAL_BRDF_MT_export,
     # panels
     main_panel.SPECTRAL_BRDF_UL_materials,
     main_panel.SPECTRAL_BRDF_PT_main,

@@ -213,17 +213,10 @@ class SPECTRAL_BRDF_PT_brdf(_Sub, bpy.types.Panel):
         row.prop(props, "phi_o_bins")
         col.prop(props, "report_band_nm")
         layout.operator("spectral_brdf.compute_brdf", icon="PLAY")
-        box = layout.box()
-        box.label(text="Lobe viewer (the active material)")
-        box.operator("spectral_brdf.show_lobes", icon="SPHERE")
-        col = box.column(align=True)
-        col.prop(props, "lobe_band_nm")
-        row = col.row(align=True)
-        row.prop(props, "lobe_luminance")
-        row.prop(props, "lobe_log")
-        col.prop(props, "lobe_theta_i_range")
         summary = scene_summary(context.scene)
         if not summary.get("materials"):
+            if props.results_dir:
+                _draw_lobes(layout, props)
             return
         titles, rows = coverage_rows(summary)
         box = layout.box()
@@ -237,10 +230,24 @@ class SPECTRAL_BRDF_PT_brdf(_Sub, bpy.types.Panel):
             grid.label(text=name)
             for cell in cells:
                 grid.label(text=cell)
+        _draw_lobes(layout, props)
+
+
+def _draw_lobes(layout, props):
+    """The lobe viewer's button and its driven settings (BRDF panel, once there are results)."""
+    box = layout.box()
+    box.label(text="Lobe viewer (the active material)")
+    box.operator("spectral_brdf.show_lobes", icon="SPHERE")
+    col = box.column(align=True)
+    col.prop(props, "lobe_band_nm")
+    row = col.row(align=True)
+    row.prop(props, "lobe_luminance")
+    row.prop(props, "lobe_log")
+    col.prop(props, "lobe_theta_i_range")
 
 
 class SPECTRAL_BRDF_PT_export(_Sub, bpy.types.Panel):
-    """The results folder of the last run and its report."""
+    """The results folder of the last run, its report, and the exports to other tools."""
 
     bl_idname = "SPECTRAL_BRDF_PT_export"
     bl_label = "Export"
@@ -253,3 +260,12 @@ class SPECTRAL_BRDF_PT_export(_Sub, bpy.types.Panel):
         row.operator("spectral_brdf.open_report", icon="TEXT")
         op = row.operator("spectral_brdf.open_report", text="Open Externally", icon="URL")
         op.external = True
+        from ..operators.export import FORMAT_ITEMS
+
+        box = layout.box()
+        box.label(text="Export the measured BRDFs (choose a folder)")
+        grid = box.grid_flow(row_major=True, columns=2, even_columns=True, align=True)
+        for identifier, label, _description in FORMAT_ITEMS:
+            op = grid.operator("spectral_brdf.export_results", text=f"Export {label}",
+                               icon="EXPORT")
+            op.format = identifier

@@ -25,6 +25,7 @@ def test_measured_cells_show_the_table_and_empty_cells_the_fit(bench, tmp_path):
 
     assert MODES[MEASURED_FIT] == "Measured + fit"
     measured = filled = 0
+    worst = {"measured": 0.0, "filled": 0.0}
     for b in bench["built"]:
         table = _table(bench, b)
         wl = table["wavelengths_nm"]
@@ -37,12 +38,13 @@ def test_measured_cells_show_the_table_and_empty_cells_the_fit(bench, tmp_path):
                 show(bench, b, MEASURED_FIT)
                 px = render(bench["scene"], tmp_path / "m.exr").mean(axis=(0, 1))
                 expected = rgb_of(table["mean"][cell].astype(np.float64), wl) * STRENGTH_W_M2 * w_i[2]
-                np.testing.assert_allclose(px, expected, rtol=0.02, err_msg=f"{b.name} {cell}")
+                np.testing.assert_allclose(px, expected, rtol=1e-5, err_msg=f"{b.name} {cell}")
+                worst["measured"] = max(worst["measured"], float(np.max(np.abs(px / expected - 1))))
                 measured += 1
             empty = np.argwhere(table["count"][i] == 0)
             if len(empty) == 0:
                 continue
-            # an empty cell away from grazing views: the fitted render, within 3 %
+            # an empty cell away from grazing views: the fitted render (the same Principled)
             t, p = min(empty.tolist(), key=lambda tp: (abs(tp[0] - 4), tp[1]))
             w_i, w_o = _cell_geometry(table, (i, t, p))
             aim_sun(bench["sun"], w_i)
@@ -52,9 +54,11 @@ def test_measured_cells_show_the_table_and_empty_cells_the_fit(bench, tmp_path):
             show(bench, b, MEASURED_FIT)
             px = render(bench["scene"], tmp_path / "mf.exr").mean(axis=(0, 1))
             assert np.all(fitted > 0) and not np.allclose(px, [1.0, 0.0, 1.0])
-            np.testing.assert_allclose(px, fitted, rtol=0.03, err_msg=f"{b.name} {(i, t, p)}")
+            np.testing.assert_allclose(px, fitted, rtol=1e-5, err_msg=f"{b.name} {(i, t, p)}")
+            worst["filled"] = max(worst["filled"], float(np.max(np.abs(px / fitted - 1))))
             filled += 1
     assert measured >= 6 and filled >= 6
+    print(f"Measured + fit: {measured} measured, {filled} filled cells; largest deviation", worst)
 
 
 def test_fill_tint_colours_only_the_fit(bench, tmp_path):  # noqa: F811

@@ -123,8 +123,16 @@ SCRIPT = textwrap.dedent(
                 expected = shade_measured(atlas, w_i, w_o, n, 2.0, block)[0]
             rel = float(np.max(np.abs(got - expected) / np.maximum(np.abs(expected), 1e-4)))
             worst[str(mode)] = max(worst.get(str(mode), 0.0), rel)
+    # an unused built material survives save and reload (it is an asset)
+    mesh.materials.clear()
+    name = mat.name
+    bpy.ops.wm.save_as_mainfile(filepath=out_dir + "/saved.blend")
+    bpy.ops.wm.open_mainfile(filepath=out_dir + "/saved.blend")
+    kept = bpy.data.materials.get(name)
+    asset = kept is not None and kept.asset_data is not None
     spectral_brdf.unregister()
-    print("RESULT " + json.dumps({"version": list(bpy.app.version), "worst": worst}))
+    print("RESULT " + json.dumps({"version": list(bpy.app.version), "worst": worst,
+                                  "asset_kept": asset}))
     '''
 )
 
@@ -144,4 +152,5 @@ def test_node_math_on_other_blenders(tmp_path, venv, version):
     # Measured, Band, False colour (exact table lookups), Albedo (Lambert), Fitted metal
     # (Schlick GGX, the model exactly) and Measured + fit: float32 rounding only
     assert set(out["worst"]) == {"0", "1", "2", "3", "4", "5"}
+    assert out["asset_kept"]
     assert max(out["worst"].values()) < 1e-4, out["worst"]

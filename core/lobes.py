@@ -30,6 +30,7 @@ from typing import Any, Mapping
 import numpy as np
 
 __all__ = ["VIRIDIS_SRGB", "EMPTY_GREY", "Lobe", "LobeSet", "hemisphere_grid", "build_lobes",
+           "viridis_linear",
            "radii", "colormap", "luminance", "arrow_mesh", "incident_direction",
            "mirror_direction", "band_index"]
 

@@ -88,3 +88,50 @@ def test_fill_tint_colours_only_the_fit(bench, tmp_path):  # noqa: F811
         * STRENGTH_W_M2 * w_i[2]
     np.testing.assert_allclose(px, expected, rtol=0.02)
     node.inputs["Fill Tint"].default_value = (1.0, 1.0, 1.0, 1.0)
+
+
+def test_sphere_is_no_longer_mostly_magenta(bench, tmp_path):  # noqa: F811
+    """The artist's view: a smooth sphere under the survey-like sun, Measured vs Measured + fit
+    (kept as tests/artifacts/shading_sphere_measured.png and shading_sphere_measured_fit.png)."""
+    import bmesh
+    from test_shading_render import ARTIFACTS, render_setup
+
+    from spectral_brdf.operators.shader_nodes import group_node
+
+    b = next(x for x in bench["built"] if x.name == "vegetation")
+    scene = bench["scene"]
+    bench["plane"].hide_render = True
+    mesh = bpy.data.meshes.new("sphere")
+    bm = bmesh.new()
+    bmesh.ops.create_uvsphere(bm, u_segments=64, v_segments=32, radius=1.0)
+    bm.to_mesh(mesh)
+    bm.free()
+    mesh.polygons.foreach_set("use_smooth", [True] * len(mesh.polygons))
+    sphere = bpy.data.objects.new("sphere", mesh)
+    scene.collection.objects.link(sphere)
+    mesh.materials.append(b.material)
+    aim_sun(bench["sun"], np.array([0.3, -0.4, 0.87]) / np.linalg.norm([0.3, -0.4, 0.87]))
+    cam = bench["cam"]
+    cam.data.ortho_scale = 2.2
+    aim_camera(cam, np.array([0.0, -0.5, 0.87]) / np.linalg.norm([0.0, -0.5, 0.87]), distance=10.0)
+    size = 96
+    render_setup(scene, (size, size), samples=4)
+    c = (np.arange(size) + 0.5) / size * 2.2 - 1.1
+    u, v = np.meshgrid(c, -c)
+    disc = u * u + v * v < 0.95 ** 2
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    magenta = {}
+    for mode, label in ((1, "measured"), (MEASURED_FIT, "measured_fit")):
+        group_node(b.material).inputs["Mode"].default_value = mode
+        px = render(scene, tmp_path / f"{label}.exr")
+        flagged = (px[..., 0] > 0.9) & (px[..., 1] < 0.05) & (px[..., 2] > 0.9)
+        magenta[label] = float(flagged[disc].mean())
+        scene.render.image_settings.file_format = "PNG"
+        scene.render.image_settings.color_depth = "8"
+        scene.render.filepath = str(ARTIFACTS / f"shading_sphere_{label}.png")
+        bpy.ops.render.render(write_still=True)
+        scene.render.image_settings.file_format = "OPEN_EXR"
+        scene.render.image_settings.color_depth = "32"
+    print("magenta fraction of the sphere:", magenta)
+    assert magenta["measured"] > 0.5, magenta
+    assert magenta["measured_fit"] == 0.0, magenta

@@ -107,6 +107,14 @@ class SPECTRAL_BRDF_PG_scene(bpy.types.PropertyGroup):
                                       description="Edges of the theta_i ranges, degrees")
     theta_o_bins: IntProperty(name="Theta_o bins", default=16, min=1, max=90)
     phi_o_bins: IntProperty(name="Phi_o bins", default=16, min=1, max=360)
+    sky: EnumProperty(
+        name="Sky", default="AUTO",
+        items=(("AUTO", "Auto", "Measure the sky's share of the light where a swath has enough "
+                "shadowed pixels, else leave it ([radiometry] sky left out)"),
+               ("ESTIMATE", "Estimate", "Measure the sky from shadowed pixels and remove it "
+                "before the cosine correction; a swath without enough of them is an error"),
+               ("NONE", "None", "Direct sun only: the whole signal is divided by cos i")),
+        description="Skylight correction of the BRDF ([radiometry] sky, docs/CONVENTIONS.md)")
     report_band_nm: FloatProperty(name="Report band", default=661.0, min=0.0,
                                   description="Band of the BRDF band maps (Figure 10), nm")
 

@@ -495,6 +495,7 @@ def fill_scene_settings(scene, survey) -> None:
     s.phi_o_bins = b.phi_o_bins
     s.knn = b.knn
     s.report_band_nm = b.report_band_nm
+    s.sky = survey.radiometry.sky.upper()
 
 
 def survey_collections(name: str) -> list:

@@ -472,7 +472,8 @@ def scene_survey(context):
     brdf = replace(brdf, band_range_nm=(lo, hi), theta_i_edges_deg=edges,
                    theta_o_bins=int(props.theta_o_bins), phi_o_bins=int(props.phi_o_bins),
                    knn=int(props.knn), report_band_nm=report_nm)
-    return replace(survey, materials=materials, brdf=brdf)
+    radiometry = replace(survey.radiometry, sky=str(props.sky).lower())
+    return replace(survey, materials=materials, brdf=brdf, radiometry=radiometry)
 
 
 def import_survey(filepath) -> None:

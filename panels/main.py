@@ -212,6 +212,7 @@ class SPECTRAL_BRDF_PT_brdf(_Sub, bpy.types.Panel):
         row.prop(props, "theta_o_bins")
         row.prop(props, "phi_o_bins")
         col.prop(props, "report_band_nm")
+        col.prop(props, "sky")
         layout.operator("spectral_brdf.compute_brdf", icon="PLAY")
         summary = scene_summary(context.scene)
         if not summary.get("materials"):

@@ -81,7 +81,8 @@ def test_blender_md_table_lists_every_operator_with_its_parameters(registration)
 
 @pytest.mark.parametrize("key", ["materials", "band_min_nm", "band_max_nm", "knn",
                                  "theta_i_edges_deg", "theta_o_bins", "phi_o_bins",
-                                 "report_band_nm", "show_normals_colour", "auto_candidates",
+                                 "report_band_nm", "sky", "show_normals_colour",
+                                 "auto_candidates",
                                  "survey_path", "origin_m", "results_dir", "summary_json",
                                  "lobe_band_nm", "lobe_luminance", "lobe_log",
                                  "lobe_theta_i_range"])

@@ -180,6 +180,18 @@ def test_unedited_scene_runs_exactly_the_survey_file(imported, tiny_survey):
     assert [m.name for m in ours.materials] == [m.name for m in on_disk.materials]
 
 
+def test_the_sky_setting_comes_from_the_survey_and_goes_to_the_run(imported):
+    from spectral_brdf.operators.pipeline_ops import scene_survey
+
+    props = imported.scene.spectral_brdf
+    assert props.sky == "NONE"                     # the demo survey says sky = "none"
+    assert scene_survey(imported).radiometry.sky == "none"
+    props.sky = "AUTO"
+    assert scene_survey(imported).radiometry.sky == "auto"
+    props.sky = "ESTIMATE"
+    assert scene_survey(imported).radiometry.sky == "estimate"
+
+
 def test_panel_mistakes_are_reported_not_raised(imported, tmp_path):
     props = imported.scene.spectral_brdf
     props.theta_i_edges_deg = "0, 40, 20"

@@ -17,6 +17,7 @@ from pathlib import Path
 import bpy
 
 from ..core.errors import InputError
+from .pipeline_ops import poll_results
 
 #: The formats, when core.export cannot be imported (the descriptions are core's otherwise).
 _KNOWN_FORMATS = (
@@ -99,11 +100,7 @@ class SPECTRAL_BRDF_OT_export_results(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        props = getattr(context.scene, "spectral_brdf", None)
-        if props is None or not props.results_dir:
-            cls.poll_message_set("Measure the BRDFs first")
-            return False
-        return True
+        return poll_results(cls, context)
 
     def invoke(self, context, event):
         if not self.directory:

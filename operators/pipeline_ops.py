@@ -270,6 +270,15 @@ def poll_survey(cls, context) -> bool:
     return True
 
 
+def poll_results(cls, context) -> bool:
+    """poll() of the operators that need a results folder (explains itself when not)."""
+    props = getattr(context.scene, "spectral_brdf", None)
+    if props is None or not props.results_dir:
+        cls.poll_message_set("Measure the BRDFs first")
+        return False
+    return True
+
+
 class JobOperator:
     """Mixin: ``execute`` runs the job synchronously, ``invoke`` runs it modally.
 
@@ -1131,11 +1140,7 @@ class SPECTRAL_BRDF_OT_open_report(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        props = getattr(context.scene, "spectral_brdf", None)
-        if props is None or not props.results_dir:
-            cls.poll_message_set("Measure the BRDFs first")
-            return False
-        return True
+        return poll_results(cls, context)
 
     def execute(self, context):
         from ..core.results import REPORT_NAME

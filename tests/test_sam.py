@@ -225,7 +225,12 @@ def test_classify_is_independent_of_chunk_size_and_layout(interleave, tmp_path):
             valid = np.isfinite(best)
             np.testing.assert_array_equal(np.isnan(res.best_angle_rad), ~valid)
             np.testing.assert_allclose(res.best_angle_rad[valid], best[valid], rtol=0, atol=1e-5)
-        np.testing.assert_array_equal(res.best_angle_rad, first.best_angle_rad)
+        # Labels and counts are identical; the float32 angles agree to float32 rounding only:
+        # BLAS picks its sgemm kernel (and so the order of the sums) from the block's shape,
+        # which the chunk size sets (2.4e-6 rad apart on some CPUs).
+        np.testing.assert_array_equal(np.isnan(res.best_angle_rad),
+                                      np.isnan(first.best_angle_rad))
+        np.testing.assert_allclose(res.best_angle_rad, first.best_angle_rad, rtol=0, atol=1e-5)
         np.testing.assert_array_equal(res.counts, first.counts)
 
 

@@ -307,12 +307,12 @@ def test_radiance_unit_is_validated(real, tmp_path):
     assert load_survey(tmp_path / "survey.toml").swaths[0].radiance_unit == "uW cm-2 sr-1 nm-1"
     bad = tmp_path / "bad.toml"
     bad.write_text(text.replace('radiance_unit = "uW cm-2 sr-1 nm-1"',
-                                'radiance_unit = "mW cm-2 sr-1 um-1"'))
-    with pytest.raises(InputError, match="radiance_unit 'mW cm-2 sr-1 um-1' is not one of"):
+                                'radiance_unit = "W m-2 sr-1"'))
+    with pytest.raises(InputError, match="radiance_unit 'W m-2 sr-1' is not supported"):
         load_survey(bad)
     bad.write_text(text.replace('quantity = "reflectance"',
                                 'quantity = "reflectance"\nradiance_unit = "W m-2 sr-1 nm-1"'))
-    with pytest.raises(InputError, match="radiance_unit is given for a reflectance swath"):
+    with pytest.raises(InputError, match="'radiance_unit' is given for a reflectance swath"):
         load_survey(bad)
     plain = tmp_path / "plain.toml"
     plain.write_text(text.replace('radiance_unit = "uW cm-2 sr-1 nm-1"\n', ""))

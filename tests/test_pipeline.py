@@ -40,13 +40,6 @@ MATERIALS = ("red roof tile", "ceramic tile", "grey pavement", "artificial grass
 
 
 @pytest.fixture(scope="session")
-def tiny(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("tiny")
-    generate_survey(out, SurveyConfig.preset("tiny", seed=0, noise=True))
-    return out
-
-
-@pytest.fixture(scope="session")
 def tiny_clean(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tiny-clean")
     generate_survey(out, SurveyConfig.preset("tiny", seed=0, noise=False))
@@ -83,35 +76,10 @@ def only_swath(k: int):
     return edit
 
 
-class SampleLog:
-    """Collects the samples the pipeline bins (the run's ``sample_hook``)."""
-
-    def __init__(self):
-        self.parts: dict[str, list] = {}
-
-    def __call__(self, swath_name, samples):
-        self.parts.setdefault(swath_name, []).append(
-            {k: samples[k] for k in ("row", "col", "label", "theta_i_deg", "theta_o_deg",
-                                     "phi_o_deg", "cell")})
-
-    def swath(self, name) -> dict:
-        parts = self.parts[name]
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
 def _run(survey, out, **kwargs):
     acc = Path(str(out) + "-acc")
     summary = pipeline.run_survey(survey, out, accumulators_out=acc, **kwargs)
     return {"summary": summary, "out": Path(out), "acc": acc}
-
-
-@pytest.fixture(scope="session")
-def tiny_run(tiny, tmp_path_factory):
-    log = SampleLog()
-    base = tmp_path_factory.mktemp("tiny-run")
-    run = _run(tiny / "survey.toml", base / "results", sample_hook=log)
-    run["samples"] = log
-    return run
 
 
 @pytest.fixture(scope="session")

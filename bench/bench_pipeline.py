@@ -109,7 +109,7 @@ def _peak_mb() -> float:
 def _child(mode: str, survey_path: str, out: str) -> dict:
     import math
 
-    from spectral_brdf.core import dsm, normals, pipeline, solar
+    from spectral_brdf.core import dsm, geometry, normals, pipeline, shadows, solar
     from spectral_brdf.core.io.cube import open_cube
     from spectral_brdf.core.io.pointcloud import read_point_cloud
     from spectral_brdf.core.io.survey import load_survey
@@ -124,9 +124,9 @@ def _child(mode: str, survey_path: str, out: str) -> dict:
         area = (hi[0] - lo[0]) * (hi[1] - lo[1])
         cell = float(min(max(2.0 * math.sqrt(area / cloud.count), 0.05), 0.1))
         grid, transform = dsm.rasterize_dsm(cloud.xyz, cell)
-        pipeline.geometry_rules(index, cloud.count, area, survey.brdf.knn)
+        geometry.geometry_rules(index, cloud.count, area, survey.brdf.knn)
         sun = survey.flights[0].sun
-        pipeline.shadow_raster(grid, transform, solar.sun_vector(sun.elevation_deg,
+        shadows.shadow_raster(grid, transform, solar.sun_vector(sun.elevation_deg,
                                                                   sun.azimuth_deg), 0.2)
         info.update(points=int(cloud.count), dsm_cells=int(grid.size))
     elif mode == "read":

@@ -33,11 +33,16 @@ starting at 440 nm but not one starting at 418 nm.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.special import erf
 
 from .errors import InputError
+
+if TYPE_CHECKING:
+    from .io.survey import Survey
 
 #: Largest distance (nm) a destination band centre may lie outside the source range.
 DEFAULT_MAX_EXTRAPOLATION_NM = 25.0
@@ -293,3 +298,113 @@ def mostly_nan_bands(cube, band_idx, *, max_rows: int = 64, fraction: float = 0.
     if valid == 0:
         return np.zeros(idx.size, dtype=bool)
     return nan_count > float(fraction) * valid
+
+
+# --------------------------------------------------------------------------------------------
+# The bands of a survey (stage 1 of the pipeline)
+
+
+@dataclass(frozen=True, eq=False)
+class SurveyBands:
+    """The bands a survey works on (:func:`survey_bands`).
+
+    ``band_idx`` are the first swath's band indices, ``per_swath`` each swath's indices of
+    the same wavelengths (within 0.5 nm), ``wavelengths_nm`` / ``fwhm_nm`` the first swath's.
+    ``dropped`` (summary.json ``bands.dropped``): wavelengths (nm) inside the band range left
+    out, ``bad_bands_nm`` (a header's ``bbl`` or ``[brdf] bad_bands``) and ``mostly_nan_nm``
+    (swath name -> bands NaN in most of its pixels).
+    """
+
+    band_idx: np.ndarray
+    wavelengths_nm: np.ndarray
+    fwhm_nm: np.ndarray | None
+    dropped: dict
+    per_swath: dict = field(default_factory=dict)
+
+    def for_swath(self, name: str) -> np.ndarray:
+        return self.per_swath.get(name, self.band_idx)
+
+
+def survey_bands(survey: Survey, cubes: dict) -> SurveyBands:
+    """Stage 1: the bands every swath of ``cubes`` (name -> cube, the first one the reference)
+    contributes.
+
+    Every swath uses the same wavelengths: the first swath's bands inside ``[brdf]
+    band_range_nm`` that no swath's header marks bad (``bbl`` = 0, the band of each swath
+    nearest in wavelength), that ``[brdf] bad_bands`` (0-based indices of each swath's
+    bands) does not list, and that are not NaN in most pixels of any swath
+    (:func:`mostly_nan_bands`). So no result (SAM, references, BRDF tables, fits)
+    holds a band a header marks bad, and the swaths' BRDF samples share their bands.
+
+    Raises
+    ------
+    InputError
+        A swath without a band within 0.5 nm of one of those wavelengths (the swaths must
+        come from one sensor), a band range selecting nothing, nothing left.
+    """
+    names = list(cubes)
+    first = cubes[names[0]]
+    where = f"{survey.path}: swath '{names[0]}'"
+    for cube in cubes.values():
+        if cube.wavelengths_nm is None:
+            raise InputError(cube.path, "has no 'wavelength' list; the pipeline needs band "
+                                        "wavelengths")
+    bad_first = _bad_bands(first, survey.brdf.bad_bands)
+    ref = band_subset(first.wavelengths_nm, survey.brdf.band_range_nm, bad_first,
+                                source=f"{where}: brdf.band_range_nm")
+    in_range = band_subset(first.wavelengths_nm, survey.brdf.band_range_nm, None,
+                                     source=f"{where}: brdf.band_range_nm")
+    wl_all = np.asarray(first.wavelengths_nm, float)
+    wl_ref = wl_all[ref]
+    bad_nm = set(wl_all[in_range[bad_first[in_range]]].tolist())
+    keep = np.ones(ref.size, dtype=bool)
+    per = {names[0]: ref}
+    for name in names[1:]:
+        cube = cubes[name]
+        wl_c = np.asarray(cube.wavelengths_nm, float)
+        order = np.argsort(wl_c, kind="stable")
+        pos = np.clip(np.searchsorted(wl_c[order], wl_ref), 1, max(wl_c.size - 1, 1))
+        lo, hi = order[pos - 1], order[np.minimum(pos, wl_c.size - 1)]
+        j = np.where(np.abs(wl_c[lo] - wl_ref) <= np.abs(wl_c[hi] - wl_ref), lo, hi)
+        off = np.abs(wl_c[j] - wl_ref)
+        if np.any(off > 0.5):
+            k = int(np.argmax(off))
+            raise InputError(cube.path, f"has no band within 0.5 nm of {wl_ref[k]:g} nm (swath "
+                             f"'{names[0]}'); all swaths of a survey must share the sensor's "
+                             "bands")
+        bad_c = _bad_bands(cube, survey.brdf.bad_bands)[j]
+        bad_nm.update(wl_ref[bad_c].tolist())
+        keep &= ~bad_c
+        per[name] = j
+    mostly_nan = {}
+    for name in names:
+        nan = mostly_nan_bands(cubes[name], per[name]) & keep
+        if nan.any():
+            mostly_nan[name] = [float(w) for w in wl_ref[nan]]
+        keep &= ~nan
+    if not keep.any():
+        raise InputError(first.path, "no band is left after the bad bands of every swath and "
+                         "the bands NaN (the 'data ignore value') in most pixels")
+    band_idx = ref[keep]
+    fwhm = None if first.fwhm_nm is None else np.asarray(first.fwhm_nm, float)[band_idx]
+    dropped = {"bad_bands_nm": sorted(float(w) for w in bad_nm), "mostly_nan_nm": mostly_nan}
+    return SurveyBands(band_idx, wl_all[band_idx], fwhm, dropped,
+                       per_swath={n: np.asarray(idx)[keep] for n, idx in per.items()})
+
+
+def swath_bands(survey: Survey, swath, cube) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Stage 1 for one swath alone: the band indices it contributes (band range, bad bands,
+    mostly-NaN bands: :func:`survey_bands`), their wavelengths and FWHM (nm)."""
+    b = survey_bands(survey, {swath.name: cube})
+    return b.band_idx, b.wavelengths_nm, b.fwhm_nm
+
+
+def _bad_bands(cube, survey_bad) -> np.ndarray | None:
+    bad = np.zeros(cube.bands, dtype=bool)
+    if cube.bad_bands is not None:
+        bad |= np.asarray(cube.bad_bands, dtype=bool)
+    for b in survey_bad:
+        if not 0 <= int(b) < cube.bands:
+            raise InputError(cube.path, f"bad band index {b} is outside 0-{cube.bands - 1}")
+        bad[int(b)] = True
+    return bad

@@ -768,3 +768,68 @@ def trimmed_stats(store: SampleStore, grid: BinGrid, trim_fraction: float = 0.1,
     """
     acc = trimmed_accumulator(store, grid, trim_fraction)
     return acc.count.copy(), acc.mean(), acc.std(ddof)
+
+
+def trimmed_stats_bounded(store: SampleStore, grid: BinGrid, work_dir,
+                          trim_fraction: float = 0.1, max_group: int = 1_000_000, ddof: int = 1):
+    """:func:`trimmed_stats` with memory bounded by ``max_group`` samples.
+
+    The same rule and the same result (tested equal): the store's chunks are read three
+    times; the band average of every sample and the keep mask go to ``work_dir`` on disk, and
+    the cells are trimmed in groups of consecutive cells holding at most ``max_group``
+    samples (a cell with more is a group of its own), each group with
+    :func:`.trim_keep_mask` on its samples in store order. Memory: one chunk, plus
+    ~50 bytes x the largest group, instead of ~50 bytes x every sample of the material.
+
+    Returns
+    -------
+    count_kept (I, T, P) int64, mean and std (I, T, P, B) float64 (NaN where undefined)
+    """
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    counts = np.zeros(grid.n_cells, dtype=np.int64)
+    parts = []
+    for k, (cells, values) in enumerate(store.iter_chunks()):
+        band_mean = np.empty(cells.shape[0], dtype=np.float32)
+        for r0 in range(0, cells.shape[0], 8192):
+            band_mean[r0:r0 + 8192] = np.mean(values[r0:r0 + 8192], axis=1, dtype=np.float64)
+        path = work / f"band_mean_{k:06d}.npy"
+        np.save(path, band_mean)
+        counts += np.bincount(cells, minlength=grid.n_cells)
+        parts.append(path)
+    acc = BrdfAccumulator(grid, store.n_bands)
+    total = int(counts.sum())
+    if total == 0:
+        return acc.count.copy(), acc.mean(), acc.std(ddof)
+    keep = np.lib.format.open_memmap(work / "keep.npy", mode="w+", dtype=bool, shape=(total,))
+    # groups of consecutive cells of at most max_group samples
+    bounds, c0, running = [], 0, 0
+    for c in range(grid.n_cells):
+        if running and running + counts[c] > max_group:
+            bounds.append((c0, c))
+            c0, running = c, 0
+        running += int(counts[c])
+    bounds.append((c0, grid.n_cells))
+    for lo, hi in bounds:
+        if not counts[lo:hi].any():
+            continue
+        sel_cells, sel_mean, sel_index = [], [], []
+        start = 0
+        for (cells, _), path in zip(store.iter_chunks(), parts):
+            mask = (cells >= lo) & (cells < hi)
+            where = np.nonzero(mask)[0]
+            sel_cells.append(np.asarray(cells[where], dtype=np.int64))
+            sel_mean.append(np.load(path, mmap_mode="r")[where])
+            sel_index.append(where + start)
+            start += cells.shape[0]
+        g_cells = np.concatenate(sel_cells)
+        kept = trim_keep_mask(g_cells, np.concatenate(sel_mean), trim_fraction)
+        keep[np.concatenate(sel_index)[kept]] = True
+        del g_cells, kept, sel_cells, sel_mean, sel_index
+    start = 0
+    for cells, values in store.iter_chunks():
+        stop = start + cells.shape[0]
+        acc.add(np.where(keep[start:stop], cells, -1), values)
+        start = stop
+    del keep
+    return acc.count.copy(), acc.mean(), acc.std(ddof)

@@ -375,3 +375,25 @@ def check_footprint_overlap(
             f"(at least {100 * min_fraction:.0f} % needed); are both in the same map CRS?",
         )
     return frac
+
+
+def cell_of(dsm_transform, shape, x, y) -> tuple[np.ndarray, np.ndarray]:
+    """(row, col) of the DSM cell holding map points ``x, y``, clipped to the raster."""
+    col, row = dsm_transform.map_to_pixel(x, y)
+    r = np.clip(np.floor(row).astype(np.int64), 0, shape[0] - 1)
+    c = np.clip(np.floor(col).astype(np.int64), 0, shape[1] - 1)
+    return r, c
+
+
+def height_step_raster(dsm_grid, step_m: float) -> np.ndarray:
+    """True where the 3 x 3 DSM cells around a cell span more than ``step_m`` in height.
+
+    A swath pixel next to a wall can take the other surface's height from the DSM (a "max"
+    cell holding one roof point), and its normal from the roof; the pixels of such a cell and
+    of its eight neighbours are not trusted (``height_step``).
+    """
+    grid = np.where(np.isfinite(dsm_grid), dsm_grid, np.nan).astype(np.float64)
+    hi = ndimage.maximum_filter(np.where(np.isnan(grid), -np.inf, grid), size=3, mode="nearest")
+    lo = ndimage.minimum_filter(np.where(np.isnan(grid), np.inf, grid), size=3, mode="nearest")
+    with np.errstate(invalid="ignore"):
+        return (hi - lo) > float(step_m)

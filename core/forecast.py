@@ -293,3 +293,57 @@ def forecast_occupation(normals, w_o, sun_vectors: Sequence, grid: BinGrid,
         "max_incidence_deg": float(max_incidence_deg),
         "shadows": "ignored at the planned times",
     }
+
+
+class ForecastReducer:
+    """Keeps the few samples that decide Table 4, so the forecast needs no per-sample lists.
+
+    :func:`forecast_occupation` reports which cells (BRDF cells and normal cells)
+    the samples occupy under each planned sun. A sample matters only if it is the first to
+    occupy some (flight, cell): this reducer bins every chunk exactly as the forecast does and
+    keeps those samples, at most ``2 x flights x cells`` per material (8,192 for the default
+    grid), so running the forecast on the kept samples gives the same occupation tables as on
+    all of them. The float32 normals and views are what the forecast receives in either case.
+    """
+
+    def __init__(self, grid: BinGrid, plan, max_incidence_deg=MAX_INCIDENCE_DEG):
+        self.grid = grid
+        suns = [np.asarray(p.sun_vector if hasattr(p, "sun_vector") else p, dtype=np.float64)
+                .reshape(3) for p in plan]
+        self.suns = [s / np.linalg.norm(s) for s in suns]
+        self.min_cos_i = np.cos(np.radians(max_incidence_deg))
+        self.occupied = np.zeros((len(self.suns), grid.n_cells), dtype=bool)
+        self.normal_occupied = np.zeros_like(self.occupied)
+        self.kept_normals: list = []
+        self.kept_views: list = []
+
+    def add(self, normals32: np.ndarray, views32: np.ndarray) -> None:
+        n = np.asarray(normals32, dtype=np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nc = n / np.linalg.norm(n, axis=1, keepdims=True)
+        wc = np.asarray(views32, dtype=np.float64)
+        facing = (np.einsum("ij,ij->i", nc, wc) > 0) & np.isfinite(nc).all(axis=1)
+        theta_n, phi_n = normal_angles(nc)
+        keep = np.zeros(n.shape[0], dtype=bool)
+        for f, s in enumerate(self.suns):
+            idx = np.nonzero(facing & (nc @ s >= self.min_cos_i))[0]
+            if idx.size == 0:
+                continue
+            theta_i, theta_o, phi_o = local_angles(s, wc[idx], nc[idx])
+            for occ, cells in ((self.occupied[f], self.grid.cell_index(theta_i, theta_o, phi_o)),
+                               (self.normal_occupied[f],
+                                self.grid.cell_index(theta_i, theta_n[idx], phi_n[idx]))):
+                inside = cells >= 0
+                c, who = cells[inside], idx[inside]
+                new = ~occ[c]
+                first_cells, first = np.unique(c[new], return_index=True)
+                keep[who[new][first]] = True
+                occ[first_cells] = True
+        if keep.any():
+            self.kept_normals.append(np.asarray(normals32)[keep])
+            self.kept_views.append(np.asarray(views32)[keep])
+
+    def samples(self) -> tuple[np.ndarray, np.ndarray]:
+        if not self.kept_normals:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
+        return np.concatenate(self.kept_normals), np.concatenate(self.kept_views)

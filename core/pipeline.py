@@ -7,14 +7,18 @@ Stages (docs/PIPELINE.md), each in its own module:
 2. Spectral Angle Mapper segmentation (:mod:`.sam`), label rasters into ``labels/``;
 3. a 3-D position (map x, y + the surface height, :mod:`.dsm`) and a kNN-PCA normal
    (:mod:`.normals`) for every labelled pixel, refined next to edges and steps
-   (:func:`refine_normals`);
+   (:mod:`.geometry`);
 4. the sun vector (:mod:`.solar`); 5. the view vector (:mod:`.sensor`);
 6. validity: cast shadow (:mod:`.shadows`, on the DSM grid with a safety margin), height
-   step, rough geometry, grazing sun, facing away from the sensor;
+   step (:mod:`.dsm`), rough geometry, grazing sun, facing away from the sensor;
 7. the local BRDF frame (:mod:`.frames`); 8. BRDF values (:mod:`.radiometry`);
 9. binning with mergeable accumulators (:mod:`.binning`);
 10. the paper's statistics (:mod:`.statistics`, :mod:`.forecast`) and, for a synthetic
-    survey, validation against its ground truth (:mod:`.validation`).
+    survey, validation against its ground truth (:mod:`.truth`, :mod:`.validation`).
+
+The materials' reference spectra come from :mod:`.references`. This module only orchestrates:
+it opens the inputs, runs the stages in order over row chunks, and keeps the per-material
+reductions; each stage's code lives in the module named above.
 
 Swaths are streamed by row chunks. Peak memory is bounded by the chunk size, the point cloud
 and its DSM, the label raster of one swath (one byte a pixel, plus SAM's float32 angle raster)
@@ -27,10 +31,8 @@ disk-backed :class:`.binning.SampleStore` for the trimmed statistics.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import shutil
-import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -38,20 +40,17 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from scipy import ndimage
 
 from . import bands as bands_mod
-from . import binning, dsm, forecast, frames, gaps, normals, radiance, radiometry, sam
-from . import sensor, shadows, solar
+from . import binning, dsm, forecast, frames, gaps, geometry, normals, radiance, references, sam
+from . import sensor, shadows, skyview, solar
 from . import sky as sky_mod
-from . import skyview
 from . import statistics, validation
-from .brdf_models import model_from_dict
+from . import truth as truth_mod
 from .errors import InputError
 from .io.cube import open_cube
 from .io.pointcloud import read_point_cloud
-from .io.spectra import read_csv_spectrum, read_envi_library
-from .io.survey import Survey, load_survey
+from .io.survey import SensorTrajectory, Survey, load_survey
 from .results import ResultsWriter, report_markdown
 
 # Reasons a segmented sample does not reach the BRDF grid (summary.json `discarded`), in the
@@ -140,498 +139,8 @@ ProgressFn = Callable[[float, str], None]
 # Geometry of the samples: normal refinement, noise floor, shadows on the DSM grid
 
 
-@dataclass(frozen=True)
-class GeometryRules:
-    """The normal-quality thresholds of one run, derived from the point cloud.
-
-    Surface variation ``sv = lambda0 / (lambda0 + lambda1 + lambda2)`` of a kNN neighbourhood
-    (:func:`.normals.estimate_normals`) is ~0 on a noise-free plane and ``~2 sigma^2 / R^2`` with
-    height noise ``sigma`` and neighbourhood radius ``R``. The thresholds are multiples of the
-    cloud's own planar noise floor (the median ``sv`` of a fixed subsample of cloud points),
-    plus small absolute terms for noise-free clouds, so the same rules hold for a clean and a
-    noisy cloud. The floor depends on the cloud alone: every swath of a survey, run alone or
-    together, uses the same rules.
-
-    Attributes
-    ----------
-    knn : int
-    knn_radius_m : float
-        ``sqrt(knn / (pi density))``, density = points / area of the cloud's bounding box.
-    variation_floor : float
-        Median surface variation at the cloud's points (the planar noise floor).
-    refine_trigger : float
-        Neighbourhoods rougher than this (``2 floor + 1e-4``) are candidates for refinement.
-    refine_accept : float
-        A shifted neighbourhood replaces the centred one only if its variation is at most this
-        (``2 floor + refine_accept_variation``) and its excess over the floor at most
-        ``refine_ratio`` times the centred one's.
-    refine_tolerance_m : float
-        ... and if its plane, drawn through the sample, meets the DSM at the shifted position
-        within this height.
-    shift_m : float
-        Shift of the refinement neighbourhoods.
-    rough_max : float
-        Samples rougher than this after refinement are discarded (``rough_geometry``).
-    refine_ratio : float
-    max_asymmetry : float
-        A sample whose centred kNN neighbourhood is more one-sided than this
-        (:func:`.gaps.max_asymmetry`) has no measured normal (``no_point_cloud``).
-    """
-
-    knn: int
-    knn_radius_m: float
-    variation_floor: float
-    refine_trigger: float
-    refine_accept: float
-    refine_tolerance_m: float
-    shift_m: float
-    rough_max: float
-    refine_ratio: float = 0.1
-    max_asymmetry: float = 1.0
-
-    def to_dict(self) -> dict:
-        return {k: (float(v) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
-
-
-def geometry_rules(index, n_points: int, area_m2: float, knn: int,
-                   options: "PipelineOptions" = None, n_probe: int = 20000) -> GeometryRules:
-    """The :class:`GeometryRules` of a cloud (see there).
-
-    ``index`` is the cloud's :class:`.normals.NeighbourIndex`; the noise floor is measured at
-    every ``ceil(n / n_probe)``-th point of its (Morton) order, so it is deterministic.
-    """
-    opt = options or PipelineOptions()
-    density = n_points / max(float(area_m2), 1e-9)
-    radius = math.sqrt(knn / (math.pi * density))
-    step = max(1, -(-index.n_points // n_probe))
-    probe = index.points_local[::step] + index.origin
-    _, sv = normals.estimate_normals(index, probe, k=knn, return_quality=True)
-    floor = float(np.nanmedian(sv)) if np.isfinite(sv).any() else 0.0
-    # Planar noise: sv ~ 2 sigma^2 / R^2 -> sigma ~ R sqrt(sv / 2); three sigma of height noise
-    # (at least 2 cm) tells "the same plane" from "another surface" at the shifted position.
-    sigma = radius * math.sqrt(max(floor, 0.0) / 2.0)
-    return GeometryRules(
-        knn=int(knn), knn_radius_m=float(radius), variation_floor=floor,
-        refine_trigger=2.0 * floor + 1e-4,
-        refine_accept=2.0 * floor + float(opt.refine_accept_variation),
-        refine_tolerance_m=max(0.02, 3.0 * sigma),
-        shift_m=float(opt.refine_shift_m) if opt.refine_shift_m else float(radius),
-        rough_max=float(opt.rough_variation) + 2.0 * floor, refine_ratio=float(opt.refine_ratio),
-        max_asymmetry=gaps.max_asymmetry(knn))
-
-
-def refine_normals(index, dsm_grid, dsm_transform, positions, normals0, variation0,
-                   rules: GeometryRules):
-    """Edge-aware normals: fix kNN-PCA normals whose neighbourhood straddles an edge or step.
-
-    A neighbourhood that spans two surfaces (a kerb, a roof ridge or eave, a wall foot) gives
-    a plane tilted between them. For every sample rougher than ``rules.refine_trigger``, two
-    neighbourhoods shifted by ``rules.shift_m`` along the horizontal direction of its normal's
-    tilt (one toward the edge, one away from it) are fitted too. A shifted fit replaces the
-    centred one when (a) it is planar (variation <= ``refine_accept``, and its excess over the
-    noise floor at most ``refine_ratio`` of the centred one's) and (b) its plane, drawn
-    through the sample, meets the DSM at the shifted position within
-    ``rules.refine_tolerance_m`` plus one DSM cell times the candidate's slope (the "max"
-    DSM's own bias on slopes): the shifted neighbourhood lies on the sample's own surface,
-    not beyond the edge. Of two such fits the one nearer the DSM wins. Smooth curved surfaces
-    (crowns, bumpy terrain) rarely pass (a), so their normals are kept.
-
-    Parameters
-    ----------
-    index : NeighbourIndex of the cloud; dsm_grid, dsm_transform : the DSM
-    positions : (N, 3) sample positions (the cloud's frame)
-    normals0 : (N, 3), variation0 : (N,) the centred estimate
-    rules : GeometryRules
-
-    Returns
-    -------
-    normals (N, 3) float64, variation (N,) float64, refined (N,) bool
-    """
-    n = np.asarray(normals0, dtype=np.float64).copy()
-    sv = np.asarray(variation0, dtype=np.float64).copy()
-    refined = np.zeros(n.shape[0], dtype=bool)
-    tilt = np.hypot(n[:, 0], n[:, 1])
-    todo = np.nonzero(np.isfinite(sv) & (sv > rules.refine_trigger) & (tilt > 1e-6))[0]
-    if todo.size == 0:
-        return n, sv, refined
-    direction = n[todo, :2] / tilt[todo, None]
-    pos = np.asarray(positions, dtype=np.float64)[todo]
-    offsets = np.concatenate([direction, -direction]) * rules.shift_m  # (2m, 2)
-    xy = np.concatenate([pos[:, :2], pos[:, :2]]) + offsets
-    z = dsm.sample_heights(dsm_grid, xy, dsm_transform)
-    cand, cand_sv = normals.estimate_normals(index, np.column_stack([xy, z]), k=rules.knn,
-                                             return_quality=True)
-    cand = cand.astype(np.float64)
-    cand_sv = cand_sv.astype(np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        # height of the candidate's plane through the sample, at the shifted position
-        z_plane = np.concatenate([pos[:, 2], pos[:, 2]]) - (
-            cand[:, 0] * offsets[:, 0] + cand[:, 1] * offsets[:, 1]) / cand[:, 2]
-        # The "max" DSM reads a slope high by up to one cell x tan(slope): a plane that fits
-        # the sample's own surface may miss the DSM by that much.
-        tolerance = rules.refine_tolerance_m + float(min(dsm_transform.pixel_size_m)) * (
-            np.hypot(cand[:, 0], cand[:, 1]) / cand[:, 2])
-    sv_c = np.concatenate([sv[todo], sv[todo]])
-    floor = rules.variation_floor
-    ok = (np.isfinite(z) & (np.abs(z - z_plane) <= tolerance)
-          & (cand_sv <= rules.refine_accept)
-          & (cand_sv - floor <= rules.refine_ratio * (sv_c - floor)))
-    m = todo.size
-    score = np.where(ok, np.abs(z - z_plane), np.inf).reshape(2, m)
-    pick = np.argmin(score, axis=0)
-    best = score[pick, np.arange(m)]
-    use = np.isfinite(best)
-    rows = pick[use] * m + np.nonzero(use)[0]
-    n[todo[use]] = cand[rows]
-    sv[todo[use]] = cand_sv[rows]
-    refined[todo[use]] = True
-    return n, sv, refined
-
-
-def shadow_raster(dsm_grid, dsm_transform, sun_vector, margin_m: float = 0.0, *,
-                  method: str = "sweep", tolerance_m: float = 0.1, block_cells: int = 65536,
-                  poll=None) -> np.ndarray:
-    """Cast shadow of every DSM cell centre, dilated by a safety margin.
-
-    Each cell centre, at its own DSM height, is shadowed when the bilinear DSM rises more than
-    ``tolerance_m`` above its ray toward the sun anywhere from 1.5 cells away to the raster's
-    edge (the test of :func:`.shadows.cast_shadow_mask`, whose defaults this follows). Cells
-    within ``margin_m`` (a disc) of a shadowed cell are shadowed too
-    (:attr:`PipelineOptions.shadow_margin_m`). Computed once per flight for all its swaths, so
-    a sample's shadow depends neither on the chunking nor on which swaths are run.
-
-    Parameters
-    ----------
-    method : "sweep" or "march"
-        ``"march"`` calls :func:`.shadows.cast_shadow_mask` for every cell centre (~10 us a
-        cell). ``"sweep"`` (default, 20x faster or more) evaluates the same test along lines
-        parallel to the sun's azimuth, sampled every half cell along and across them: with
-        ``G(s) = H(s) - s tan(e)`` along a line (``s`` the distance toward the sun), a cell at
-        ``s_p`` is shadowed iff ``max_{s >= s_p + 1.5 cells} G > z_p - s_p tan(e) +
-        tolerance``, a suffix maximum (``numpy.maximum.accumulate``). Each cell reads the line
-        nearest its own ray (at most a quarter cell to the side; for suns along the grid axes
-        the lines run through the cell centres), so the two methods differ only on shadow
-        outlines (tested: > 99.5 % agreement, every difference next to an outline, none for
-        axis-aligned suns).
-
-    Returns
-    -------
-    (rows, cols) bool, True = shadowed. NaN cells never occlude and are never shadowed.
-    """
-    dsm_grid = np.asarray(dsm_grid, dtype=np.float32)
-    rows, cols = dsm_grid.shape
-    sun = np.asarray(sun_vector, dtype=np.float64).reshape(3)
-    sun = sun / np.linalg.norm(sun)
-    horizontal = float(np.hypot(sun[0], sun[1]))
-    if method == "march":
-        out = np.zeros(rows * cols, dtype=bool)
-        flat = dsm_grid.ravel().astype(np.float64)
-        for start in range(0, flat.size, block_cells):
-            stop = min(start + block_cells, flat.size)
-            k = np.arange(start, stop)
-            x, y = dsm_transform.pixel_to_map(k % cols + 0.5, k // cols + 0.5)
-            pos = np.column_stack([x, y, flat[start:stop]])
-            out[start:stop] = shadows.cast_shadow_mask(dsm_grid, dsm_transform, sun, pos,
-                                                       tolerance_m=tolerance_m)
-            if poll is not None:
-                poll(stop / flat.size)
-        out = out.reshape(rows, cols)
-    elif method == "sweep":
-        if not dsm_transform.is_north_up or abs(abs(dsm_transform.dx_col)
-                                                - abs(dsm_transform.dy_row)) > 1e-9:
-            raise ValueError("the sweep needs a north-up DSM with square cells")
-        if sun[2] <= 0:
-            out = np.isfinite(dsm_grid)
-        elif horizontal < 1e-12:
-            out = np.zeros((rows, cols), dtype=bool)
-        else:
-            out = _shadow_sweep(dsm_grid, float(dsm_transform.dx_col), sun, horizontal,
-                                float(tolerance_m), poll)
-    else:
-        raise ValueError(f"method must be 'sweep' or 'march', got {method!r}")
-    return dilate_disc(out, float(margin_m) / float(min(dsm_transform.pixel_size_m)))
-
-
-def dilate_disc(mask: np.ndarray, radius_cells: float) -> np.ndarray:
-    """``mask`` dilated by a disc of ``radius_cells`` (no change below one cell)."""
-    r = float(radius_cells)
-    if r < 1.0 or not mask.any():
-        return mask
-    half = int(math.floor(r))
-    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
-    return ndimage.binary_dilation(mask, structure=(xx * xx + yy * yy) <= r * r + 1e-9)
-
-
-def _shadow_sweep(dsm_grid, cell_m, sun, horizontal, tolerance_m, poll,
-                  max_block: int = 1 << 20) -> np.ndarray:
-    """The "sweep" of :func:`shadow_raster`, in pixel units (one unit = one cell)."""
-    rows, cols = dsm_grid.shape
-    # Unit direction toward the sun in (col, row) space (rows grow southward), its normal,
-    # and the rise of the ray per cell travelled.
-    a = np.array([sun[0], -sun[1]]) / horizontal
-    b = np.array([-a[1], a[0]])
-    rise = cell_m * sun[2] / horizontal
-    ds, dt, start = 0.5, 0.5, 1.5
-    corners = np.array([[0, 0], [cols, 0], [0, rows], [cols, rows]], dtype=np.float64)
-    t_min, t_hi = (corners @ b).min(), (corners @ b).max()
-    # lines through the cell centre (0.5, 0.5): an axis-aligned sun reads cell centres exactly
-    t_centre = 0.5 * (b[0] + b[1])
-    t_lo = t_centre + dt * math.floor((t_min - t_centre) / dt)
-    n_lines = int(math.ceil((t_hi - t_lo) / dt)) + 1
-    t_line = t_lo + dt * np.arange(n_lines)
-    # s-interval of each line inside the raster rectangle [0, cols] x [0, rows] (slabs)
-    s_lo = np.full(n_lines, -np.inf)
-    s_hi = np.full(n_lines, np.inf)
-    for axis, size in ((0, cols), (1, rows)):
-        p0 = t_line * b[axis]
-        if abs(a[axis]) < 1e-12:
-            inside = (p0 >= 0) & (p0 <= size)
-            s_lo[~inside], s_hi[~inside] = np.inf, -np.inf
-            continue
-        e1, e2 = (0.0 - p0) / a[axis], (size - p0) / a[axis]
-        s_lo = np.maximum(s_lo, np.minimum(e1, e2))
-        s_hi = np.minimum(s_hi, np.maximum(e1, e2))
-    empty = ~(s_lo <= s_hi)
-    k_lo = np.ceil(np.where(empty, 0.0, s_lo) / ds).astype(np.int64)
-    k_hi = np.floor(np.where(empty, 0.0, s_hi) / ds).astype(np.int64)
-    k_hi[empty] = k_lo[empty] - 1
-    length = np.maximum(k_hi - k_lo + 1, 0)
-    offset = np.concatenate([[0], np.cumsum(length)])
-    suffix = np.full(int(offset[-1]), -np.inf, dtype=np.float32)
-    j = 0
-    while j < n_lines:
-        # a block of lines as one padded rectangle
-        j1 = j + 1
-        k0, k1 = k_lo[j], k_hi[j]
-        while j1 < n_lines:
-            if not length[j1]:
-                j1 += 1
-                continue
-            nk0, nk1 = (k_lo[j1], k_hi[j1]) if k1 < k0 else (min(k0, k_lo[j1]),
-                                                             max(k1, k_hi[j1]))
-            if (j1 + 1 - j) * (nk1 - nk0 + 1) > max_block:
-                break
-            k0, k1 = nk0, nk1
-            j1 += 1
-        if k1 >= k0:
-            s = ds * np.arange(k0, k1 + 1, dtype=np.float64)
-            pc = s[None, :] * a[0] + t_line[j:j1, None] * b[0]
-            pr = s[None, :] * a[1] + t_line[j:j1, None] * b[1]
-            h = dsm.bilinear_at_pixel(dsm_grid, pc, pr).astype(np.float64)
-            g = np.where(np.isfinite(h), h - s[None, :] * rise, -np.inf)
-            m = np.maximum.accumulate(g[:, ::-1], axis=1)[:, ::-1]
-            for i in range(j, j1):
-                if length[i]:
-                    suffix[offset[i]:offset[i + 1]] = m[i - j, k_lo[i] - k0:k_hi[i] - k0 + 1]
-        if poll is not None:
-            poll(0.5 * j1 / n_lines)
-        j = j1
-    out = np.zeros((rows, cols), dtype=bool)
-    block = max(1, max_block // max(cols, 1))
-    cc = np.arange(cols) + 0.5
-    for r0 in range(0, rows, block):
-        r1 = min(rows, r0 + block)
-        rr = (np.arange(r0, r1) + 0.5)[:, None]
-        sp = cc[None, :] * a[0] + rr * a[1]
-        line = np.rint((cc[None, :] * b[0] + rr * b[1] - t_lo) / dt).astype(np.int64)
-        line = np.clip(line, 0, n_lines - 1)
-        k = np.ceil((sp + start) / ds - 1e-9).astype(np.int64)
-        inside = (k >= k_lo[line]) & (k <= k_hi[line])
-        idx = np.where(inside, offset[line] + k - k_lo[line], 0)
-        best = np.where(inside, suffix[idx], -np.inf)
-        z = dsm_grid[r0:r1].astype(np.float64)
-        with np.errstate(invalid="ignore"):
-            out[r0:r1] = best > z - sp * rise + tolerance_m
-        if poll is not None:
-            poll(0.5 + 0.5 * r1 / rows)
-    return out
-
-
-def _cell_of(dsm_transform, shape, x, y):
-    col, row = dsm_transform.map_to_pixel(x, y)
-    r = np.clip(np.floor(row).astype(np.int64), 0, shape[0] - 1)
-    c = np.clip(np.floor(col).astype(np.int64), 0, shape[1] - 1)
-    return r, c
-
-
-def height_step_raster(dsm_grid, step_m: float) -> np.ndarray:
-    """True where the 3 x 3 DSM cells around a cell span more than ``step_m`` in height.
-
-    A swath pixel next to a wall can take the other surface's height from the DSM (a "max"
-    cell holding one roof point), and its normal from the roof; the pixels of such a cell and
-    of its eight neighbours are not trusted (``height_step``).
-    """
-    grid = np.where(np.isfinite(dsm_grid), dsm_grid, np.nan).astype(np.float64)
-    hi = ndimage.maximum_filter(np.where(np.isnan(grid), -np.inf, grid), size=3, mode="nearest")
-    lo = ndimage.minimum_filter(np.where(np.isnan(grid), np.inf, grid), size=3, mode="nearest")
-    with np.errstate(invalid="ignore"):
-        return (hi - lo) > float(step_m)
-
-
 # --------------------------------------------------------------------------------------------
 # On-the-fly reductions (memory does not grow with the swath length)
-
-
-class AngleHistogram:
-    """Angle errors reduced to a histogram of ``bin_deg`` bins over 0-180 deg.
-
-    :meth:`summary` gives :func:`.validation.summary_deg`'s keys; the median and the 95th
-    percentile (numpy's linear rule on the ranks) are exact to within one bin (1e-3 deg), and
-    ``count`` exactly. 180,001 int64 bins (1.4 MB) replace 4 bytes per sample.
-    """
-
-    def __init__(self, bin_deg: float = 1e-3):
-        self.bin_deg = float(bin_deg)
-        self.counts = np.zeros(int(round(180.0 / self.bin_deg)) + 1, dtype=np.int64)
-
-    def add(self, errors_deg) -> None:
-        e = np.asarray(errors_deg, dtype=np.float64).ravel()
-        e = e[np.isfinite(e)]
-        if e.size:
-            k = np.clip((e / self.bin_deg).astype(np.int64), 0, self.counts.size - 1)
-            self.counts += np.bincount(k, minlength=self.counts.size)
-
-    def merge(self, other: "AngleHistogram") -> None:
-        self.counts += other.counts
-
-    def quantile(self, q: float) -> float:
-        n = int(self.counts.sum())
-        if n == 0:
-            return float("nan")
-        rank = q * (n - 1)
-        cum = np.cumsum(self.counts)
-
-        def value(r):  # the r-th smallest value (0-based), placed evenly inside its bin
-            b = int(np.searchsorted(cum, r, side="right"))
-            before = cum[b - 1] if b else 0
-            return (b + (r - before + 0.5) / self.counts[b]) * self.bin_deg
-
-        lo = math.floor(rank)
-        hi = min(lo + 1, n - 1)
-        return float(value(lo) + (rank - lo) * (value(hi) - value(lo)))
-
-    def summary(self) -> dict:
-        n = int(self.counts.sum())
-        return {"median_deg": self.quantile(0.5), "p95_deg": self.quantile(0.95), "count": n}
-
-
-class ForecastReducer:
-    """Keeps the few samples that decide Table 4, so the forecast needs no per-sample lists.
-
-    :func:`.forecast.forecast_occupation` reports which cells (BRDF cells and normal cells)
-    the samples occupy under each planned sun. A sample matters only if it is the first to
-    occupy some (flight, cell): this reducer bins every chunk exactly as the forecast does and
-    keeps those samples, at most ``2 x flights x cells`` per material (8,192 for the default
-    grid), so running the forecast on the kept samples gives the same occupation tables as on
-    all of them. The float32 normals and views are what the forecast receives in either case.
-    """
-
-    def __init__(self, grid: binning.BinGrid, plan, max_incidence_deg=forecast.MAX_INCIDENCE_DEG):
-        self.grid = grid
-        suns = [np.asarray(p.sun_vector if hasattr(p, "sun_vector") else p, dtype=np.float64)
-                .reshape(3) for p in plan]
-        self.suns = [s / np.linalg.norm(s) for s in suns]
-        self.min_cos_i = np.cos(np.radians(max_incidence_deg))
-        self.occupied = np.zeros((len(self.suns), grid.n_cells), dtype=bool)
-        self.normal_occupied = np.zeros_like(self.occupied)
-        self.kept_normals: list = []
-        self.kept_views: list = []
-
-    def add(self, normals32: np.ndarray, views32: np.ndarray) -> None:
-        n = np.asarray(normals32, dtype=np.float64)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            nc = n / np.linalg.norm(n, axis=1, keepdims=True)
-        wc = np.asarray(views32, dtype=np.float64)
-        facing = (np.einsum("ij,ij->i", nc, wc) > 0) & np.isfinite(nc).all(axis=1)
-        theta_n, phi_n = statistics.normal_angles(nc)
-        keep = np.zeros(n.shape[0], dtype=bool)
-        for f, s in enumerate(self.suns):
-            idx = np.nonzero(facing & (nc @ s >= self.min_cos_i))[0]
-            if idx.size == 0:
-                continue
-            theta_i, theta_o, phi_o = frames.local_angles(s, wc[idx], nc[idx])
-            for occ, cells in ((self.occupied[f], self.grid.cell_index(theta_i, theta_o, phi_o)),
-                               (self.normal_occupied[f],
-                                self.grid.cell_index(theta_i, theta_n[idx], phi_n[idx]))):
-                inside = cells >= 0
-                c, who = cells[inside], idx[inside]
-                new = ~occ[c]
-                first_cells, first = np.unique(c[new], return_index=True)
-                keep[who[new][first]] = True
-                occ[first_cells] = True
-        if keep.any():
-            self.kept_normals.append(np.asarray(normals32)[keep])
-            self.kept_views.append(np.asarray(views32)[keep])
-
-    def samples(self) -> tuple[np.ndarray, np.ndarray]:
-        if not self.kept_normals:
-            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
-        return np.concatenate(self.kept_normals), np.concatenate(self.kept_views)
-
-
-def trimmed_stats_bounded(store: binning.SampleStore, grid: binning.BinGrid, work_dir,
-                          trim_fraction: float = 0.1, max_group: int = 1_000_000, ddof: int = 1):
-    """:func:`.binning.trimmed_stats` with memory bounded by ``max_group`` samples.
-
-    The same rule and the same result (tested equal): the store's chunks are read three
-    times; the band average of every sample and the keep mask go to ``work_dir`` on disk, and
-    the cells are trimmed in groups of consecutive cells holding at most ``max_group``
-    samples (a cell with more is a group of its own), each group with
-    :func:`.binning.trim_keep_mask` on its samples in store order. Memory: one chunk, plus
-    ~50 bytes x the largest group, instead of ~50 bytes x every sample of the material.
-
-    Returns
-    -------
-    count_kept (I, T, P) int64, mean and std (I, T, P, B) float64 (NaN where undefined)
-    """
-    work = Path(work_dir)
-    work.mkdir(parents=True, exist_ok=True)
-    counts = np.zeros(grid.n_cells, dtype=np.int64)
-    parts = []
-    for k, (cells, values) in enumerate(store.iter_chunks()):
-        band_mean = np.empty(cells.shape[0], dtype=np.float32)
-        for r0 in range(0, cells.shape[0], 8192):
-            band_mean[r0:r0 + 8192] = np.mean(values[r0:r0 + 8192], axis=1, dtype=np.float64)
-        path = work / f"band_mean_{k:06d}.npy"
-        np.save(path, band_mean)
-        counts += np.bincount(cells, minlength=grid.n_cells)
-        parts.append(path)
-    acc = binning.BrdfAccumulator(grid, store.n_bands)
-    total = int(counts.sum())
-    if total == 0:
-        return acc.count.copy(), acc.mean(), acc.std(ddof)
-    keep = np.lib.format.open_memmap(work / "keep.npy", mode="w+", dtype=bool, shape=(total,))
-    # groups of consecutive cells of at most max_group samples
-    bounds, c0, running = [], 0, 0
-    for c in range(grid.n_cells):
-        if running and running + counts[c] > max_group:
-            bounds.append((c0, c))
-            c0, running = c, 0
-        running += int(counts[c])
-    bounds.append((c0, grid.n_cells))
-    for lo, hi in bounds:
-        if not counts[lo:hi].any():
-            continue
-        sel_cells, sel_mean, sel_index = [], [], []
-        start = 0
-        for (cells, _), path in zip(store.iter_chunks(), parts):
-            mask = (cells >= lo) & (cells < hi)
-            where = np.nonzero(mask)[0]
-            sel_cells.append(np.asarray(cells[where], dtype=np.int64))
-            sel_mean.append(np.load(path, mmap_mode="r")[where])
-            sel_index.append(where + start)
-            start += cells.shape[0]
-        g_cells = np.concatenate(sel_cells)
-        kept = binning.trim_keep_mask(g_cells, np.concatenate(sel_mean), trim_fraction)
-        keep[np.concatenate(sel_index)[kept]] = True
-        del g_cells, kept, sel_cells, sel_mean, sel_index
-    start = 0
-    for cells, values in store.iter_chunks():
-        stop = start + cells.shape[0]
-        acc.add(np.where(keep[start:stop], cells, -1), values)
-        start = stop
-    del keep
-    return acc.count.copy(), acc.mean(), acc.std(ddof)
 
 
 # --------------------------------------------------------------------------------------------
@@ -646,7 +155,7 @@ class _MaterialState:
     acc: binning.BrdfAccumulator
     store: binning.SampleStore
     normal_counts: np.ndarray
-    forecast: ForecastReducer | None = None
+    forecast: forecast.ForecastReducer | None = None
     segmented: int = 0
     refined: int = 0
     discarded: dict = field(default_factory=lambda: {r: 0 for r in DISCARD_REASONS})
@@ -656,8 +165,8 @@ class _MaterialState:
     # the untrue samples' share of it, for the with/without comparison of the validation.
     naive_acc: binning.BrdfAccumulator | None = None
     naive_untrue_acc: binning.BrdfAccumulator | None = None
-    normal_err_planar: AngleHistogram | None = None
-    normal_err_all: AngleHistogram | None = None
+    normal_err_planar: validation.AngleHistogram | None = None
+    normal_err_all: validation.AngleHistogram | None = None
     # Per cell: mean theta_i, theta_o, cos phi_o, sin phi_o of the used samples (brdf.npz's
     # mean-angle keys: fitting evaluates models there, not at the cell centre).
     angle_acc: binning.BrdfAccumulator | None = None
@@ -671,159 +180,8 @@ class _MaterialState:
 # References
 
 
-@dataclass(frozen=True)
-class _SourceSpectrum:
-    wavelengths_nm: np.ndarray
-    values: np.ndarray
-    fwhm_nm: np.ndarray | None
-    # True: the values are on the survey's bands (a swath-pixel reference read on the bands
-    # used, :func:`survey_bands`), taken as they are, never resampled
-    on_survey_bands: bool = False
-
-
-def _reference_sources(survey: Survey, cubes: dict, bands: "SurveyBands | None" = None,
-                       radiometries=None) -> list[_SourceSpectrum]:
-    """Each material's reference spectrum on its own wavelengths (before resampling).
-
-    A swath-pixel reference is the mean of its pixels on the survey's bands (``bands``, bad
-    bands out: :func:`survey_bands`; None: its swath's own good bands), as apparent
-    reflectance for a radiance swath (``radiometries``: swath name ->
-    :class:`.radiance.SwathRadiometry` on those bands).
-    """
-    out = []
-    libraries: dict = {}
-    for m in survey.materials:
-        ref = m.reference
-        where = f"{survey.path}: material '{m.name}'"
-        if ref.kind == "library":
-            lib = libraries.get(ref.library)
-            if lib is None:
-                lib = libraries[ref.library] = read_envi_library(ref.library)
-            spec = lib.get(ref.spectrum)
-            out.append(_SourceSpectrum(np.asarray(spec.wavelengths_nm, float),
-                                       np.asarray(spec.reflectance, float),
-                                       None if lib.fwhm_nm is None else np.asarray(lib.fwhm_nm)))
-        elif ref.kind == "csv":
-            spec = read_csv_spectrum(ref.csv)
-            out.append(_SourceSpectrum(np.asarray(spec.wavelengths_nm, float),
-                                       np.asarray(spec.reflectance, float), None))
-        else:
-            cube = cubes[ref.swath]
-            if cube.wavelengths_nm is None:
-                raise InputError(cube.path, "has no 'wavelength' list; a swath reference needs one")
-            if bands is None:
-                bands = survey_bands(survey, {ref.swath: cube})
-            idx = bands.for_swath(ref.swath)
-            rad = (radiometries or {}).get(ref.swath)
-            values = sam.reference_from_pixels(
-                cube, ref.row, ref.col, ref.radius_px, bands=idx, source=f"{where}: reference",
-                transform=None if rad is None else rad.reflectance)
-            fwhm = None if cube.fwhm_nm is None else np.asarray(cube.fwhm_nm, float)[idx]
-            out.append(_SourceSpectrum(np.asarray(cube.wavelengths_nm, float)[idx],
-                                       np.asarray(values, float), fwhm, on_survey_bands=True))
-    return out
-
-
-def _references_on_bands(survey: Survey, sources, wl_nm, fwhm_nm) -> np.ndarray:
-    """The references on the survey's bands (wavelengths ``wl_nm``): a swath-pixel reference
-    is on them already (every swath uses the same bands, :func:`survey_bands`) and is taken
-    as it is; any other source is resampled from its own samples with the bands' response."""
-    refs = np.empty((len(sources), wl_nm.size), dtype=np.float64)
-    for i, (m, s) in enumerate(zip(survey.materials, sources)):
-        if s.on_survey_bands and s.values.shape == (wl_nm.size,):
-            refs[i] = s.values
-            continue
-        same = s.wavelengths_nm.shape == wl_nm.shape and np.allclose(s.wavelengths_nm, wl_nm)
-        if same:
-            refs[i] = s.values
-            continue
-        refs[i] = bands_mod.resample_spectrum(
-            s.wavelengths_nm, s.values, wl_nm, fwhm_nm,
-            source=f"{survey.path}: material '{m.name}': reference")
-    return refs
-
-
 # --------------------------------------------------------------------------------------------
 # Ground truth of a synthetic survey
-
-
-@dataclass
-class _Truth:
-    models: dict  # label -> BrdfModel
-    swaths: dict  # swath name -> dict of paths
-
-    @classmethod
-    def load(cls, path: Path) -> "_Truth":
-        try:
-            doc = json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(path, f"cannot read the ground truth: {exc}") from None
-        base = Path(path).parent
-        models = {int(m["label"]): model_from_dict(m["model"], source=str(path))
-                  for m in doc.get("materials", [])}
-        swaths = {s["name"]: {k: base / v for k, v in s.items()
-                              if k in ("labels", "normals", "geometry")}
-                  for s in doc.get("swaths", [])}
-        return cls(models=models, swaths=swaths)
-
-    def open_swath(self, swath_name: str, shape) -> "_TruthSwath | None":
-        entry = self.swaths.get(swath_name)
-        if entry is None:
-            return None
-        cubes = {k: open_cube(entry[k]) for k in ("labels", "normals", "geometry")}
-        for k, c in cubes.items():
-            if (c.lines, c.samples) != tuple(shape):
-                raise InputError(c.path, f"truth raster is {c.lines} x {c.samples}, the swath "
-                                         f"{shape[0]} x {shape[1]}")
-        return _TruthSwath(cubes["labels"], cubes["normals"], cubes["geometry"])
-
-
-@dataclass
-class _TruthSwath:
-    """The truth rasters of one swath, read chunk by chunk like the swath."""
-
-    labels: object
-    normals: object
-    geometry: object
-
-    def rows(self, row0: int, row1: int, half: int):
-        """Labels (int64), true normals, geometry and the planar mask of rows row0:row1."""
-        lines = self.labels.lines
-        labels = np.nan_to_num(self.labels.read_rows(row0, row1)[..., 0]).astype(np.int64)
-        geom = self.geometry.read_rows(row0, row1)
-        h0, h1 = max(0, row0 - half), min(lines, row1 + half)
-        n_win = self.normals.read_rows(h0, h1)
-        # Edge rows are replicated only at the ends of the raster, so the mask of a row does
-        # not depend on the chunking.
-        n_win = np.pad(n_win, ((half - (row0 - h0), half - (h1 - row1)), (0, 0), (0, 0)),
-                       mode="edge")
-        planar = _planar_mask(n_win, half)[half:half + (row1 - row0)]
-        return labels, n_win[half:half + (row1 - row0)], geom, planar
-
-
-def _planar_mask(n_true: np.ndarray, half: int, tol_deg: float = 0.5) -> np.ndarray:
-    """Pixels whose true normal is the same (within tol) over a (2 half + 1)^2 window."""
-    cos_tol = math.cos(math.radians(tol_deg))
-    rows, cols, _ = n_true.shape
-    ok = np.isfinite(n_true).all(axis=2)
-    pad = np.pad(n_true, ((half, half), (half, half), (0, 0)), mode="edge")
-    for dr in range(-half, half + 1):
-        for dc in range(-half, half + 1):
-            if dr == 0 and dc == 0:
-                continue
-            shifted = pad[half + dr:half + dr + rows, half + dc:half + dc + cols]
-            ok &= np.einsum("ijk,ijk->ij", shifted, n_true) >= cos_tol
-    return ok
-
-
-def _local_vectors(theta_i_deg, theta_o_deg, phi_o_deg):
-    ti, to, po = (np.radians(np.asarray(a, dtype=np.float64))
-                  for a in (theta_i_deg, theta_o_deg, phi_o_deg))
-    w_i = np.stack([np.sin(ti), np.zeros_like(ti), np.cos(ti)], axis=1)
-    w_o = np.stack([np.sin(to) * np.cos(po), np.sin(to) * np.sin(po), np.cos(to)], axis=1)
-    n = np.zeros_like(w_i)
-    n[:, 2] = 1.0
-    return w_i, w_o, n
 
 
 # --------------------------------------------------------------------------------------------
@@ -831,13 +189,8 @@ def _local_vectors(theta_i_deg, theta_o_deg, phi_o_deg):
 
 
 def _sun_angles(flight, survey_path) -> tuple[float, float]:
-    sun = flight.sun
-    if sun.has_angles:
-        el, az = float(sun.elevation_deg), float(sun.azimuth_deg)
-    else:
-        el, az = solar.solar_position(sun.time_utc, sun.latitude_deg, sun.longitude_deg,
-                                      elevation_m=sun.site_elevation_m)
-        el, az = float(el), float(az)
+    """The flight's sun (:meth:`.io.survey.Sun.angles_deg`), refused below the horizon."""
+    el, az = flight.sun.angles_deg()
     solar.check_sun_above_horizon(el, source=f"{survey_path}: flight '{flight.name}': sun")
     return el, az
 
@@ -852,104 +205,9 @@ def _check_cube(swath, cube) -> None:
         raise InputError(cube.path, "has no 'wavelength' list; the pipeline needs band wavelengths")
 
 
-def swath_bands(survey: Survey, swath, cube) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Stage 1 for one swath alone: the band indices it contributes (band range, bad bands,
-    mostly-NaN bands: :func:`survey_bands`), their wavelengths and FWHM (nm)."""
-    b = survey_bands(survey, {swath.name: cube})
-    return b.band_idx, b.wavelengths_nm, b.fwhm_nm
-
-
-@dataclass(frozen=True, eq=False)
-class SurveyBands:
-    """The bands a survey works on (:func:`survey_bands`).
-
-    ``band_idx`` are the first swath's band indices, ``per_swath`` each swath's indices of
-    the same wavelengths (within 0.5 nm), ``wavelengths_nm`` / ``fwhm_nm`` the first swath's.
-    ``dropped`` (summary.json ``bands.dropped``): wavelengths (nm) inside the band range left
-    out, ``bad_bands_nm`` (a header's ``bbl`` or ``[brdf] bad_bands``) and ``mostly_nan_nm``
-    (swath name -> bands NaN in most of its pixels).
-    """
-
-    band_idx: np.ndarray
-    wavelengths_nm: np.ndarray
-    fwhm_nm: np.ndarray | None
-    dropped: dict
-    per_swath: dict = field(default_factory=dict)
-
-    def for_swath(self, name: str) -> np.ndarray:
-        return self.per_swath.get(name, self.band_idx)
-
-
-def survey_bands(survey: Survey, cubes: dict) -> SurveyBands:
-    """Stage 1: the bands every swath of ``cubes`` (name -> cube, the first one the reference)
-    contributes.
-
-    Every swath uses the same wavelengths: the first swath's bands inside ``[brdf]
-    band_range_nm`` that no swath's header marks bad (``bbl`` = 0, the band of each swath
-    nearest in wavelength), that ``[brdf] bad_bands`` (0-based indices of each swath's
-    bands) does not list, and that are not NaN in most pixels of any swath
-    (:func:`.bands.mostly_nan_bands`). So no result (SAM, references, BRDF tables, fits)
-    holds a band a header marks bad, and the swaths' BRDF samples share their bands.
-
-    Raises
-    ------
-    InputError
-        A swath without a band within 0.5 nm of one of those wavelengths (the swaths must
-        come from one sensor), a band range selecting nothing, nothing left.
-    """
-    names = list(cubes)
-    first = cubes[names[0]]
-    where = f"{survey.path}: swath '{names[0]}'"
-    for cube in cubes.values():
-        if cube.wavelengths_nm is None:
-            raise InputError(cube.path, "has no 'wavelength' list; the pipeline needs band "
-                                        "wavelengths")
-    bad_first = _bad_bands(first, survey.brdf.bad_bands)
-    ref = bands_mod.band_subset(first.wavelengths_nm, survey.brdf.band_range_nm, bad_first,
-                                source=f"{where}: brdf.band_range_nm")
-    in_range = bands_mod.band_subset(first.wavelengths_nm, survey.brdf.band_range_nm, None,
-                                     source=f"{where}: brdf.band_range_nm")
-    wl_all = np.asarray(first.wavelengths_nm, float)
-    wl_ref = wl_all[ref]
-    bad_nm = set(wl_all[in_range[bad_first[in_range]]].tolist())
-    keep = np.ones(ref.size, dtype=bool)
-    per = {names[0]: ref}
-    for name in names[1:]:
-        cube = cubes[name]
-        wl_c = np.asarray(cube.wavelengths_nm, float)
-        order = np.argsort(wl_c, kind="stable")
-        pos = np.clip(np.searchsorted(wl_c[order], wl_ref), 1, max(wl_c.size - 1, 1))
-        lo, hi = order[pos - 1], order[np.minimum(pos, wl_c.size - 1)]
-        j = np.where(np.abs(wl_c[lo] - wl_ref) <= np.abs(wl_c[hi] - wl_ref), lo, hi)
-        off = np.abs(wl_c[j] - wl_ref)
-        if np.any(off > 0.5):
-            k = int(np.argmax(off))
-            raise InputError(cube.path, f"has no band within 0.5 nm of {wl_ref[k]:g} nm (swath "
-                             f"'{names[0]}'); all swaths of a survey must share the sensor's "
-                             "bands")
-        bad_c = _bad_bands(cube, survey.brdf.bad_bands)[j]
-        bad_nm.update(wl_ref[bad_c].tolist())
-        keep &= ~bad_c
-        per[name] = j
-    mostly_nan = {}
-    for name in names:
-        nan = bands_mod.mostly_nan_bands(cubes[name], per[name]) & keep
-        if nan.any():
-            mostly_nan[name] = [float(w) for w in wl_ref[nan]]
-        keep &= ~nan
-    if not keep.any():
-        raise InputError(first.path, "no band is left after the bad bands of every swath and "
-                         "the bands NaN (the 'data ignore value') in most pixels")
-    band_idx = ref[keep]
-    fwhm = None if first.fwhm_nm is None else np.asarray(first.fwhm_nm, float)[band_idx]
-    dropped = {"bad_bands_nm": sorted(float(w) for w in bad_nm), "mostly_nan_nm": mostly_nan}
-    return SurveyBands(band_idx, wl_all[band_idx], fwhm, dropped,
-                       per_swath={n: np.asarray(idx)[keep] for n, idx in per.items()})
-
-
 def swath_radiometries(survey: Survey, cubes: dict, bands, suns=None) -> dict:
     """Swath name -> :class:`.radiance.SwathRadiometry` on its bands, for the swaths in
-    ``cubes``. ``bands``: a :class:`SurveyBands` or one index array for every swath;
+    ``cubes``. ``bands``: a :class:`bands_mod.SurveyBands` or one index array for every swath;
     ``suns``: (elevation, azimuth) per flight, computed when None."""
     out, cache = {}, {}
     for k, flight in enumerate(survey.flights):
@@ -959,14 +217,14 @@ def swath_radiometries(survey: Survey, cubes: dict, bands, suns=None) -> dict:
         el, az = suns[k] if suns is not None else _sun_angles(flight, survey.path)
         cos_sun = float(solar.sun_vector(el, az)[2])
         for s in todo:
-            idx = bands.for_swath(s.name) if isinstance(bands, SurveyBands) else bands
+            idx = bands.for_swath(s.name) if isinstance(bands, bands_mod.SurveyBands) else bands
             out[s.name] = radiance.swath_radiometry(s, cubes[s.name], idx, cos_sun,
                                                     cache=cache)
     return out
 
 
 def segment_swath(survey: Survey, swath, cube, sources=None, *, rows_per_chunk: int = 64,
-                  progress=None, bands: SurveyBands | None = None,
+                  progress=None, bands: bands_mod.SurveyBands | None = None,
                   radiometry: radiance.SwathRadiometry | None = None):
     """Stage 2 for one swath: SAM labels against the survey's materials.
 
@@ -976,16 +234,16 @@ def segment_swath(survey: Survey, swath, cube, sources=None, *, rows_per_chunk: 
     computed from the survey when None.
     """
     if bands is None:
-        bands = survey_bands(survey, {swath.name: cube})
+        bands = bands_mod.survey_bands(survey, {swath.name: cube})
     band_idx, wl, fwhm = bands.for_swath(swath.name), bands.wavelengths_nm, bands.fwhm_nm
     if radiometry is None:
         radiometry = swath_radiometries(survey, {swath.name: cube}, band_idx)[swath.name]
     if sources is None:
         all_cubes = {s.name: open_cube(s.path) for s in survey.swaths}
-        all_bands = survey_bands(survey, all_cubes)
-        sources = _reference_sources(survey, all_cubes, all_bands,
+        all_bands = bands_mod.survey_bands(survey, all_cubes)
+        sources = references.reference_sources(survey, all_cubes, all_bands,
                                      swath_radiometries(survey, all_cubes, all_bands))
-    refs = _references_on_bands(survey, sources, wl, fwhm)
+    refs = references.references_on_bands(survey, sources, wl, fwhm)
     seg = sam.classify(cube, refs, [m.threshold_rad for m in survey.materials], bands=band_idx,
                        rows_per_chunk=rows_per_chunk, source=f"{survey.path}: swath '{swath.name}'",
                        material_names=[m.name for m in survey.materials], progress=progress,
@@ -1007,9 +265,9 @@ def segment_survey(survey: Survey | str | Path, *, progress: ProgressFn | None =
     cubes = {s.name: open_cube(s.path) for s in survey.swaths}
     for s in survey.swaths:
         _check_cube(s, cubes[s.name])
-    bands = survey_bands(survey, cubes)
+    bands = bands_mod.survey_bands(survey, cubes)
     rads = swath_radiometries(survey, cubes, bands)
-    sources = _reference_sources(survey, cubes, bands, rads)
+    sources = references.reference_sources(survey, cubes, bands, rads)
     total = sum(c.lines for c in cubes.values())
     done = 0
     out = {}
@@ -1112,13 +370,14 @@ class _SwathJob:
     radiometry: radiance.SwathRadiometry | None = None
 
 
-def _preflight(survey: Survey, cubes: dict, cloud_bounds_world) -> tuple[list, list, SurveyBands]:
+def _preflight(survey: Survey, cubes: dict,
+               cloud_bounds_world) -> tuple[list, list, bands_mod.SurveyBands]:
     """Every check that needs the data opened, before any heavy work (docs/PIPELINE.md)."""
     suns = [_sun_angles(f, survey.path) for f in survey.flights]
     jobs = []
     for swath in survey.swaths:
         _check_cube(swath, cubes[swath.name])
-    bands = survey_bands(survey, cubes)
+    bands = bands_mod.survey_bands(survey, cubes)
     wl, fwhm = bands.wavelengths_nm, bands.fwhm_nm
     rads = swath_radiometries(survey, cubes, bands, suns)
     for flight in survey.flights:
@@ -1130,7 +389,7 @@ def _preflight(survey: Survey, cubes: dict, cloud_bounds_world) -> tuple[list, l
                                         cloud_bounds_world, min_fraction=0.05)
             job = _SwathJob(swath, flight, cube, bands.for_swath(swath.name), wl, fwhm,
                             radiometry=rads[swath.name])
-            if hasattr(swath.sensor, "path"):
+            if isinstance(swath.sensor, SensorTrajectory):
                 job.trajectory = sensor.read_trajectory_csv(swath.sensor.path, n_rows=cube.lines)
             jobs.append(job)
     return suns, jobs, bands
@@ -1150,9 +409,9 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                                                    cloud_lo[1] + origin[1],
                                                    cloud_hi[0] + origin[0],
                                                    cloud_hi[1] + origin[1]))
-    sources = _reference_sources(survey, cubes, bands,
+    sources = references.reference_sources(survey, cubes, bands,
                                  {j.swath.name: j.radiometry for j in jobs})
-    truth = _Truth.load(survey.truth.path) if survey.truth is not None else None
+    truth = truth_mod.Truth.load(survey.truth.path) if survey.truth is not None else None
     grid = binning.BinGrid(tuple(brdf.theta_i_edges_deg), brdf.theta_o_bins, brdf.phi_o_bins)
     wavelengths_used = jobs[0].wavelengths_nm
 
@@ -1168,10 +427,13 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     dsm_grid, dsm_transform = dsm.rasterize_dsm(
         cloud.xyz, cell, max_fill_distance_m=support.max_gap_m if checks else None)
     shadow_dsm = gaps.shadow_surface(dsm_grid) if checks else dsm_grid
-    rules = geometry_rules(index, cloud.count, area, brdf.knn, opt)
+    rules = geometry.geometry_rules(
+        index, cloud.count, area, brdf.knn, refine_accept_variation=opt.refine_accept_variation,
+        refine_shift_m=opt.refine_shift_m, rough_variation=opt.rough_variation,
+        refine_ratio=opt.refine_ratio)
     if not checks:
         rules = dataclasses.replace(rules, max_asymmetry=2.0)  # above any asymmetry (<= 1)
-    step_grid = None if opt.height_step_m is None else height_step_raster(dsm_grid,
+    step_grid = None if opt.height_step_m is None else dsm.height_step_raster(dsm_grid,
                                                                          opt.height_step_m)
     say(f"point cloud: {cloud.count} points, DSM {dsm_grid.shape[0]} x {dsm_grid.shape[1]} "
         f"cells of {cell:g} m, kNN radius {rules.knn_radius_m:.3f} m, surface variation floor "
@@ -1207,13 +469,13 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             flights_out.append({"name": flight.name, "sun_elevation_deg": el,
                                 "sun_azimuth_deg": az, "sun_vector_enu": [float(v) for v in w_i]})
             base0 = rows_done / n_total_rows
-            raw = shadow_raster(
+            raw = shadows.shadow_raster(
                 shadow_dsm, dsm_transform, w_i, 0.0,
                 poll=lambda f: report(0.05 + 0.8 * base0, f"{flight.name}: casting shadows "
                                                           f"({100 * f:.0f} %)"))
             margin_cells = opt.shadow_margin_m / cell
-            shadow_cache[flight.name] = (dilate_disc(raw, margin_cells),
-                                         ~dilate_disc(~raw, margin_cells + 1.0)
+            shadow_cache[flight.name] = (shadows.dilate_disc(raw, margin_cells),
+                                         ~shadows.dilate_disc(~raw, margin_cells + 1.0)
                                          if sky_mode != "none" else None)
         shadow_grid, shadow_core = shadow_cache[flight.name]
         where = f"{survey.path}: swath '{swath.name}'"
@@ -1318,7 +580,7 @@ def _swath_sky(survey: Survey, job: "_SwathJob", labels, sources, geometry, opt,
     else none (said in summary.json). ``sky = "estimate"`` and too few pixels: an InputError.
     """
     n_mat = len(survey.materials)
-    refs = _references_on_bands(survey, sources, job.wavelengths_nm, job.fwhm_nm)
+    refs = references.references_on_bands(survey, sources, job.wavelengths_nm, job.fwhm_nm)
     sun_zenith_deg = math.degrees(math.acos(float(np.clip(geometry.w_i[2], -1.0, 1.0))))
     options = sky_mod.SkyOptions(min_shadow_pixels=survey.radiometry.min_shadow_pixels)
     acc = sky_mod.measure_swath_sky(
@@ -1341,17 +603,6 @@ def _swath_sky(survey: Survey, job: "_SwathJob", labels, sources, geometry, opt,
     return sky_mod.SkyEstimate.none(n_mat, job.band_idx.size, reason)
 
 
-def _bad_bands(cube, survey_bad) -> np.ndarray | None:
-    bad = np.zeros(cube.bands, dtype=bool)
-    if cube.bad_bands is not None:
-        bad |= np.asarray(cube.bad_bands, dtype=bool)
-    for b in survey_bad:
-        if not 0 <= int(b) < cube.bands:
-            raise InputError(cube.path, f"bad band index {b} is outside 0-{cube.bands - 1}")
-        bad[int(b)] = True
-    return bad
-
-
 def _new_states(survey, grid, n_bands, scratch, with_truth, plan,
                 with_naive: bool = False) -> list[_MaterialState]:
     out = []
@@ -1363,11 +614,11 @@ def _new_states(survey, grid, n_bands, scratch, with_truth, plan,
             store=binning.SampleStore(scratch / m.slug, n_bands, chunk_rows=8192),
             normal_counts=np.zeros(grid.shape, dtype=np.int64),
             angle_acc=binning.BrdfAccumulator(grid, 4),
-            forecast=ForecastReducer(grid, plan),
+            forecast=forecast.ForecastReducer(grid, plan),
             truth_acc=binning.BrdfAccumulator(grid, n_bands) if with_truth else None,
             naive_acc=binning.BrdfAccumulator(grid, n_bands) if with_naive else None,
-            normal_err_planar=AngleHistogram() if with_truth else None,
-            normal_err_all=AngleHistogram() if with_truth else None))
+            normal_err_planar=validation.AngleHistogram() if with_truth else None,
+            normal_err_all=validation.AngleHistogram() if with_truth else None))
     return out
 
 
@@ -1382,7 +633,7 @@ class _ChunkContext:
     dsm_transform: object
     shadow_grid: np.ndarray
     step_grid: np.ndarray | None
-    rules: GeometryRules
+    rules: geometry.GeometryRules
     options: PipelineOptions
     support: gaps.CloudSupport
     w_i: np.ndarray
@@ -1391,7 +642,7 @@ class _ChunkContext:
     sensor_spec: object
     trajectory: np.ndarray | None
     grid: binning.BinGrid
-    truth: _Truth | None
+    truth: truth_mod.Truth | None
     band_idx: np.ndarray
     where: str
     swath_name: str = ""
@@ -1424,7 +675,7 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
     mark(~np.isfinite(z), "no_point_cloud")
     if ctx.options.support_checks:
         mark(ctx.support.unsupported(xy), "no_point_cloud")
-    sr, sc = _cell_of(ctx.dsm_transform, ctx.dsm_grid.shape, xy[:, 0], xy[:, 1])
+    sr, sc = dsm.cell_of(ctx.dsm_transform, ctx.dsm_grid.shape, xy[:, 0], xy[:, 1])
     mark(ctx.shadow_grid[sr, sc], "shadow")
     if ctx.step_grid is not None:
         mark(ctx.step_grid[sr, sc], "height_step")
@@ -1436,7 +687,7 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
         n0, sv0, asym0 = normals.estimate_normals(ctx.index, pos[ok], k=ctx.rules.knn,
                                                   return_quality=True, return_support=True)
         if opt.refine_normals:
-            n[ok], sv[ok], refined[ok] = refine_normals(ctx.index, ctx.dsm_grid,
+            n[ok], sv[ok], refined[ok] = geometry.refine_normals(ctx.index, ctx.dsm_grid,
                                                         ctx.dsm_transform, pos[ok], n0, sv0,
                                                         ctx.rules)
         else:
@@ -1465,14 +716,14 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
     mark(~(cos_o > 0), "facing_away")
 
     ok = reason < 0
-    ti = np.full(n_samples, np.nan)
-    to = np.full(n_samples, np.nan)
-    po = np.full(n_samples, np.nan)
+    theta_i_deg = np.full(n_samples, np.nan)
+    theta_o_deg = np.full(n_samples, np.nan)
+    phi_o_deg = np.full(n_samples, np.nan)
     if ok.any():
-        ti[ok], to[ok], po[ok] = frames.local_angles(np.broadcast_to(ctx.w_i, (int(ok.sum()), 3)),
-                                                     w_o[ok], n[ok])
+        theta_i_deg[ok], theta_o_deg[ok], phi_o_deg[ok] = frames.local_angles(
+            np.broadcast_to(ctx.w_i, (int(ok.sum()), 3)), w_o[ok], n[ok])
     cell = np.full(n_samples, -1, dtype=np.int64)
-    cell[ok] = ctx.grid.cell_index(ti[ok], to[ok], po[ok])
+    cell[ok] = ctx.grid.cell_index(theta_i_deg[ok], theta_o_deg[ok], phi_o_deg[ok])
     mark(cell < 0, "outside_grid")
     f = np.full(reflectance.shape, np.nan, dtype=np.float32)
     f_naive = None
@@ -1494,7 +745,8 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
     if ctx.sample_hook is not None and used.any():
         ctx.sample_hook(ctx.swath_name, {
             "row": rows_abs[used], "col": cc[used], "label": labels[used],
-            "theta_i_deg": ti[used], "theta_o_deg": to[used], "phi_o_deg": po[used],
+            "theta_i_deg": theta_i_deg[used], "theta_o_deg": theta_o_deg[used],
+            "phi_o_deg": phi_o_deg[used],
             "cell": cell[used], "normal": n[used], "w_o": w_o[used], "brdf": f[used]})
 
     for st in states:
@@ -1510,51 +762,18 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
         st.refined += int(np.count_nonzero(refined[sel]))
         f_sel = f[sel]
         st.acc.add(cell[sel], f_sel)
-        phi_rad = np.radians(po[sel])
-        st.angle_acc.add(cell[sel], np.column_stack([ti[sel], to[sel], np.cos(phi_rad),
-                                                     np.sin(phi_rad)]))
+        phi_rad = np.radians(phi_o_deg[sel])
+        st.angle_acc.add(cell[sel], np.column_stack([theta_i_deg[sel], theta_o_deg[sel],
+                                                     np.cos(phi_rad), np.sin(phi_rad)]))
         st.store.append(cell[sel], f_sel)
-        st.normal_counts += statistics.normal_counts(ti[sel], n[sel], ctx.grid)
+        st.normal_counts += statistics.normal_counts(theta_i_deg[sel], n[sel], ctx.grid)
         st.forecast.add(n[sel].astype(np.float32), w_o[sel].astype(np.float32))
         if st.naive_acc is not None and f_naive is not None:
             st.naive_acc.add(cell[sel], f_naive[sel])
         if truth_rows is not None:
-            _truth_for_samples(st, ctx.truth, truth_rows, rr[sel], cc[sel], n[sel], cell[sel],
+            truth_mod.truth_for_samples(st, ctx.truth, truth_rows, rr[sel], cc[sel], n[sel], cell[sel],
                                f_sel, ctx.band_idx,
                                None if f_naive is None else f_naive[sel])
-
-
-def _truth_for_samples(st, truth, truth_rows, rows, cols, n_est, cell, f_meas,
-                       band_idx, f_naive=None) -> None:
-    """``rows`` are relative to the chunk (the rows of ``truth_rows``)."""
-    t_labels, t_normals, t_geom, planar = truth_rows
-    n_true = t_normals[rows, cols].astype(np.float64)
-    err = validation.angle_errors_deg(n_est, n_true)
-    st.normal_err_all.add(err)
-    st.normal_err_planar.add(err[planar[rows, cols]])
-    # The true BRDF of each sample: the model of its *true* material at its true local
-    # geometry (the generator's angles, computed from the analytic scene). Samples whose true
-    # material is not a listed one have no truth and are left out of both means, so the
-    # comparison is over the same samples.
-    g = t_geom[rows, cols]
-    true_label = t_labels[rows, cols]
-    for label in np.unique(true_label):
-        model = truth.models.get(int(label))
-        sel = true_label == label
-        if model is None:
-            if st.untrue_acc is None:
-                st.untrue_acc = binning.BrdfAccumulator(st.acc.grid, f_meas.shape[1])
-            st.untrue_acc.add(cell[sel], f_meas[sel])
-            if f_naive is not None:
-                if st.naive_untrue_acc is None:
-                    st.naive_untrue_acc = binning.BrdfAccumulator(st.acc.grid, f_meas.shape[1])
-                st.naive_untrue_acc.add(cell[sel], f_naive[sel])
-            continue
-        w_i, w_o, z = _local_vectors(g[sel, 2], g[sel, 3], g[sel, 4])
-        f_true = model.evaluate(w_i, w_o, z)
-        if f_true.shape[1] != band_idx.size:
-            f_true = f_true[:, band_idx]
-        st.truth_acc.add(cell[sel], f_true.astype(np.float64))
 
 
 def _paired_mean(st: _MaterialState, naive: bool = False) -> np.ndarray:
@@ -1582,7 +801,7 @@ def _finish_material(st: _MaterialState, survey, grid, wl, writer, opt, plan, tr
     count = st.acc.count
     mean = st.acc.mean().astype(np.float32)
     std = st.acc.std().astype(np.float32)
-    t_count, t_mean, t_std = trimmed_stats_bounded(st.store, grid, st.store.directory.parent
+    t_count, t_mean, t_std = binning.trimmed_stats_bounded(st.store, grid, st.store.directory.parent
                                                    / f"{st.slug}.trim",
                                                    trim_fraction=opt.trim_fraction)
     writer.write_material_brdf(
@@ -1650,7 +869,7 @@ def _overall_validation(states, confusion, survey, brdf) -> dict:
         seg = validation.scores_from_confusion(confusion, labels)
     else:
         seg = {"overall_accuracy": float("nan"), "kappa": float("nan"), "per_class": {}}
-    planar, every = AngleHistogram(), AngleHistogram()
+    planar, every = validation.AngleHistogram(), validation.AngleHistogram()
     for st in states:
         planar.merge(st.normal_err_planar)
         every.merge(st.normal_err_all)
@@ -1682,61 +901,3 @@ def _overall_validation(states, confusion, survey, brdf) -> dict:
 # --------------------------------------------------------------------------------------------
 # Command line
 
-
-def print_tables(summary: dict, stream=None) -> None:
-    """Print Tables 1-5 and the validation (the command line's view of the summary)."""
-    stream = stream or sys.stdout
-    print(report_markdown(summary), file=stream)
-    if summary.get("validation"):
-        print(validation_text(summary), file=stream)
-
-
-def _pct(v) -> str:
-    return "n/a" if v is None or not np.isfinite(v) else f"{100.0 * v:.2f} %"
-
-
-def _deg(v) -> str:
-    return "n/a" if v is None or not np.isfinite(v) else f"{v:.2f} deg"
-
-
-def validation_text(summary: dict) -> str:
-    """The validation against the ground truth as plain text (overall, then per material)."""
-    v = summary.get("validation") or {}
-    seg, nor, brdf = v.get("segmentation") or {}, v.get("normals") or {}, v.get("brdf") or {}
-    acc, kappa = seg.get("overall_accuracy"), seg.get("kappa")
-    lines = ["Validation against the ground truth",
-             f"  segmentation: overall accuracy "
-             f"{'n/a' if acc is None else f'{acc:.5f}'}, kappa "
-             f"{'n/a' if kappa is None else f'{kappa:.4f}'} over {seg.get('pixels', 0):,} "
-             "truly sunlit pixels",
-             f"  normals on planar facets: median {_deg(nor.get('median_deg'))}, p95 "
-             f"{_deg(nor.get('p95_deg'))} ({nor.get('count', 0):,} samples); all samples: "
-             f"median {_deg((nor.get('all_samples') or {}).get('median_deg'))}",
-             f"  BRDF cells (>= {brdf.get('min_samples', 10)} samples): median relative "
-             f"error {_pct(brdf.get('median_relative_error'))}, p95 "
-             f"{_pct(brdf.get('p95_relative_error'))} over {brdf.get('cells', 0):,} cells",
-             "  per material:        normals median / p95      BRDF median / p95        cells"]
-    per_class = seg.get("per_class") or {}
-    for m in summary.get("materials") or []:
-        mv = m.get("validation") or {}
-        mn, mb = mv.get("normals") or {}, mv.get("brdf") or {}
-        pc = per_class.get(str(m["id"])) or per_class.get(m["id"]) or {}
-        pa = pc.get("producer_accuracy")
-        lines.append(f"    {m['id']:>2} {m['name'][:18]:18s} {_deg(mn.get('median_deg')):>10} / "
-                     f"{_deg(mn.get('p95_deg')):>10}   {_pct(mb.get('median_relative_error')):>8}"
-                     f" / {_pct(mb.get('p95_relative_error')):>8}   {mb.get('cells', 0):>5}"
-                     f"   (producer's accuracy {'n/a' if pa is None else f'{pa:.4f}'})")
-    return "\n".join(lines)
-
-
-def run_survey_cli(survey_path, out, overwrite: bool = False) -> int:
-    """``spectral-brdf run``: run, print the tables and the validation, return the status."""
-    def progress(fraction, message, _last=[-1.0]):
-        if fraction - _last[0] >= 0.1 or fraction >= 1.0:
-            _last[0] = fraction
-            print(f"[{fraction * 100:5.1f} %] {message}", file=sys.stderr)
-
-    summary = run_survey(survey_path, out, overwrite=overwrite, progress=progress)
-    print_tables(summary)
-    print(f"results written to {Path(out).resolve()}")
-    return 0

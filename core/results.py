@@ -23,6 +23,7 @@ import math
 import os
 import re
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -790,3 +791,55 @@ def report_markdown(summary: dict) -> str:
                 f"![coverage of {m['name']}]({base}/{COVERAGE_PNG})", "",
                 f"![BRDF of {m['name']}]({base}/{BRDF_BAND_PNG})", ""]
     return "\n".join(out)
+
+
+# --------------------------------------------------------------------------------------------
+# Plain text for the command line
+
+
+def print_tables(summary: dict, stream=None) -> None:
+    """Print Tables 1-5 and the validation (the command line's view of the summary)."""
+    stream = stream or sys.stdout
+    print(report_markdown(summary), file=stream)
+    if summary.get("validation"):
+        print(validation_text(summary), file=stream)
+
+
+def _pct_text(v) -> str:
+    return "n/a" if v is None or not np.isfinite(v) else f"{100.0 * v:.2f} %"
+
+
+def _deg_text(v) -> str:
+    return "n/a" if v is None or not np.isfinite(v) else f"{v:.2f} deg"
+
+
+def validation_text(summary: dict) -> str:
+    """The validation against the ground truth as plain text (overall, then per material)."""
+    v = summary.get("validation") or {}
+    seg, nor, brdf = v.get("segmentation") or {}, v.get("normals") or {}, v.get("brdf") or {}
+    acc, kappa = seg.get("overall_accuracy"), seg.get("kappa")
+    lines = ["Validation against the ground truth",
+             f"  segmentation: overall accuracy "
+             f"{'n/a' if acc is None else f'{acc:.5f}'}, kappa "
+             f"{'n/a' if kappa is None else f'{kappa:.4f}'} over {seg.get('pixels', 0):,} "
+             "truly sunlit pixels",
+             f"  normals on planar facets: median {_deg_text(nor.get('median_deg'))}, p95 "
+             f"{_deg_text(nor.get('p95_deg'))} ({nor.get('count', 0):,} samples); all samples: "
+             f"median {_deg_text((nor.get('all_samples') or {}).get('median_deg'))}",
+             f"  BRDF cells (>= {brdf.get('min_samples', 10)} samples): median relative "
+             f"error {_pct_text(brdf.get('median_relative_error'))}, p95 "
+             f"{_pct_text(brdf.get('p95_relative_error'))} over {brdf.get('cells', 0):,} cells",
+             "  per material:        normals median / p95      BRDF median / p95        cells"]
+    per_class = seg.get("per_class") or {}
+    for m in summary.get("materials") or []:
+        mv = m.get("validation") or {}
+        mn, mb = mv.get("normals") or {}, mv.get("brdf") or {}
+        pc = per_class.get(str(m["id"])) or per_class.get(m["id"]) or {}
+        pa = pc.get("producer_accuracy")
+        lines.append(f"    {m['id']:>2} {m['name'][:18]:18s} "
+                     f"{_deg_text(mn.get('median_deg')):>10} / "
+                     f"{_deg_text(mn.get('p95_deg')):>10}   "
+                     f"{_pct_text(mb.get('median_relative_error')):>8}"
+                     f" / {_pct_text(mb.get('p95_relative_error')):>8}   {mb.get('cells', 0):>5}"
+                     f"   (producer's accuracy {'n/a' if pa is None else f'{pa:.4f}'})")
+    return "\n".join(lines)

@@ -23,11 +23,18 @@ than the sun, also reads as shadowed (the roof behind it blocks the sun), which 
 The sun vector is DESIGN.md's: ``w_i`` toward the sun, east-north-up, so the shadow of a wall
 falls on the side away from the sun's azimuth. A sun at or below the horizon shadows everything;
 a sun at the zenith shadows nothing (a DSM has no overhangs).
+
+:func:`cast_shadow_mask` is that test for arbitrary samples, the slow reference;
+:func:`shadow_raster` gives the same test for every cell centre of a whole DSM at once (a sweep
+along sun-parallel lines with a suffix maximum), which is what the pipeline runs once per flight.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from scipy import ndimage
 
 from .dsm import bilinear_at_pixel
 from .io.georef import Affine
@@ -139,3 +146,167 @@ def _exit_distance(p0: np.ndarray, dp: float, size: int) -> np.ndarray:
     if dp < 0:
         return -p0 / dp
     return np.where((p0 >= 0) & (p0 <= size), np.inf, -np.inf)
+
+
+# --------------------------------------------------------------------------------------------
+# The fast raster of a whole DSM (the pipeline's; cast_shadow_mask above is its reference)
+
+
+def shadow_raster(dsm_grid, dsm_transform, sun_vector, margin_m: float = 0.0, *,
+                  method: str = "sweep", tolerance_m: float = 0.1, block_cells: int = 65536,
+                  poll=None) -> np.ndarray:
+    """Cast shadow of every DSM cell centre, dilated by a safety margin.
+
+    Each cell centre, at its own DSM height, is shadowed when the bilinear DSM rises more than
+    ``tolerance_m`` above its ray toward the sun anywhere from 1.5 cells away to the raster's
+    edge (the test of :func:`cast_shadow_mask`, whose defaults this follows). Cells
+    within ``margin_m`` (a disc) of a shadowed cell are shadowed too
+    (:attr:`.pipeline.PipelineOptions.shadow_margin_m`). The pipeline computes it once per
+    flight for all its swaths, so a sample's shadow depends neither on the chunking nor on
+    which swaths are run.
+
+    Parameters
+    ----------
+    method : "sweep" or "march"
+        ``"march"`` calls :func:`cast_shadow_mask` for every cell centre (~10 us a
+        cell). ``"sweep"`` (default, 20x faster or more) evaluates the same test along lines
+        parallel to the sun's azimuth, sampled every half cell along and across them: with
+        ``G(s) = H(s) - s tan(e)`` along a line (``s`` the distance toward the sun), a cell at
+        ``s_p`` is shadowed iff ``max_{s >= s_p + 1.5 cells} G > z_p - s_p tan(e) +
+        tolerance``, a suffix maximum (``numpy.maximum.accumulate``). Each cell reads the line
+        nearest its own ray (at most a quarter cell to the side; for suns along the grid axes
+        the lines run through the cell centres), so the two methods differ only on shadow
+        outlines (tested: > 99.5 % agreement, every difference next to an outline, none for
+        axis-aligned suns).
+
+    Returns
+    -------
+    (rows, cols) bool, True = shadowed. NaN cells never occlude and are never shadowed.
+    """
+    dsm_grid = np.asarray(dsm_grid, dtype=np.float32)
+    rows, cols = dsm_grid.shape
+    sun = np.asarray(sun_vector, dtype=np.float64).reshape(3)
+    sun = sun / np.linalg.norm(sun)
+    horizontal = float(np.hypot(sun[0], sun[1]))
+    if method == "march":
+        out = np.zeros(rows * cols, dtype=bool)
+        flat = dsm_grid.ravel().astype(np.float64)
+        for start in range(0, flat.size, block_cells):
+            stop = min(start + block_cells, flat.size)
+            k = np.arange(start, stop)
+            x, y = dsm_transform.pixel_to_map(k % cols + 0.5, k // cols + 0.5)
+            pos = np.column_stack([x, y, flat[start:stop]])
+            out[start:stop] = cast_shadow_mask(dsm_grid, dsm_transform, sun, pos,
+                                               tolerance_m=tolerance_m)
+            if poll is not None:
+                poll(stop / flat.size)
+        out = out.reshape(rows, cols)
+    elif method == "sweep":
+        if not dsm_transform.is_north_up or abs(abs(dsm_transform.dx_col)
+                                                - abs(dsm_transform.dy_row)) > 1e-9:
+            raise ValueError("the sweep needs a north-up DSM with square cells")
+        if sun[2] <= 0:
+            out = np.isfinite(dsm_grid)
+        elif horizontal < 1e-12:
+            out = np.zeros((rows, cols), dtype=bool)
+        else:
+            out = _shadow_sweep(dsm_grid, float(dsm_transform.dx_col), sun, horizontal,
+                                float(tolerance_m), poll)
+    else:
+        raise ValueError(f"method must be 'sweep' or 'march', got {method!r}")
+    return dilate_disc(out, float(margin_m) / float(min(dsm_transform.pixel_size_m)))
+
+
+def dilate_disc(mask: np.ndarray, radius_cells: float) -> np.ndarray:
+    """``mask`` dilated by a disc of ``radius_cells`` (no change below one cell)."""
+    r = float(radius_cells)
+    if r < 1.0 or not mask.any():
+        return mask
+    half = int(math.floor(r))
+    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    return ndimage.binary_dilation(mask, structure=(xx * xx + yy * yy) <= r * r + 1e-9)
+
+
+def _shadow_sweep(dsm_grid, cell_m, sun, horizontal, tolerance_m, poll,
+                  max_block: int = 1 << 20) -> np.ndarray:
+    """The "sweep" of :func:`shadow_raster`, in pixel units (one unit = one cell)."""
+    rows, cols = dsm_grid.shape
+    # Unit direction toward the sun in (col, row) space (rows grow southward), its normal,
+    # and the rise of the ray per cell travelled.
+    a = np.array([sun[0], -sun[1]]) / horizontal
+    b = np.array([-a[1], a[0]])
+    rise = cell_m * sun[2] / horizontal
+    ds, dt, start = 0.5, 0.5, 1.5
+    corners = np.array([[0, 0], [cols, 0], [0, rows], [cols, rows]], dtype=np.float64)
+    t_min, t_hi = (corners @ b).min(), (corners @ b).max()
+    # lines through the cell centre (0.5, 0.5): an axis-aligned sun reads cell centres exactly
+    t_centre = 0.5 * (b[0] + b[1])
+    t_lo = t_centre + dt * math.floor((t_min - t_centre) / dt)
+    n_lines = int(math.ceil((t_hi - t_lo) / dt)) + 1
+    t_line = t_lo + dt * np.arange(n_lines)
+    # s-interval of each line inside the raster rectangle [0, cols] x [0, rows] (slabs)
+    s_lo = np.full(n_lines, -np.inf)
+    s_hi = np.full(n_lines, np.inf)
+    for axis, size in ((0, cols), (1, rows)):
+        p0 = t_line * b[axis]
+        if abs(a[axis]) < 1e-12:
+            inside = (p0 >= 0) & (p0 <= size)
+            s_lo[~inside], s_hi[~inside] = np.inf, -np.inf
+            continue
+        e1, e2 = (0.0 - p0) / a[axis], (size - p0) / a[axis]
+        s_lo = np.maximum(s_lo, np.minimum(e1, e2))
+        s_hi = np.minimum(s_hi, np.maximum(e1, e2))
+    empty = ~(s_lo <= s_hi)
+    k_lo = np.ceil(np.where(empty, 0.0, s_lo) / ds).astype(np.int64)
+    k_hi = np.floor(np.where(empty, 0.0, s_hi) / ds).astype(np.int64)
+    k_hi[empty] = k_lo[empty] - 1
+    length = np.maximum(k_hi - k_lo + 1, 0)
+    offset = np.concatenate([[0], np.cumsum(length)])
+    suffix = np.full(int(offset[-1]), -np.inf, dtype=np.float32)
+    j = 0
+    while j < n_lines:
+        # a block of lines as one padded rectangle
+        j1 = j + 1
+        k0, k1 = k_lo[j], k_hi[j]
+        while j1 < n_lines:
+            if not length[j1]:
+                j1 += 1
+                continue
+            nk0, nk1 = (k_lo[j1], k_hi[j1]) if k1 < k0 else (min(k0, k_lo[j1]),
+                                                             max(k1, k_hi[j1]))
+            if (j1 + 1 - j) * (nk1 - nk0 + 1) > max_block:
+                break
+            k0, k1 = nk0, nk1
+            j1 += 1
+        if k1 >= k0:
+            s = ds * np.arange(k0, k1 + 1, dtype=np.float64)
+            pc = s[None, :] * a[0] + t_line[j:j1, None] * b[0]
+            pr = s[None, :] * a[1] + t_line[j:j1, None] * b[1]
+            h = bilinear_at_pixel(dsm_grid, pc, pr).astype(np.float64)
+            g = np.where(np.isfinite(h), h - s[None, :] * rise, -np.inf)
+            m = np.maximum.accumulate(g[:, ::-1], axis=1)[:, ::-1]
+            for i in range(j, j1):
+                if length[i]:
+                    suffix[offset[i]:offset[i + 1]] = m[i - j, k_lo[i] - k0:k_hi[i] - k0 + 1]
+        if poll is not None:
+            poll(0.5 * j1 / n_lines)
+        j = j1
+    out = np.zeros((rows, cols), dtype=bool)
+    block = max(1, max_block // max(cols, 1))
+    cc = np.arange(cols) + 0.5
+    for r0 in range(0, rows, block):
+        r1 = min(rows, r0 + block)
+        rr = (np.arange(r0, r1) + 0.5)[:, None]
+        sp = cc[None, :] * a[0] + rr * a[1]
+        line = np.rint((cc[None, :] * b[0] + rr * b[1] - t_lo) / dt).astype(np.int64)
+        line = np.clip(line, 0, n_lines - 1)
+        k = np.ceil((sp + start) / ds - 1e-9).astype(np.int64)
+        inside = (k >= k_lo[line]) & (k <= k_hi[line])
+        idx = np.where(inside, offset[line] + k - k_lo[line], 0)
+        best = np.where(inside, suffix[idx], -np.inf)
+        z = dsm_grid[r0:r1].astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            out[r0:r1] = best > z - sp * rise + tolerance_m
+        if poll is not None:
+            poll(0.5 + 0.5 * r1 / rows)
+    return out

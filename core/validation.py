@@ -12,6 +12,8 @@ Plain numpy (no scikit-learn). Conventions:
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -211,3 +213,46 @@ def brdf_errors(cell_mean, truth_cell_mean, counts, min_samples: int = 10) -> di
     median, p95 = np.percentile(rel, [50.0, 95.0])
     return {"median_relative_error": float(median), "p95_relative_error": float(p95),
             "cells": int(rel.size)}
+
+
+class AngleHistogram:
+    """Angle errors reduced to a histogram of ``bin_deg`` bins over 0-180 deg.
+
+    :meth:`summary` gives :func:`summary_deg`'s keys; the median and the 95th
+    percentile (numpy's linear rule on the ranks) are exact to within one bin (1e-3 deg), and
+    ``count`` exactly. 180,001 int64 bins (1.4 MB) replace 4 bytes per sample.
+    """
+
+    def __init__(self, bin_deg: float = 1e-3):
+        self.bin_deg = float(bin_deg)
+        self.counts = np.zeros(int(round(180.0 / self.bin_deg)) + 1, dtype=np.int64)
+
+    def add(self, errors_deg) -> None:
+        e = np.asarray(errors_deg, dtype=np.float64).ravel()
+        e = e[np.isfinite(e)]
+        if e.size:
+            k = np.clip((e / self.bin_deg).astype(np.int64), 0, self.counts.size - 1)
+            self.counts += np.bincount(k, minlength=self.counts.size)
+
+    def merge(self, other: "AngleHistogram") -> None:
+        self.counts += other.counts
+
+    def quantile(self, q: float) -> float:
+        n = int(self.counts.sum())
+        if n == 0:
+            return float("nan")
+        rank = q * (n - 1)
+        cum = np.cumsum(self.counts)
+
+        def value(r):  # the r-th smallest value (0-based), placed evenly inside its bin
+            b = int(np.searchsorted(cum, r, side="right"))
+            before = cum[b - 1] if b else 0
+            return (b + (r - before + 0.5) / self.counts[b]) * self.bin_deg
+
+        lo = math.floor(rank)
+        hi = min(lo + 1, n - 1)
+        return float(value(lo) + (rank - lo) * (value(hi) - value(lo)))
+
+    def summary(self) -> dict:
+        n = int(self.counts.sum())
+        return {"median_deg": self.quantile(0.5), "p95_deg": self.quantile(0.95), "count": n}

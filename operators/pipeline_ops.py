@@ -1032,7 +1032,8 @@ def propose_candidates(context, swath_name: str = "", count: int = 0, angle_rad:
     Returns ``(swath name, candidates)``.
     """
     from ..core.io.cube import open_cube
-    from ..core.pipeline import swath_bands, swath_radiometries
+    from ..core.bands import swath_bands
+    from ..core.pipeline import swath_radiometries
     from ..core.sam import propose_materials
 
     survey = scene_survey(context)

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Bad bands everywhere (docs/SEGMENTATION.md, "Bad bands"; core/pipeline.py survey_bands).
+"""Bad bands everywhere (docs/SEGMENTATION.md, "Bad bands"; core/bands.py survey_bands).
 
 The tiny synthetic swaths are copied with a ``bbl`` that marks bands bad (swath 1: 10 bands,
 swath 2: those and 5 more) and garbage (uniform 0-6 reflectance) written into them, with and

@@ -16,6 +16,7 @@ from spectral_brdf.core.binning import (
     merge_stores,
     trim_keep_mask,
     trimmed_stats,
+    trimmed_stats_bounded,
 )
 from spectral_brdf.core.errors import InputError
 
@@ -394,3 +395,26 @@ def test_trimmed_stats_memory_grows_only_by_scalars_per_sample(tmp_path):
         peaks.append(_peak_bytes_of_trimmed_stats(store))
     growth_per_sample = (peaks[1] - peaks[0]) / (2 * n)
     assert growth_per_sample < 100, f"{growth_per_sample:.0f} B per extra sample"
+
+
+def test_bounded_trimming_equals_the_binning_rule(tmp_path):
+    grid = BinGrid((0.0, 20.0, 40.0, 60.0, 80.0), 4, 4)
+    rng = np.random.default_rng(7)
+    store = SampleStore(tmp_path / "store", 5, chunk_rows=997)
+    for _ in range(9):
+        n = 1500
+        cells = rng.choice(grid.n_cells, n, p=np.linspace(1, 3, grid.n_cells) / np.linspace(
+            1, 3, grid.n_cells).sum())
+        values = rng.lognormal(0, 0.5, (n, 5)).astype(np.float32)
+        values[::97] *= 10.0                  # outliers
+        values[5::50] = values[4::50][: values[5::50].shape[0]]  # ties
+        store.append(cells, values)
+    store.flush()
+    ref = trimmed_stats(store, grid, trim_fraction=0.1)
+    for max_group in (100, 2000, 10**9):
+        got = trimmed_stats_bounded(store, grid, tmp_path / f"work-{max_group}",
+                                    trim_fraction=0.1, max_group=max_group)
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_allclose(got[1], ref[1], rtol=1e-12, equal_nan=True)
+        np.testing.assert_allclose(got[2], ref[2], rtol=1e-10, equal_nan=True)
+    assert ref[0].sum() < len(store)

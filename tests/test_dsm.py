@@ -9,6 +9,7 @@ import pytest
 from spectral_brdf.core.dsm import (
     check_footprint_overlap,
     footprint_overlap,
+    height_step_raster,
     rasterize_dsm,
     sample_dsm,
     sample_heights,
@@ -186,3 +187,25 @@ def test_linear_fill_of_collinear_cells_falls_back_to_nearest():
     assert linear.shape == (6, 1) and np.isnan(holes).sum() == 3
     np.testing.assert_array_equal(linear, nearest)
     assert set(np.unique(linear).tolist()) == {1.0, 3.0, 5.0}
+
+
+def _box_dsm(cell=0.1, size=20.0, box=(8.0, 12.0, 8.0, 12.0), height=3.0):
+    n = int(size / cell)
+    x = (np.arange(n) + 0.5) * cell
+    xx, yy = np.meshgrid(x, x[::-1])
+    inside = (xx > box[0]) & (xx < box[1]) & (yy > box[2]) & (yy < box[3])
+    grid = np.where(inside, height, 0.0).astype(np.float32)
+    from spectral_brdf.core.io.georef import Affine
+    return grid, Affine(0.0, cell, 0.0, size, 0.0, -cell)
+
+
+def test_height_step_raster_marks_one_cell_around_walls():
+    grid, _ = _box_dsm()
+    step = height_step_raster(grid, 0.5)
+    roof = grid > 0
+    from scipy import ndimage
+    ring = np.ones((3, 3))
+    wall = ndimage.binary_dilation(roof, ring) & ~ndimage.binary_erosion(roof, ring,
+                                                                          border_value=1)
+    np.testing.assert_array_equal(step, wall)
+    assert not height_step_raster(grid, 5.0).any()

@@ -10,8 +10,10 @@ import laspy
 import numpy as np
 import pytest
 
+from spectral_brdf.core import forecast
 from spectral_brdf.core.binning import BinGrid
 from spectral_brdf.core.forecast import (
+    ForecastReducer,
     PlannedFlight,
     fallback_azimuth_offsets_deg,
     forecast_occupation,
@@ -184,3 +186,29 @@ def test_plan_from_a_survey_sun():
     assert isinstance(plan[0], PlannedFlight) and plan[0].time_utc == MORNING
     assert plan_flights(None, None, 1, time_utc=MORNING, **SITE)[0].to_dict()["time_utc"] == \
         "2021-07-14T09:20:00+00:00"
+
+
+def test_forecast_reducer_keeps_the_occupation_exactly():
+    grid = BinGrid((0.0, 20.0, 40.0, 60.0, 80.0), 16, 16)
+    rng = np.random.default_rng(4)
+    m = 60_000
+    tilt = np.radians(rng.uniform(0, 50, m))
+    az = rng.uniform(0, 2 * np.pi, m)
+    n = np.column_stack([np.sin(tilt) * np.sin(az), np.sin(tilt) * np.cos(az), np.cos(tilt)])
+    view_t = np.radians(rng.uniform(0, 20, m))
+    view_a = rng.uniform(0, 2 * np.pi, m)
+    w_o = np.column_stack([np.sin(view_t) * np.sin(view_a), np.sin(view_t) * np.cos(view_a),
+                           np.cos(view_t)])
+    n32, w32 = n.astype(np.float32), w_o.astype(np.float32)
+    plan = forecast.plan_flights(54.62, 137.51, n_flights=4)
+    reducer = ForecastReducer(grid, plan)
+    for part in range(0, m, 7_000):
+        reducer.add(n32[part:part + 7_000], w32[part:part + 7_000])
+    kept_n, kept_w = reducer.samples()
+    assert kept_n.shape[0] <= 2 * 4 * grid.n_cells
+    assert kept_n.shape[0] < m / 5
+    full = forecast.forecast_occupation(n32, w32, plan, grid)
+    reduced = forecast.forecast_occupation(kept_n, kept_w, plan, grid)
+    assert reduced["table4_occupation_pct"] == full["table4_occupation_pct"]
+    assert reduced["occupation"] == full["occupation"]
+    assert reduced["normal_coverage"] == full["normal_coverage"]

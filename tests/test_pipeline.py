@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import tomli_w
 
-from spectral_brdf.core import cli, pipeline
+from spectral_brdf.core import cli, pipeline, radiometry
 from spectral_brdf.core.binning import BrdfAccumulator
 from spectral_brdf.core.io.cube import open_cube
 from spectral_brdf.core.io.survey import slug
@@ -30,6 +30,7 @@ from spectral_brdf.core.results import (LAYOUT_VERSION, check_results_layout, re
                                         read_summary)
 from spectral_brdf.core.synthetic.config import SurveyConfig
 from spectral_brdf.core.synthetic.generate import generate_survey
+from spectral_brdf.core.truth import planar_mask
 
 MATERIALS = ("red roof tile", "ceramic tile", "grey pavement", "artificial grass", "metal roof",
              "vegetation", "granite", "grass")
@@ -223,7 +224,7 @@ def test_local_angles_match_the_truth_geometry(tiny, tiny_run):
         s = log.swath(name)
         geom = _truth_raster(tiny, name, "geometry")
         normals = _truth_raster(tiny, name, "normals")
-        planar = pipeline._planar_mask(normals, 3)[s["row"], s["col"]]
+        planar = planar_mask(normals, 3)[s["row"], s["col"]]
         g = geom[s["row"], s["col"]]
         ok = planar & (g[:, 5] > 0.5) & (g[:, 3] > 5.0)
         assert ok.sum() > 30_000
@@ -329,7 +330,7 @@ def _leftovers(folder: Path) -> list[str]:
 
 def test_failure_mid_run_writes_nothing(tiny, tmp_path, monkeypatch):
     calls = {"n": 0}
-    real = pipeline.radiometry.brdf_from_reflectance
+    real = radiometry.brdf_from_reflectance
 
     def failing(*args, **kwargs):
         calls["n"] += 1
@@ -337,7 +338,7 @@ def test_failure_mid_run_writes_nothing(tiny, tmp_path, monkeypatch):
             raise RuntimeError("disk on fire")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(pipeline.radiometry, "brdf_from_reflectance", failing)
+    monkeypatch.setattr(radiometry, "brdf_from_reflectance", failing)
     out = tmp_path / "results"
     with pytest.raises(RuntimeError, match="disk on fire"):
         pipeline.run_survey(tiny / "survey.toml", out)

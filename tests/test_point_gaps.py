@@ -17,6 +17,8 @@ import pytest
 import tomli_w
 
 from spectral_brdf.core import dsm, gaps, normals, pipeline
+from spectral_brdf.core.io.georef import Affine
+from spectral_brdf.core.shadows import shadow_raster
 from spectral_brdf.core.errors import InputError
 from spectral_brdf.core.io.cube import open_cube
 from spectral_brdf.core.io.pointcloud import PointCloud, read_point_cloud, write_las
@@ -236,13 +238,13 @@ def test_hole_in_a_roof_does_not_let_the_sun_through():
     grid = np.zeros((200, 200), dtype=np.float32)
     grid[80:120, 80:120] = 5.0  # a 4 x 4 m, 5 m high building, x 8-12 m
     grid[85:115, 80:110] = np.nan  # its roof has no points from its west edge to x = 11 m
-    tr = pipeline.dsm.Affine(0.0, cell, 0.0, 20.0, 0.0, -cell)
+    tr = Affine(0.0, cell, 0.0, 20.0, 0.0, -cell)
     e = math.radians(60.0)
     sun = np.array([math.cos(e), 0.0, math.sin(e)])  # from the east, 60 deg up
     # ground west of the building: the roof's shadow reaches 5 / tan 60 = 2.9 m (x > 5.1 m)
     behind = (slice(95, 105), slice(55, 78))
-    assert not pipeline.shadow_raster(grid, tr, sun)[behind].any()  # the hole lets it through
-    assert pipeline.shadow_raster(gaps.shadow_surface(grid), tr, sun)[behind].all()
+    assert not shadow_raster(grid, tr, sun)[behind].any()  # the hole lets it through
+    assert shadow_raster(gaps.shadow_surface(grid), tr, sun)[behind].all()
 
 
 def test_shadow_surface_fills_interior_holes_at_rim_height():

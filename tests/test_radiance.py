@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import tomli_w
 
-from spectral_brdf.core import pipeline, radiometry
+from spectral_brdf.core import bands, pipeline, radiometry
 from spectral_brdf.core.errors import InputError
 from spectral_brdf.core.io import envi
 from spectral_brdf.core.io.cube import open_cube
@@ -288,7 +288,7 @@ def twins(tiny, tmp_path_factory):
     csv = base / "E.csv"
     wl = np.arange(380, 1001)
     csv.write_text("wavelength_nm,irradiance\n" + "\n".join(f"{w},{_e_linear(w)!r}" for w in wl))
-    band_idx = pipeline.swath_bands(survey, survey.swaths[0], cube)[0]
+    band_idx = bands.swath_bands(survey, survey.swaths[0], cube)[0]
     assert band_idx.size == cube.bands  # the twins use every band: E is needed on all of them
     e_bands = _e_linear(cube.wavelengths_nm)
     el = survey.flights[0].sun.elevation_deg

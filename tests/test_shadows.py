@@ -3,12 +3,15 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from spectral_brdf.core.dsm import rasterize_dsm, sample_heights
 from spectral_brdf.core.io.georef import Affine
-from spectral_brdf.core.shadows import cast_shadow_mask
+from spectral_brdf.core.shadows import cast_shadow_mask, shadow_raster
+from spectral_brdf.core.solar import sun_vector
 
 CELL_M = 0.25
 BOX = (25.0, 35.0, 25.0, 35.0)  # xmin, xmax, ymin, ymax
@@ -166,3 +169,80 @@ def test_shadows_from_a_rasterized_point_cloud_box():
     mask = cast_shadow_mask(dsm, transform, sun(35.0, 180.0), pos)
     expected_m = (HEIGHT_M - 0.1) / np.tan(np.radians(35.0))
     assert abs((t[mask] - 35.0).max() - expected_m) <= 0.5
+
+
+def _box_dsm(cell=0.1, size=20.0, box=(8.0, 12.0, 8.0, 12.0), height=3.0):
+    n = int(size / cell)
+    x = (np.arange(n) + 0.5) * cell
+    xx, yy = np.meshgrid(x, x[::-1])
+    inside = (xx > box[0]) & (xx < box[1]) & (yy > box[2]) & (yy < box[3])
+    grid = np.where(inside, height, 0.0).astype(np.float32)
+    from spectral_brdf.core.io.georef import Affine
+    return grid, Affine(0.0, cell, 0.0, size, 0.0, -cell)
+
+
+def _box_and_bumps(cell=0.1, size=20.0):
+    """Two boxes, a pyramid and a cylinder on a tilted plane, north-up, square cells."""
+    n = int(size / cell)
+    x = (np.arange(n) + 0.5) * cell
+    xx, yy = np.meshgrid(x, x[::-1])
+    z = 0.05 * xx + 0.02 * yy
+    z = np.where((xx > 8) & (xx < 12) & (yy > 8) & (yy < 12), 3.0, z)
+    z = np.where((xx > 3) & (xx < 4) & (yy > 14) & (yy < 18), 5.0, z)
+    z = np.maximum(z, 2.5 - 1.2 * np.maximum(np.abs(xx - 15), np.abs(yy - 5)))
+    z = np.where(np.hypot(xx - 5, yy - 5) < 1.0, 4.0, z)
+    from spectral_brdf.core.io.georef import Affine
+    return z.astype(np.float32), Affine(600000.0, cell, 0.0, 4500000.0 + size, 0.0, -cell)
+
+
+def test_shadow_raster_is_the_ray_test_at_cell_centres():
+    grid, transform = _box_and_bumps()
+    rows, cols = grid.shape
+    cc, rr = np.meshgrid(np.arange(cols) + 0.5, np.arange(rows) + 0.5)
+    x, y = transform.pixel_to_map(cc.ravel(), rr.ravel())
+    pos = np.column_stack([x, y, grid.ravel()])
+    from scipy import ndimage
+    for el, az in ((54.62, 137.51), (30.0, 45.0), (40.0, 0.0), (60.0, 270.0), (20.0, 200.0)):
+        sun = sun_vector(el, az)
+        direct = cast_shadow_mask(grid, transform, sun, pos).reshape(rows, cols)
+        np.testing.assert_array_equal(shadow_raster(grid, transform, sun, method="march"), direct)
+        sweep = shadow_raster(grid, transform, sun)
+        assert direct.mean() > 0.02
+        diff = sweep != direct
+        if az % 90 == 0:    # lines through the cell centres: the same samples as the march
+            assert not diff.any()
+        assert diff.mean() < 0.005
+        outline = ndimage.binary_dilation(direct, np.ones((3, 3))) & ~ndimage.binary_erosion(
+            direct, np.ones((3, 3)), border_value=1)
+        assert not (diff & ~outline).any()
+    # degenerate suns: at the zenith nothing, below the horizon everything
+    assert not shadow_raster(grid, transform, [0.0, 0.0, 1.0]).any()
+    assert shadow_raster(grid, transform, [1.0, 0.0, -0.1]).all()
+
+
+def test_shadow_margin_is_a_disc_dilation():
+    grid, transform = _box_dsm()
+    sun = sun_vector(40.0, 135.0)
+    base = shadow_raster(grid, transform, sun, 0.0)
+    wide = shadow_raster(grid, transform, sun, 0.2)
+    assert (wide >= base).all()
+    from scipy import ndimage
+    dist_cells = ndimage.distance_transform_edt(~base)
+    added = wide & ~base
+    assert added.any()
+    assert dist_cells[added].max() <= 2.0 + 1e-9        # within 0.2 m (2 cells)
+    assert (wide[dist_cells <= 2.0]).all()                # and everything within 0.2 m
+    # the margin covers the shadow the ray test finds short (docs/GEOMETRY.md: ~half a cell
+    # plus tolerance / tan(e)): the analytic shadow of the box lies inside the widened mask
+    rows, cols = grid.shape
+    cc, rr = np.meshgrid(np.arange(cols) + 0.5, np.arange(rows) + 0.5)
+    x, y = transform.pixel_to_map(cc, rr)
+    u = sun[:2] / np.linalg.norm(sun[:2])
+    length = 3.0 / math.tan(math.radians(40.0))
+    analytic = np.zeros_like(base)
+    for t in np.linspace(0.0, length, 200):   # the box swept away from the sun
+        xs, ys = x + t * u[0], y + t * u[1]
+        analytic |= (xs > 8.0) & (xs < 12.0) & (ys > 8.0) & (ys < 12.0)
+    analytic &= grid == 0
+    assert np.mean(wide[analytic]) > 0.999
+    assert np.mean(base[analytic]) < 0.99

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from spectral_brdf.core.validation import (angle_errors_deg, brdf_errors, segmentation_scores,
-                                           summary_deg)
+from spectral_brdf.core.validation import (AngleHistogram, angle_errors_deg, brdf_errors,
+                                           segmentation_scores, summary_deg)
 
 
 def labels_from_confusion(confusion, classes):
@@ -166,3 +166,21 @@ def test_brdf_errors_match_cell_loop():
     assert single["median_relative_error"] == pytest.approx(np.median(direct), rel=1e-12)
     none = brdf_errors(est, truth, counts, min_samples=13)
     assert none["cells"] == 0 and math.isnan(none["median_relative_error"])
+
+
+def test_angle_histogram_matches_numpy_percentiles():
+    rng = np.random.default_rng(3)
+    e = np.abs(rng.normal(0, 2.0, 200_001))
+    h = AngleHistogram()
+    for part in np.array_split(e, 7):
+        h.add(part)
+    h.add(np.array([np.nan]))
+    s, ref = h.summary(), summary_deg(e)
+    assert s["count"] == ref["count"] == e.size
+    assert s["median_deg"] == pytest.approx(ref["median_deg"], abs=1e-3)
+    assert s["p95_deg"] == pytest.approx(ref["p95_deg"], abs=1e-3)
+    other = AngleHistogram()
+    other.add(e[:10])
+    other.merge(h)
+    assert other.summary()["count"] == e.size + 10
+    assert math.isnan(AngleHistogram().summary()["median_deg"])

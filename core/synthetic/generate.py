@@ -725,6 +725,6 @@ def run_demo(outdir, size: str = "demo", seed: int = 0, noise: bool = True,
         print(f"    {m['label']} {m['name']:18s} {sum(m['pixels'].values()):>10,d}")
     if not run_pipeline:
         return 0
-    from ..pipeline import run_survey_cli
+    from ..cli import run_survey_cli
 
     return int(run_survey_cli(paths["survey"], outdir / "results", overwrite=True) or 0)

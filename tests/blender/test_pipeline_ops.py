@@ -544,7 +544,7 @@ def test_results_of_another_layout_are_reported(imported, tmp_path):
 def test_propose_materials_adds_the_core_candidates(imported, tiny_survey):
     from spectral_brdf.core.io.cube import open_cube
     from spectral_brdf.core.io.survey import load_survey
-    from spectral_brdf.core.pipeline import swath_bands
+    from spectral_brdf.core.bands import swath_bands
     from spectral_brdf.core.sam import propose_materials
 
     props = imported.scene.spectral_brdf

@@ -568,7 +568,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         "materials": materials_out,
     }
     if truth is not None:
-        summary["validation"] = _overall_validation(states, confusion, survey, brdf)
+        summary["validation"] = truth_mod.overall_validation(states, confusion, survey, brdf)
     return summary, states
 
 
@@ -771,22 +771,9 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
         if st.naive_acc is not None and f_naive is not None:
             st.naive_acc.add(cell[sel], f_naive[sel])
         if truth_rows is not None:
-            truth_mod.truth_for_samples(st, ctx.truth, truth_rows, rr[sel], cc[sel], n[sel], cell[sel],
-                               f_sel, ctx.band_idx,
-                               None if f_naive is None else f_naive[sel])
-
-
-def _paired_mean(st: _MaterialState, naive: bool = False) -> np.ndarray:
-    """Mean measured BRDF per cell over the samples that have a truth (all used samples but
-    those in ``untrue_acc``), so that it pairs with ``truth_acc``; ``naive``: the BRDF
-    without the sky correction."""
-    acc, untrue = (st.naive_acc, st.naive_untrue_acc) if naive else (st.acc, st.untrue_acc)
-    if untrue is None:
-        return acc.mean()
-    count = acc.count - untrue.count
-    total = acc.sum() - untrue.sum()
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(count[..., None] > 0, total / count[..., None], np.nan)
+            truth_mod.truth_for_samples(st, ctx.truth, truth_rows, rr[sel], cc[sel], n[sel],
+                                        cell[sel], f_sel, ctx.band_idx,
+                                        None if f_naive is None else f_naive[sel])
 
 
 def _mean_angles_deg(angle_acc: binning.BrdfAccumulator) -> dict:
@@ -827,75 +814,8 @@ def _finish_material(st: _MaterialState, survey, grid, wl, writer, opt, plan, tr
     if fc is not None:
         entry["forecast_flights"] = [f.to_dict() if hasattr(f, "to_dict") else f for f in plan]
     if truth is not None:
-        entry["validation"] = _material_validation(st, brdf)
+        entry["validation"] = truth_mod.material_validation(st, brdf)
     return entry
-
-
-def _material_validation(st: _MaterialState, brdf) -> dict:
-    out = {"normals": st.normal_err_planar.summary()}
-    out["normals"]["all_samples"] = st.normal_err_all.summary()
-    out["brdf"] = validation.brdf_errors(_paired_mean(st), st.truth_acc.mean(),
-                                         st.truth_acc.count, min_samples=brdf.min_cell_samples)
-    out["brdf_by_theta_i"] = _errors_by_theta_i([st], brdf)
-    return out
-
-
-def _errors_by_theta_i(states, brdf) -> dict:
-    """BRDF error against the truth per theta_i range, with and (where a sky correction ran)
-    without the sky correction: ``{"with_sky_correction": [...], "without": [...]}``."""
-    def per_range(naive: bool) -> list:
-        out = []
-        n_ranges = states[0].truth_acc.count.shape[0]
-        for i in range(n_ranges):
-            means = np.concatenate([_paired_mean(st, naive)[i].reshape(-1, st.acc.n_bands)
-                                    for st in states])
-            truths = np.concatenate([st.truth_acc.mean()[i].reshape(-1, st.acc.n_bands)
-                                     for st in states])
-            counts = np.concatenate([st.truth_acc.count[i].reshape(-1) for st in states])
-            out.append(validation.brdf_errors(means, truths, counts,
-                                              min_samples=brdf.min_cell_samples))
-        return out
-
-    result = {"theta_i_edges_deg": [float(e) for e in states[0].acc.grid.theta_i_edges_deg],
-              "with_sky_correction": per_range(False)}
-    if all(st.naive_acc is not None for st in states):
-        result["without_sky_correction"] = per_range(True)
-    return result
-
-
-def _overall_validation(states, confusion, survey, brdf) -> dict:
-    labels = list(range(len(survey.materials) + 1))
-    if confusion.sum():
-        seg = validation.scores_from_confusion(confusion, labels)
-    else:
-        seg = {"overall_accuracy": float("nan"), "kappa": float("nan"), "per_class": {}}
-    planar, every = validation.AngleHistogram(), validation.AngleHistogram()
-    for st in states:
-        planar.merge(st.normal_err_planar)
-        every.merge(st.normal_err_all)
-    normals_v = planar.summary()
-    normals_v["all_samples"] = every.summary()
-    means = [_paired_mean(st) for st in states]
-    truths = [st.truth_acc.mean() for st in states]
-    counts = [st.truth_acc.count for st in states]
-    brdf_v = validation.brdf_errors(np.concatenate([m.reshape(-1, m.shape[-1]) for m in means]),
-                                    np.concatenate([m.reshape(-1, m.shape[-1]) for m in truths]),
-                                    np.concatenate([c.reshape(-1) for c in counts]),
-                                    min_samples=brdf.min_cell_samples)
-    brdf_v["min_samples"] = int(brdf.min_cell_samples)
-    brdf_v["by_theta_i"] = _errors_by_theta_i(states, brdf)
-    if all(st.naive_acc is not None for st in states):
-        naive = [_paired_mean(st, naive=True) for st in states]
-        brdf_v["without_sky_correction"] = validation.brdf_errors(
-            np.concatenate([m.reshape(-1, m.shape[-1]) for m in naive]),
-            np.concatenate([m.reshape(-1, m.shape[-1]) for m in truths]),
-            np.concatenate([c.reshape(-1) for c in counts]), min_samples=brdf.min_cell_samples)
-    return {"segmentation": {"overall_accuracy": seg["overall_accuracy"], "kappa": seg["kappa"],
-                             "mask": "truth sunlit pixels, theta_i < 80 deg",
-                             "pixels": int(confusion.sum()),
-                             "per_class": seg.get("per_class", {}),
-                             "confusion": confusion.tolist()},
-            "normals": normals_v, "brdf": brdf_v}
 
 
 # --------------------------------------------------------------------------------------------

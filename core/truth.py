@@ -136,3 +136,91 @@ def truth_for_samples(st, truth, truth_rows, rows, cols, n_est, cell, f_meas,
         if f_true.shape[1] != band_idx.size:
             f_true = f_true[:, band_idx]
         st.truth_acc.add(cell[sel], f_true.astype(np.float64))
+
+
+# --------------------------------------------------------------------------------------------
+# The validation of a run, from the per-material reductions
+
+
+def paired_mean(st, naive: bool = False) -> np.ndarray:
+    """Mean measured BRDF per cell over the samples that have a truth (all used samples but
+    those in ``untrue_acc``), so that it pairs with ``truth_acc``; ``naive``: the BRDF
+    without the sky correction."""
+    acc, untrue = (st.naive_acc, st.naive_untrue_acc) if naive else (st.acc, st.untrue_acc)
+    if untrue is None:
+        return acc.mean()
+    count = acc.count - untrue.count
+    total = acc.sum() - untrue.sum()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count[..., None] > 0, total / count[..., None], np.nan)
+
+
+def material_validation(st, brdf) -> dict:
+    """summary.json ``materials[].validation`` of one material's state (``brdf``: the
+    survey's ``[brdf]`` table, for ``min_cell_samples``)."""
+    out = {"normals": st.normal_err_planar.summary()}
+    out["normals"]["all_samples"] = st.normal_err_all.summary()
+    out["brdf"] = validation.brdf_errors(paired_mean(st), st.truth_acc.mean(),
+                                         st.truth_acc.count, min_samples=brdf.min_cell_samples)
+    out["brdf_by_theta_i"] = errors_by_theta_i([st], brdf)
+    return out
+
+
+def errors_by_theta_i(states, brdf) -> dict:
+    """BRDF error against the truth per theta_i range, with and (where a sky correction ran)
+    without the sky correction: ``{"with_sky_correction": [...], "without": [...]}``."""
+    def per_range(naive: bool) -> list:
+        out = []
+        n_ranges = states[0].truth_acc.count.shape[0]
+        for i in range(n_ranges):
+            means = np.concatenate([paired_mean(st, naive)[i].reshape(-1, st.acc.n_bands)
+                                    for st in states])
+            truths = np.concatenate([st.truth_acc.mean()[i].reshape(-1, st.acc.n_bands)
+                                     for st in states])
+            counts = np.concatenate([st.truth_acc.count[i].reshape(-1) for st in states])
+            out.append(validation.brdf_errors(means, truths, counts,
+                                              min_samples=brdf.min_cell_samples))
+        return out
+
+    result = {"theta_i_edges_deg": [float(e) for e in states[0].acc.grid.theta_i_edges_deg],
+              "with_sky_correction": per_range(False)}
+    if all(st.naive_acc is not None for st in states):
+        result["without_sky_correction"] = per_range(True)
+    return result
+
+
+def overall_validation(states, confusion, survey, brdf) -> dict:
+    """summary.json ``validation``: segmentation scores from the confusion matrix, normal
+    errors and BRDF errors over every material's state."""
+    labels = list(range(len(survey.materials) + 1))
+    if confusion.sum():
+        seg = validation.scores_from_confusion(confusion, labels)
+    else:
+        seg = {"overall_accuracy": float("nan"), "kappa": float("nan"), "per_class": {}}
+    planar, every = validation.AngleHistogram(), validation.AngleHistogram()
+    for st in states:
+        planar.merge(st.normal_err_planar)
+        every.merge(st.normal_err_all)
+    normals_v = planar.summary()
+    normals_v["all_samples"] = every.summary()
+    means = [paired_mean(st) for st in states]
+    truths = [st.truth_acc.mean() for st in states]
+    counts = [st.truth_acc.count for st in states]
+    brdf_v = validation.brdf_errors(np.concatenate([m.reshape(-1, m.shape[-1]) for m in means]),
+                                    np.concatenate([m.reshape(-1, m.shape[-1]) for m in truths]),
+                                    np.concatenate([c.reshape(-1) for c in counts]),
+                                    min_samples=brdf.min_cell_samples)
+    brdf_v["min_samples"] = int(brdf.min_cell_samples)
+    brdf_v["by_theta_i"] = errors_by_theta_i(states, brdf)
+    if all(st.naive_acc is not None for st in states):
+        naive = [paired_mean(st, naive=True) for st in states]
+        brdf_v["without_sky_correction"] = validation.brdf_errors(
+            np.concatenate([m.reshape(-1, m.shape[-1]) for m in naive]),
+            np.concatenate([m.reshape(-1, m.shape[-1]) for m in truths]),
+            np.concatenate([c.reshape(-1) for c in counts]), min_samples=brdf.min_cell_samples)
+    return {"segmentation": {"overall_accuracy": seg["overall_accuracy"], "kappa": seg["kappa"],
+                             "mask": "truth sunlit pixels, theta_i < 80 deg",
+                             "pixels": int(confusion.sum()),
+                             "per_class": seg.get("per_class", {}),
+                             "confusion": confusion.tolist()},
+            "normals": normals_v, "brdf": brdf_v}

@@ -58,6 +58,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .errors import InputError
+from .io.atomic import replace_atomically
 from .preview import false_colour_weights, spectra_to_rgb, true_colour_weights
 
 __all__ = ["ATLAS_NAME", "ATLAS_VERSION", "FLAG_RGB", "TRUE_COLOUR_BLOCK", "FALSE_COLOUR_BLOCK",
@@ -346,14 +347,8 @@ def write_atlas_exr(path, atlas: Atlas) -> Path:
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
               "spectralBrdfAtlas": json.dumps(meta), "materialName": atlas.material_name,
               "brdfUnits": "1/sr"}
-    tmp = target.with_name(f".{target.stem}.tmp-{os.getpid()}{target.suffix}")
-    try:
-        OpenEXR.File(header, {"RGBA": np.ascontiguousarray(atlas.pixels, dtype=np.float32)}
-                     ).write(str(tmp))
-        os.replace(tmp, target)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    image = OpenEXR.File(header, {"RGBA": np.ascontiguousarray(atlas.pixels, dtype=np.float32)})
+    replace_atomically(target, lambda tmp: image.write(str(tmp)))
     return target
 
 

@@ -32,7 +32,6 @@ import json
 import os
 import re
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Mapping
@@ -41,6 +40,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import InputError
+from .io.atomic import atomic_output
 
 __all__ = [
     "BinGrid",
@@ -421,16 +421,8 @@ class BrdfAccumulator:
 
     def save_npz(self, path) -> None:
         """Write :meth:`to_arrays` to ``path`` (.npz) atomically (temporary file + rename)."""
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **self.to_arrays())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_output(Path(path)) as (tmp,):
+            np.savez(tmp, **self.to_arrays())
 
     @classmethod
     def load_npz(cls, path) -> "BrdfAccumulator":
@@ -468,18 +460,6 @@ class BrdfAccumulator:
 # --------------------------------------------------------------------------------------------
 
 _CHUNK_RE = re.compile(r"^chunk_(\d{6,})_cells\.npy$")
-
-
-def _atomic_save(path: Path, array: np.ndarray) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.save(fh, array)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 class SampleStore:
@@ -575,8 +555,11 @@ class SampleStore:
 
     def _write_chunk(self, cells: np.ndarray, values: np.ndarray) -> None:
         k = self._next_chunk_number()
-        _atomic_save(self.directory / f"chunk_{k:06d}_values.npy", values)
-        _atomic_save(self.directory / f"chunk_{k:06d}_cells.npy", cells)
+        # values first, cells last: a chunk whose cells file exists is complete
+        with atomic_output(self.directory / f"chunk_{k:06d}_values.npy",
+                           self.directory / f"chunk_{k:06d}_cells.npy") as (tmp_v, tmp_c):
+            np.save(tmp_v, values)
+            np.save(tmp_c, cells)
 
     def close(self) -> None:
         """Flush; the store stays readable."""

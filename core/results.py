@@ -32,7 +32,7 @@ import numpy as np
 
 from . import figures
 from .errors import InputError
-from .io.cube import atomic_output
+from .io.atomic import replace_atomically
 from .io.survey import slug as _slug
 
 LAYOUT_VERSION = 1
@@ -68,22 +68,14 @@ def _software_version() -> str:
 # Small helpers
 
 
-def _replace_atomically(path: Path, write) -> None:
-    """``write(tmp)`` to a temporary name beside ``path`` (same suffix: numpy insists on
-    .npz), then rename it onto ``path``; the parent folders are created."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_output(path) as (tmp,):
-        write(tmp)
-
-
-def _jsonable(obj: Any) -> Any:
+def json_ready(obj: Any) -> Any:
     """numpy -> Python, NaN/inf -> None, tuples -> lists, paths -> str, keys -> str."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): json_ready(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [json_ready(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
+        return json_ready(obj.tolist())
     if isinstance(obj, (bool, np.bool_)):
         return bool(obj)
     if isinstance(obj, (int, np.integer)):
@@ -322,8 +314,8 @@ class ResultsWriter:
         folder = self.material_dir(slug)
         npz_rel = folder / BRDF_NPZ
         exr_rel = folder / BRDF_EXR
-        _replace_atomically(self.path / npz_rel, lambda p: np.savez_compressed(p, **data))
-        _replace_atomically(self.path / exr_rel,
+        replace_atomically(self.path / npz_rel, lambda p: np.savez_compressed(p, **data))
+        replace_atomically(self.path / exr_rel,
                             lambda p: _write_brdf_exr(p, data, material_name or slug))
         return {"npz": npz_rel, "exr": exr_rel}
 
@@ -337,7 +329,7 @@ class ResultsWriter:
             if array.dtype != np.uint8:
                 raise ValueError("a PNG array must be uint8")
             image = Image.fromarray(array)
-        _replace_atomically(target, lambda p: image.save(p, format="PNG"))
+        replace_atomically(target, lambda p: image.save(p, format="PNG"))
         return rel
 
     def write_material_figures(self, slug: str, count, mean, wavelengths_nm, theta_i_edges_deg,
@@ -361,16 +353,16 @@ class ResultsWriter:
             raise ValueError(f"summary layout_version {version} != {LAYOUT_VERSION}")
         data.setdefault("software", {"name": "spectral-brdf-capture",
                                      "version": _software_version()})
-        text = json.dumps(_jsonable(data), indent=2, allow_nan=False, ensure_ascii=False) + "\n"
+        text = json.dumps(json_ready(data), indent=2, allow_nan=False, ensure_ascii=False) + "\n"
         rel, target = self._target(SUMMARY_NAME)
-        _replace_atomically(target, lambda p: p.write_text(text, encoding="utf-8"))
+        replace_atomically(target, lambda p: p.write_text(text, encoding="utf-8"))
         self._summary_written = True
         return rel
 
     def write_report(self, markdown: str) -> Path:
         """``report.md`` (see :func:`report_markdown`)."""
         rel, target = self._target(REPORT_NAME)
-        _replace_atomically(target, lambda p: p.write_text(markdown, encoding="utf-8"))
+        replace_atomically(target, lambda p: p.write_text(markdown, encoding="utf-8"))
         return rel
 
     def write_label_raster(self, swath_name: str, labels, transform=None, class_names=None,

@@ -31,13 +31,14 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, St
 
 from . import mesh_data, node_groups
 from ..blender_properties import object_metadata
+from ..core.io.cube import CUBE_SUFFIXES
+from ..core.io.pointcloud import POINT_CLOUD_SUFFIXES
 
 # What each importer reads, and the part of it offered by the file browser and taken by a drop
 # onto the viewport: a swath is picked by its header (or GeoTIFF), and the generic text
 # suffix .txt is left to other importers.
-POINT_CLOUD_SUFFIXES = (".las", ".laz", ".ply", ".xyz", ".csv", ".txt", ".pts")
-POINT_CLOUD_DROP_SUFFIXES = (".las", ".laz", ".ply", ".xyz", ".csv", ".pts")
-SWATH_SUFFIXES = (".hdr", ".tif", ".tiff", ".gtif", ".img", ".raw", ".bil", ".bsq", ".bip", ".dat")
+POINT_CLOUD_DROP_SUFFIXES = tuple(s for s in POINT_CLOUD_SUFFIXES if s != ".txt")
+SWATH_SUFFIXES = CUBE_SUFFIXES
 SWATH_DROP_SUFFIXES = (".hdr", ".tif", ".tiff")
 SURVEY_SUFFIXES = (".toml",)
 #: Beyond this distance from the origin (2^17 m) a float32 coordinate's step exceeds 7.8 mm.

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The SpectralCube contract shared by every reader, open_cube dispatch, atomic_output."""
+"""The SpectralCube contract shared by every reader, open_cube dispatch."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 
 from spectral_brdf.core.errors import InputError
 from spectral_brdf.core.io import envi
-from spectral_brdf.core.io.cube import ArrayCube, atomic_output, open_cube
+from spectral_brdf.core.io.cube import ArrayCube, open_cube
 from spectral_brdf.core.io.envi import EnviCube
 from spectral_brdf.core.io.geotiff import GeoTiffCube
 
@@ -61,16 +61,3 @@ def test_close_and_context_manager(shared_data):
         tif.read_rows(0, 2)
     with pytest.raises(ValueError):
         tif.read_rows(0, 2)
-
-
-def test_atomic_output(tmp_path):
-    with atomic_output(tmp_path / "a.txt", tmp_path / "b.txt") as (ta, tb):
-        ta.write_text("A")
-        tb.write_text("B")
-        assert not (tmp_path / "a.txt").exists()
-    assert (tmp_path / "a.txt").read_text() == "A" and (tmp_path / "b.txt").read_text() == "B"
-    with pytest.raises(KeyError):
-        with atomic_output(tmp_path / "c.txt") as (tc,):
-            tc.write_text("C")
-            raise KeyError("fail")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt"]

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT.parent))  # allow running without the editable install
 
 try:
-    from spectral_brdf.core.io.cube import atomic_output
+    from spectral_brdf.core.io.atomic import atomic_output
     from spectral_brdf.core.io.spectra import (Spectrum, read_csv_spectrum, read_envi_library,
                                                write_csv_spectrum)
 except ImportError:  # pragma: no cover - only without the editable install

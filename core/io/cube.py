@@ -20,9 +20,7 @@ from __future__ import annotations
 
 import os
 import threading
-import uuid
 import weakref
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
@@ -30,10 +28,18 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["SpectralCube", "ArrayCube", "open_cube", "atomic_output", "GEOTIFF_SUFFIXES",
+__all__ = ["SpectralCube", "ArrayCube", "open_cube", "GEOTIFF_SUFFIXES", "ENVI_DATA_SUFFIXES",
+           "CUBE_SUFFIXES",
            "ReadBuffer", "pread_rows", "prefetch_rows"]
 
+# The suffixes open_cube reads (lower case); everything else imports these.
 GEOTIFF_SUFFIXES = (".tif", ".tiff", ".gtif")
+#: ENVI binary data files, in the order a header's data file is looked for (.sli: a spectral
+#: library's, read by core.io.spectra)
+ENVI_DATA_SUFFIXES = (".img", ".raw", ".bil", ".bsq", ".bip", ".dat", ".sli", ".bin", ".hyspex")
+#: What a swath file may be called: an ENVI header or data file, or a GeoTIFF
+CUBE_SUFFIXES = ((".hdr",) + GEOTIFF_SUFFIXES
+                 + tuple(s for s in ENVI_DATA_SUFFIXES if s != ".sli"))
 
 
 class SpectralCube:
@@ -653,47 +659,3 @@ def open_cube(path, **kwargs) -> SpectralCube:
     from .envi import open_envi
 
     return open_envi(p, **kwargs)
-
-
-@contextmanager
-def atomic_output(*paths):
-    """Write to temporary files beside each target and rename them on success.
-
-    Yields a list of temporary paths (same folder and suffix as each target). On a normal
-    exit they are renamed onto the targets **in the given order** (put the file that marks
-    completion, e.g. an ENVI .hdr, last); on an exception they are deleted. Shared by the
-    writers of ``core.io``.
-
-    Raises
-    ------
-    InputError
-        If a target folder does not exist or a file cannot be written.
-    """
-    targets = [Path(p) for p in paths]
-    for t in targets:
-        if not t.parent.is_dir():
-            raise InputError(t, "output folder does not exist")
-    token = uuid.uuid4().hex[:8]
-    tmps = [t.with_name(f".{t.stem}.tmp-{os.getpid()}-{token}{t.suffix}") for t in targets]
-    try:
-        yield tmps
-        for tmp, t in zip(tmps, targets):
-            os.replace(tmp, t)
-    except OSError as exc:
-        _remove_all(tmps)
-        where = targets[0]
-        if exc.filename is not None:
-            failed = Path(exc.filename)
-            where = targets[tmps.index(failed)] if failed in tmps else failed
-        raise InputError(where, f"cannot write: {exc.strerror or exc}") from None
-    except BaseException:
-        _remove_all(tmps)
-        raise
-
-
-def _remove_all(paths) -> None:
-    for p in paths:
-        try:
-            os.unlink(p)
-        except FileNotFoundError:
-            pass

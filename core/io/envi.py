@@ -21,7 +21,8 @@ import numpy as np
 
 from ..errors import InputError
 from . import georef
-from .cube import ReadBuffer, SpectralCube, atomic_output, pread_rows
+from .atomic import atomic_output
+from .cube import ENVI_DATA_SUFFIXES, ReadBuffer, SpectralCube, pread_rows
 
 __all__ = [
     "EnviHeader",
@@ -55,7 +56,7 @@ _DTYPE_TO_ENVI = {np.dtype(v).newbyteorder("<"): k for k, v in ENVI_DTYPES.items
 MANDATORY_KEYS = ("samples", "lines", "bands", "data type", "interleave")
 INTERLEAVES = ("bsq", "bil", "bip")
 # Data-file suffixes tried beside a header, in this order (also upper case).
-DATA_SUFFIXES = ("", ".img", ".raw", ".bil", ".bsq", ".bip", ".dat", ".sli", ".bin", ".hyspex")
+DATA_SUFFIXES = ("",) + ENVI_DATA_SUFFIXES
 
 _NM_UNITS = {"nm", "nanometers", "nanometer", "nanometres", "nanometre"}
 _UM_UNITS = {"um", "µm", "micrometers", "micrometer", "micrometres", "micrometre",

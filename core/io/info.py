@@ -9,14 +9,13 @@ import numpy as np
 
 from ..errors import InputError
 from . import envi
-from .cube import GEOTIFF_SUFFIXES, SpectralCube, open_cube
-from .pointcloud import PointCloud, read_point_cloud
+from .cube import ENVI_DATA_SUFFIXES, GEOTIFF_SUFFIXES, SpectralCube, open_cube
+from .pointcloud import POINT_CLOUD_SUFFIXES, PointCloud, read_point_cloud
 from .spectra import SpectralLibrary, Spectrum, read_envi_library, read_spectrum
 
 __all__ = ["describe", "describe_cube", "describe_point_cloud", "describe_library",
            "describe_spectrum"]
 
-_ENVI_DATA_SUFFIXES = (".img", ".raw", ".bil", ".bsq", ".bip", ".dat", ".sli", ".bin")
 _MAX_NAMES = 8
 
 
@@ -40,14 +39,14 @@ def describe(path) -> str:
     suffix = p.suffix.lower()
     if suffix in GEOTIFF_SUFFIXES:
         return describe_cube(open_cube(p))
-    if suffix in (".las", ".laz", ".ply", ".xyz", ".pts"):
+    if suffix in POINT_CLOUD_SUFFIXES and suffix not in (".csv", ".txt"):
         return describe_point_cloud(read_point_cloud(p))
     if suffix in (".csv", ".txt"):
         if _text_columns(p) >= 3:
             return describe_point_cloud(read_point_cloud(p))
         return describe_spectrum(read_spectrum(p))
     has_header = suffix == ".hdr" or _has_sibling_header(p)
-    if suffix in _ENVI_DATA_SUFFIXES + (".hdr",) or has_header:
+    if suffix in ENVI_DATA_SUFFIXES + (".hdr",) or has_header:
         header = envi.read_header(p)
         if header.is_library:
             return describe_library(read_envi_library(p), header)

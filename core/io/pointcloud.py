@@ -22,11 +22,16 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .cube import atomic_output
+from .atomic import atomic_output
 
-__all__ = ["PointCloud", "read_point_cloud", "write_ply", "write_las", "POINT_CLOUD_SUFFIXES"]
+__all__ = ["PointCloud", "read_point_cloud", "write_ply", "write_las", "POINT_CLOUD_SUFFIXES",
+           "LAS_SUFFIXES", "PLY_SUFFIXES", "TEXT_POINT_CLOUD_SUFFIXES"]
 
-POINT_CLOUD_SUFFIXES = (".las", ".laz", ".ply", ".xyz", ".csv", ".txt", ".pts")
+# The suffixes read_point_cloud reads, by reader (lower case); everything else imports these.
+LAS_SUFFIXES = (".las", ".laz")
+PLY_SUFFIXES = (".ply",)
+TEXT_POINT_CLOUD_SUFFIXES = (".xyz", ".csv", ".txt", ".pts")
+POINT_CLOUD_SUFFIXES = LAS_SUFFIXES + PLY_SUFFIXES + TEXT_POINT_CLOUD_SUFFIXES
 
 _NORMAL_NAMES = (("normalx", "normaly", "normalz"), ("normal_x", "normal_y", "normal_z"),
                  ("nx", "ny", "nz"))
@@ -163,11 +168,11 @@ def read_point_cloud(path, origin=None) -> PointCloud:
     if not p.is_file():
         raise InputError(p, "file does not exist")
     suffix = p.suffix.lower()
-    if suffix in (".las", ".laz"):
+    if suffix in LAS_SUFFIXES:
         return _read_las(p, origin)
-    if suffix == ".ply":
+    if suffix in PLY_SUFFIXES:
         return _read_ply(p, origin)
-    if suffix in (".xyz", ".csv", ".txt", ".pts"):
+    if suffix in TEXT_POINT_CLOUD_SUFFIXES:
         return _read_text(p, origin)
     raise InputError(p, f"unknown point cloud suffix {p.suffix!r} (LAS, LAZ, PLY, XYZ, CSV, TXT)")
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..errors import InputError
 from . import envi
-from .cube import atomic_output
+from .atomic import atomic_output
 
 __all__ = [
     "Spectrum",

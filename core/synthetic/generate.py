@@ -41,7 +41,7 @@ import numpy as np
 import tomli_w
 
 from ..errors import InputError
-from ..io.cube import atomic_output
+from ..io.atomic import atomic_output
 from ..io.envi import write_envi
 from ..io.pointcloud import PointCloud, write_las, write_ply
 from ..io.spectra import SpectralLibrary, write_envi_library

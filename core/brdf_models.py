@@ -35,14 +35,28 @@ Models
     gives a hotspot peak at ``w_o = w_i``, i.e. at ``phi_o = 0, theta_o = theta_i`` in the
     local BRDF frame of DESIGN.md. ``RPV(a, 1, 0, 1)`` is ``Lambertian(a)``.
 
-``model_from_dict(d)`` and ``model.to_dict()`` are the JSON form used in truth.json.
+``model_from_dict(d)`` and ``model.to_dict()`` are the JSON form used in truth.json and
+fit.json: ``{"type": <key>, "albedo": [...], <shape parameters>}``.
+
+The registry
+------------
+:data:`MODELS` maps each model's one key (``"diffuse_ggx"``, ``"rpv"``, ``"lambertian"``: the
+``type`` of the JSON form, the fitter's ``model`` name, the CLI's) to its class. Each class
+carries what the rest of the project needs to know about it: its shape parameters with their
+fit bounds and starting grid (:class:`ShapeParameter`), the upper bound of its albedo, the
+fit's hooks (:meth:`BrdfModel.fit_variants`, ``prior_parameter``) and its Principled BSDF
+equivalent (:meth:`BrdfModel.to_principled`). Adding a model is one class decorated with
+``@register`` and one test. Older files naming a model by its class name (``"DiffuseGGX"``)
+are still read.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
@@ -54,6 +68,10 @@ __all__ = [
     "DiffuseGGX",
     "RPV",
     "model_from_dict",
+    "model_class",
+    "MODELS",
+    "ShapeParameter",
+    "Principled",
     "directional_hemispherical_reflectance",
 ]
 
@@ -93,10 +111,112 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", a, b)
 
 
+@dataclass(frozen=True)
+class ShapeParameter:
+    """A model's scalar shape parameter as the fitter sees it (core/fitting.py).
+
+    ``lower`` / ``upper`` bound the fit (they keep the model valid and physically sensible,
+    docs/FITTING.md); ``starts`` is the coarse grid the multi-start search begins from.
+    """
+
+    name: str
+    lower: float
+    upper: float
+    starts: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Principled:
+    """Blender Principled BSDF settings of a model (:meth:`BrdfModel.to_principled`).
+
+    Attributes
+    ----------
+    base_colour : tuple of 3 float
+        Principled Base Color: the albedo spectrum as scene-linear Rec.709, clipped to 0-1.
+    metallic, roughness : float
+        Principled Metallic and Roughness (the fit's, ``alpha = roughness**2`` in both).
+    ior, specular_ior_level : float
+        Principled IOR and Specular IOR Level giving the model's dielectric ``specular_f0``:
+        ``IOR = (1 + sqrt(f0)) / (1 - sqrt(f0))`` at level 0.5; level 0 (no specular) when
+        ``f0 = 0`` or for a Lambertian.
+    albedo_colour : tuple of 3 float
+        The Albedo mode's colour: the directional-hemispherical reflectance at normal
+        incidence as scene-linear Rec.709, clipped to 0-1.
+    model_name : str
+        The model's key (``"diffuse_ggx"`` or ``"lambertian"``).
+    """
+
+    base_colour: tuple[float, float, float]
+    metallic: float
+    roughness: float
+    ior: float
+    specular_ior_level: float
+    albedo_colour: tuple[float, float, float]
+    model_name: str
+
+
+def _rgb(spectrum, weights) -> tuple[float, float, float]:
+    from .preview import spectra_to_rgb
+
+    return tuple(float(v) for v in np.clip(spectra_to_rgb(spectrum, weights), 0.0, 1.0))
+
+
+MODELS: dict[str, type] = {}
+
+
+def register(cls):
+    """Class decorator: add a model to :data:`MODELS` under its ``key``."""
+    if not cls.key or cls.key in MODELS:
+        raise ValueError(f"model key {cls.key!r} is empty or taken")
+    MODELS[cls.key] = cls
+    return cls
+
+
+def model_class(name: str, source=None) -> type:
+    """The model class of a key (``"diffuse_ggx"``) or, for older files, a class name
+    (``"DiffuseGGX"``); InputError naming ``source`` otherwise."""
+    cls = MODELS.get(name) if isinstance(name, str) else None
+    if cls is None:
+        cls = next((c for c in MODELS.values() if c.__name__ == name), None)
+    if cls is None:
+        raise InputError(source, f"unknown BRDF model type {name!r} "
+                                 f"(expected one of {', '.join(MODELS)})")
+    return cls
+
+
 class BrdfModel:
-    """Base of the analytic models: ``evaluate``, ``to_dict``, ``albedo`` (B,)."""
+    """Base of the analytic models: ``evaluate``, ``to_dict``, ``albedo`` (B,), and the class
+    attributes of the registry (see the module docstring)."""
 
     albedo: np.ndarray
+
+    #: The model's one key (JSON ``type``, fitter and CLI name)
+    key: ClassVar[str] = ""
+    #: Shape parameters in fit order, with their bounds and starting grid
+    shape_parameters: ClassVar[tuple[ShapeParameter, ...]] = ()
+    #: Upper bound of the fitted albedo (a Principled base colour is at most 1)
+    albedo_max: ClassVar[float] = math.inf
+    #: The parameter :func:`.fitting.fit_material`'s ``f0_prior`` applies to (None: no prior)
+    prior_parameter: ClassVar[str | None] = None
+    #: The parameter fitted as a choice between :meth:`fit_variants` (None: one variant)
+    choice_parameter: ClassVar[str | None] = None
+
+    @classmethod
+    def fit_variants(cls, fixed: dict, search: str = "binary") -> list[dict]:
+        """The candidate families the fit tries, each a dict of fixed parameters (the lowest
+        robust cost wins). Default: one, ``fixed`` itself."""
+        return [fixed]
+
+    def to_principled(self, wavelengths_nm) -> Principled:
+        """The Principled BSDF settings that render this model (RGB through
+        :func:`.preview.true_colour_weights`).
+
+        Raises
+        ------
+        ValueError
+            A model with no Principled equivalent (RPV).
+        """
+        raise ValueError(f"no Principled BSDF equivalent of a {type(self).__name__} model")
 
     @property
     def bands(self) -> int:
@@ -123,8 +243,8 @@ class BrdfModel:
         raise NotImplementedError
 
     def to_dict(self) -> dict:
-        """JSON-ready dict: ``{"type": <class name>, "albedo": [...], <parameters>}``."""
-        d: dict[str, Any] = {"type": type(self).__name__, "albedo": self.albedo.tolist()}
+        """JSON-ready dict: ``{"type": <key>, "albedo": [...], <parameters>}``."""
+        d: dict[str, Any] = {"type": self.key, "albedo": self.albedo.tolist()}
         for name in self._scalar_fields:
             d[name] = float(getattr(self, name))
         return d
@@ -141,6 +261,7 @@ class BrdfModel:
                      tuple(getattr(self, f) for f in self._scalar_fields)))
 
 
+@register
 @dataclass(frozen=True, eq=False)
 class Lambertian(BrdfModel):
     """Ideal diffuse reflector, ``f = albedo / pi``.
@@ -153,13 +274,23 @@ class Lambertian(BrdfModel):
 
     albedo: np.ndarray
 
+    key: ClassVar[str] = "lambertian"
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "albedo", _spectral(self.albedo, "albedo"))
 
     def _evaluate_valid(self, w_i, w_o, n, cos_i, cos_o):
         return np.broadcast_to(self.albedo / np.pi, (cos_i.size, self.bands))
 
+    def to_principled(self, wavelengths_nm) -> Principled:
+        from .preview import true_colour_weights
 
+        weights = true_colour_weights(wavelengths_nm)
+        albedo = _rgb(directional_hemispherical_reflectance(self, 0.0), weights)
+        return Principled(_rgb(self.albedo, weights), 0.0, 1.0, 1.5, 0.0, albedo, self.key)
+
+
+@register
 @dataclass(frozen=True, eq=False)
 class DiffuseGGX(BrdfModel):
     """Lambertian diffuse plus GGX microfacet specular (Principled-BSDF family).
@@ -183,6 +314,43 @@ class DiffuseGGX(BrdfModel):
 
     _scalar_fields = ("roughness", "specular_f0", "metallic")
 
+    key: ClassVar[str] = "diffuse_ggx"
+    # roughness > 0 keeps the model valid; a dielectric's f0 <= 0.08 is an IOR up to 1.8
+    # (water, glass, plastics, ceramics and common minerals lie below) and is also the top of
+    # Principled BSDF's Specular IOR Level range for IOR 1.5, so every fit renders as fitted.
+    shape_parameters: ClassVar[tuple[ShapeParameter, ...]] = (
+        ShapeParameter("roughness", 0.05, 1.0, (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)),
+        ShapeParameter("specular_f0", 0.0, 0.08, (0.02, 0.04, 0.06, 0.08)),
+        ShapeParameter("metallic", 0.0, 1.0, (0.0, 0.5, 1.0)),
+    )
+    albedo_max: ClassVar[float] = 1.0  # a Principled base colour (and a metal's f0) is <= 1
+    prior_parameter: ClassVar[str | None] = "specular_f0"
+    choice_parameter: ClassVar[str | None] = "metallic"
+
+    @classmethod
+    def fit_variants(cls, fixed: dict, search: str = "binary") -> list[dict]:
+        """With metallic free and ``search="binary"``: a dielectric (metallic 0) and a metal
+        (metallic 1, whose f0 is its albedo so that specular_f0 plays no part and is held at
+        0.04)."""
+        if "metallic" in fixed or search != "binary":
+            return [fixed]
+        return [{**fixed, "metallic": 0.0},
+                {**fixed, "metallic": 1.0, "specular_f0": fixed.get("specular_f0", 0.04)}]
+
+    def to_principled(self, wavelengths_nm) -> Principled:
+        from .preview import true_colour_weights
+
+        weights = true_colour_weights(wavelengths_nm)
+        albedo = _rgb(directional_hemispherical_reflectance(self, 0.0), weights)
+        f0 = float(self.specular_f0)
+        if f0 > 0.0:
+            root = math.sqrt(min(f0, 0.999999))
+            ior, level = (1.0 + root) / (1.0 - root), 0.5
+        else:
+            ior, level = 1.5, 0.0
+        return Principled(_rgb(self.albedo, weights), float(self.metallic), float(self.roughness),
+                          ior, level, albedo, self.key)
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "albedo", _spectral(self.albedo, "albedo"))
         object.__setattr__(self, "roughness",
@@ -199,11 +367,6 @@ class DiffuseGGX(BrdfModel):
     def f0(self) -> np.ndarray:
         """Spectral normal-incidence Fresnel reflectance (B,)."""
         return (1.0 - self.metallic) * self.specular_f0 + self.metallic * self.albedo
-
-    @property
-    def diffuse_albedo(self) -> np.ndarray:
-        """Albedo of the diffuse lobe at normal incidence and view (B,)."""
-        return (1.0 - self.metallic) * (1.0 - self.specular_f0) * self.albedo
 
     def _evaluate_valid(self, w_i, w_o, n, cos_i, cos_o):
         a2 = self.alpha ** 2
@@ -231,6 +394,7 @@ class DiffuseGGX(BrdfModel):
         return spec + w_diffuse[:, None] * diffuse[None, :]
 
 
+@register
 @dataclass(frozen=True, eq=False)
 class RPV(BrdfModel):
     """Rahman-Pinty-Verstraete model with Henyey-Greenstein phase and hotspot terms.
@@ -255,6 +419,14 @@ class RPV(BrdfModel):
 
     _scalar_fields = ("k", "theta_hg", "rho_c")
 
+    key: ClassVar[str] = "rpv"
+    # |theta_hg| < 1 keeps the model valid; rho_c <= 2 keeps the hotspot factor >= 0
+    shape_parameters: ClassVar[tuple[ShapeParameter, ...]] = (
+        ShapeParameter("k", 0.1, 2.5, (0.4, 0.6, 0.8, 1.0, 1.2, 1.6)),
+        ShapeParameter("theta_hg", -0.95, 0.95, (-0.6, -0.3, -0.1, 0.0, 0.1, 0.3, 0.6)),
+        ShapeParameter("rho_c", 0.0, 2.0, (0.2, 0.6, 1.0, 1.4)),
+    )
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "albedo", _spectral(self.albedo, "albedo"))
         object.__setattr__(self, "k", _scalar(self.k, "k", 0.0, lo_open=True))
@@ -277,16 +449,13 @@ class RPV(BrdfModel):
         return shape[:, None] * self.albedo[None, :]
 
 
-_MODELS = {"Lambertian": Lambertian, "DiffuseGGX": DiffuseGGX, "RPV": RPV}
-
-
 def model_from_dict(d: Mapping[str, Any], source: str | None = None) -> BrdfModel:
     """Build a model from its ``to_dict()`` form.
 
     Parameters
     ----------
     d : mapping
-        ``{"type": "Lambertian" | "DiffuseGGX" | "RPV", "albedo": [...], ...}``.
+        ``{"type": <a key of MODELS, or an older file's class name>, "albedo": [...], ...}``.
     source : str, optional
         File the dict came from (e.g. truth.json), named in the error message.
 
@@ -298,13 +467,11 @@ def model_from_dict(d: Mapping[str, Any], source: str | None = None) -> BrdfMode
     if not isinstance(d, Mapping):
         raise InputError(source, f"a BRDF model must be a table, got {type(d).__name__}")
     kind = d.get("type")
-    cls = _MODELS.get(kind)  # type: ignore[arg-type]
-    if cls is None:
-        raise InputError(source, f"unknown BRDF model type {kind!r} "
-                                 f"(expected one of {', '.join(_MODELS)})")
+    cls = model_class(kind, source)
     names = ("albedo",) + cls._scalar_fields
-    missing = [k for k in names if k not in d and not (cls is DiffuseGGX and k in
-                                                        ("specular_f0", "metallic"))]
+    optional = {f.name for f in dataclasses.fields(cls)
+                if f.default is not dataclasses.MISSING}
+    missing = [k for k in names if k not in d and k not in optional]
     if missing:
         raise InputError(source, f"{kind} model is missing {', '.join(missing)}")
     unknown = sorted(set(d) - set(names) - {"type"})

@@ -51,8 +51,10 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 from scipy.optimize import least_squares
 
-from .brdf_models import RPV, BrdfModel, DiffuseGGX, Lambertian, model_from_dict
+from .brdf_models import MODELS, BrdfModel, Lambertian, model_from_dict
 from .errors import InputError
+from .io.atomic import replace_atomically
+from .results import json_ready
 
 __all__ = [
     "MODEL_NAMES",
@@ -71,32 +73,11 @@ __all__ = [
 FIT_JSON = "fit.json"
 FIT_VERSION = 1
 DEFAULT_MIN_CELLS = 12
-MODEL_NAMES = ("diffuse_ggx", "rpv", "lambertian")
-_MODEL_CLASSES = {"diffuse_ggx": DiffuseGGX, "rpv": RPV, "lambertian": Lambertian}
+#: The models the fitter knows: the keys of the registry (core/brdf_models.py), which carries
+#: each model's shape parameters, bounds, albedo limit and fit hooks
+MODEL_NAMES = tuple(MODELS)
 _LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
 _WEIGHTS = ("sem", "count", "uniform")
-
-# Shape parameters of each model: (name, lower bound, upper bound, coarse grid for the search).
-# Bounds keep the models valid (roughness > 0, |theta_hg| < 1) and physically sensible
-# (a dielectric's f0 <= 0.08 is an IOR up to 1.8 — water, glass, plastics, ceramics and common
-# minerals lie below — and is also the top of Principled BSDF's Specular IOR Level range for
-# IOR 1.5, so every fit renders as fitted; RPV's hotspot factor stays >= 0).
-_SHAPE_PARAMS: dict[str, tuple[tuple[str, float, float, tuple[float, ...]], ...]] = {
-    "diffuse_ggx": (
-        ("roughness", 0.05, 1.0, (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)),
-        ("specular_f0", 0.0, 0.08, (0.02, 0.04, 0.06, 0.08)),
-        ("metallic", 0.0, 1.0, (0.0, 0.5, 1.0)),
-    ),
-    "rpv": (
-        ("k", 0.1, 2.5, (0.4, 0.6, 0.8, 1.0, 1.2, 1.6)),
-        ("theta_hg", -0.95, 0.95, (-0.6, -0.3, -0.1, 0.0, 0.1, 0.3, 0.6)),
-        ("rho_c", 0.0, 2.0, (0.2, 0.6, 1.0, 1.4)),
-    ),
-    "lambertian": (),
-}
-# Upper bound of the albedo: a Principled base colour (and a metal's f0) is at most 1; RPV's
-# rho_0 and a measured Lambert albedo are left unbounded above.
-_ALBEDO_MAX = {"diffuse_ggx": 1.0, "rpv": np.inf, "lambertian": np.inf}
 
 
 @dataclass(frozen=True, eq=False)
@@ -205,7 +186,7 @@ class FitResult:
             "f_scale": float(self.f_scale),
             "angles": self.angles,
             "n_evaluations": int(self.n_evaluations),
-            "details": _json_ready(dict(self.extra)),
+            "details": json_ready(dict(self.extra)),
             "units": {"rmse": "1/sr", "brdf": "1/sr"},
         }
 
@@ -348,7 +329,7 @@ class _Problem:
         Evaluated through :mod:`.brdf_models` with a two-band albedo (0, 1), so the fit uses
         exactly the physics the renderer and the truth use.
         """
-        cls = _MODEL_CLASSES[self.model_name]
+        cls = MODELS[self.model_name]
         model = cls(albedo=np.array([0.0, 1.0]), **shape)
         f = model.evaluate(self.w_i, self.w_o, self.n)
         return f[:, 0], f[:, 1] - f[:, 0]
@@ -617,7 +598,7 @@ def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str =
 
         source = brdf_table if source is None else source
         brdf_table = read_material_brdf(brdf_table)
-    if model not in _MODEL_CLASSES:
+    if model not in MODELS:
         raise InputError(source, f"unknown BRDF model {model!r} (expected one of "
                                  f"{', '.join(MODEL_NAMES)})")
     if loss not in _LOSSES:
@@ -633,7 +614,8 @@ def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str =
     _check_table(brdf_table, source)
     if layer == "trimmed_mean" and "trimmed_mean" not in brdf_table:
         raise InputError(source, "has no trimmed_mean layer to fit")
-    params = _SHAPE_PARAMS[model]
+    cls = MODELS[model]
+    params = tuple((p.name, p.lower, p.upper, p.starts) for p in cls.shape_parameters)
     fixed = {k: float(v) for k, v in (fixed or {}).items()}
     unknown = sorted(set(fixed) - {p[0] for p in params})
     if unknown:
@@ -669,20 +651,17 @@ def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str =
     w_o = _local_direction(theta_o[use], phi_o[use])
     problem = _Problem(model_name=model, w_i=w_i, w_o=w_o, n=np.array([0.0, 0.0, 1.0]), y=y,
                        w=_residual_weights(weights, c, y, std[use], std_floor), loss="linear",
-                       f_scale=1.0, albedo_max=_ALBEDO_MAX[model],
+                       f_scale=1.0, albedo_max=cls.albedo_max,
                        irls_iterations=int(irls_iterations))
-    # The candidate families: for diffuse_ggx with metallic free and metallic="binary", a
-    # dielectric (metallic 0) and a metal (metallic 1, whose f0 is its albedo so that
-    # specular_f0 plays no part and is held at 0.04); the lower robust cost wins.
-    variants = [fixed]
-    if model == "diffuse_ggx" and "metallic" not in fixed and metallic == "binary":
-        variants = [{**fixed, "metallic": 0.0},
-                    {**fixed, "metallic": 1.0, "specular_f0": fixed.get("specular_f0", 0.04)}]
+    # The candidate families (the model's fit_variants: for diffuse_ggx with metallic free
+    # and metallic="binary", a dielectric and a metal); the lower robust cost wins.
+    variants = cls.fit_variants(fixed, metallic)
     evaluations = 0
     starts: list[list[dict]] = [[] for _ in variants]
     prior = ()
-    if model == "diffuse_ggx" and "specular_f0" not in fixed and f0_prior is not None:
-        prior = (("specular_f0", float(f0_prior[0]), float(f0_prior[1])),)
+    if cls.prior_parameter is not None and cls.prior_parameter not in fixed \
+            and f0_prior is not None:
+        prior = ((cls.prior_parameter, float(f0_prior[0]), float(f0_prior[1])),)
     sigma = None if f_scale is None else float(f_scale) / outlier_threshold
     if sigma is None and (loss != "linear" or prior):
         # Robust scale from a plain least-squares fit: 1.4826 times the median absolute
@@ -721,9 +700,9 @@ def fit_material(brdf_table: Mapping[str, Any] | str | os.PathLike, model: str =
     cost, shape, albedo = best
     extra["cost"] = cost
     if len(variants) > 1:
-        extra["cost_by_metallic"] = {str(fx["metallic"]): cv
-                                     for fx, cv in zip(variants, variant_costs)}
-    fitted = _MODEL_CLASSES[model](albedo=albedo, **shape)
+        extra[f"cost_by_{cls.choice_parameter}"] = {str(fx[cls.choice_parameter]): cv
+                                                   for fx, cv in zip(variants, variant_costs)}
+    fitted = cls(albedo=albedo, **shape)
     q = _quality(fitted.evaluate(w_i, w_o, problem.n), y, c)
     return FitResult(model_name=model, requested_model=model, model=fitted, wavelengths_nm=wl,
                      rmse=q["rmse"], r2=q["r2"], rmse_overall=q["rmse_overall"],
@@ -780,7 +759,7 @@ def fit_results_dir(results_dir: str | os.PathLike,
     summary = read_summary(root)
     names = [models] if isinstance(models, str) else list(models)
     for name in names:
-        if name not in _MODEL_CLASSES:
+        if name not in MODELS:
             raise InputError(None, f"unknown BRDF model {name!r} (expected one of "
                                    f"{', '.join(MODEL_NAMES)})")
     slugs = [m["slug"] for m in summary.get("materials") or []]
@@ -804,32 +783,9 @@ def fit_results_dir(results_dir: str | os.PathLike,
     return out
 
 
-def _json_ready(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_ready(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_ready(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return _finite_or_none(obj)
-    return obj
-
-
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    text = json.dumps(_json_ready(obj), indent=1, allow_nan=False) + "\n"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    text = json.dumps(json_ready(obj), indent=1, allow_nan=False) + "\n"
+    replace_atomically(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
 def write_fits(results_dir: str | os.PathLike, fits: Mapping[str, Mapping[str, FitResult]], *,

@@ -59,11 +59,6 @@ def _moments_of(stats, ddof: int):
     return count, mean, std
 
 
-def _float_or_none(x) -> float | None:
-    x = float(x)
-    return x if np.isfinite(x) else None
-
-
 # --------------------------------------------------------------------------------------------
 # Table 1
 # --------------------------------------------------------------------------------------------

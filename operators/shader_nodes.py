@@ -19,13 +19,11 @@ type that has the name is renamed out of the way, never deleted.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-
 import bpy
 import numpy as np
 
 from . import mesh_data
+from ..core.brdf_models import Principled
 
 GROUP_PREFIX = "Spectral BRDF - "
 SUN_GROUP = "Spectral BRDF Sun"
@@ -40,67 +38,16 @@ _VERSION_KEY = "spectral_brdf_version"
 _DEGENERATE = 1e-6
 
 
-@dataclass(frozen=True)
-class FittedShading:
-    """What the Fitted and Albedo modes need of a material's fit (plain numbers).
-
-    Attributes
-    ----------
-    base_colour : tuple of 3 float
-        Principled Base Color: the fitted albedo spectrum as scene-linear Rec.709, clipped
-        to 0-1.
-    metallic, roughness : float
-        Principled Metallic and Roughness (the fit's, ``alpha = roughness**2`` in both).
-    ior, specular_ior_level : float
-        Principled IOR and Specular IOR Level giving the fit's dielectric ``specular_f0``:
-        ``IOR = (1 + sqrt(f0)) / (1 - sqrt(f0))`` at level 0.5; level 0 (no specular) when
-        ``f0 = 0`` or for a Lambertian.
-    albedo_colour : tuple of 3 float
-        The Albedo mode's colour: the fit's directional-hemispherical reflectance at normal
-        incidence as scene-linear Rec.709, clipped to 0-1.
-    model_name : str
-        ``"diffuse_ggx"`` or ``"lambertian"``.
-    """
-
-    base_colour: tuple[float, float, float]
-    metallic: float
-    roughness: float
-    ior: float
-    specular_ior_level: float
-    albedo_colour: tuple[float, float, float]
-    model_name: str
+#: What the Fitted and Albedo modes need of a material's fit (plain numbers): the model's
+#: :meth:`core.brdf_models.BrdfModel.to_principled`.
+FittedShading = Principled
 
 
 def fitted_shading(model, wavelengths_nm) -> FittedShading:
-    """Principled BSDF settings of a fitted :class:`core.brdf_models.DiffuseGGX` or
-    :class:`~core.brdf_models.Lambertian` (RGB through :func:`core.preview.true_colour_weights`).
-
-    Raises
-    ------
-    ValueError
-        Another model (an RPV fit has no Principled equivalent).
-    """
-    from ..core.brdf_models import DiffuseGGX, Lambertian, directional_hemispherical_reflectance
-    from ..core.preview import spectra_to_rgb, true_colour_weights
-
-    weights = true_colour_weights(wavelengths_nm)
-
-    def rgb(spectrum):
-        return tuple(float(v) for v in np.clip(spectra_to_rgb(spectrum, weights), 0.0, 1.0))
-
-    albedo = rgb(directional_hemispherical_reflectance(model, 0.0))
-    if isinstance(model, DiffuseGGX):
-        f0 = float(model.specular_f0)
-        if f0 > 0.0:
-            root = math.sqrt(min(f0, 0.999999))
-            ior, level = (1.0 + root) / (1.0 - root), 0.5
-        else:
-            ior, level = 1.5, 0.0
-        return FittedShading(rgb(model.albedo), float(model.metallic), float(model.roughness),
-                             ior, level, albedo, "diffuse_ggx")
-    if isinstance(model, Lambertian):
-        return FittedShading(rgb(model.albedo), 0.0, 1.0, 1.5, 0.0, albedo, "lambertian")
-    raise ValueError(f"no Principled BSDF equivalent of a {type(model).__name__} model")
+    """Principled BSDF settings of a fitted model (its
+    :meth:`core.brdf_models.BrdfModel.to_principled`; ValueError for a model with no Principled
+    equivalent, an RPV fit)."""
+    return model.to_principled(wavelengths_nm)
 
 
 # --------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from spectral_brdf.core import brdf_models
 from spectral_brdf.core.brdf_models import (
     RPV,
     DiffuseGGX,
@@ -210,3 +211,55 @@ def test_model_from_dict_errors_name_the_file():
     with pytest.raises(InputError, match="roughness"):
         model_from_dict({"type": "DiffuseGGX", "albedo": [0.1], "roughness": 0.0},
                         source="truth.json")
+
+
+# --------------------------------------------------------------------------------------------
+# The registry (core.brdf_models.MODELS): what every model carries
+
+
+@pytest.mark.parametrize("key", list(brdf_models.MODELS))
+def test_every_registered_model_carries_its_key_bounds_and_round_trip(key):
+    cls = brdf_models.MODELS[key]
+    assert cls.key == key and brdf_models.model_class(key) is cls
+    assert brdf_models.model_class(cls.__name__) is cls  # older files: the class name
+    names = [p.name for p in cls.shape_parameters]
+    assert names == list(cls._scalar_fields)
+    for p in cls.shape_parameters:
+        assert p.lower < p.upper
+        assert all(p.lower <= s <= p.upper for s in p.starts), p
+    # the fit bounds are valid parameters of the model, and the JSON form names the key
+    for corner in ("lower", "upper"):
+        model = cls(albedo=[0.2, 0.4], **{p.name: getattr(p, corner)
+                                          for p in cls.shape_parameters})
+        d = json.loads(json.dumps(model.to_dict()))
+        assert d["type"] == key
+        assert model_from_dict(d) == model
+        old = dict(d, type=cls.__name__)
+        assert model_from_dict(old) == model
+
+
+def test_registry_keys_are_the_fitters_and_unknown_names_are_refused():
+    from spectral_brdf.core.fitting import MODEL_NAMES
+
+    assert set(MODEL_NAMES) == {"diffuse_ggx", "rpv", "lambertian"} == set(brdf_models.MODELS)
+    with pytest.raises(InputError, match=r"^fit.json: unknown BRDF model type 'phong' "
+                                         r"\(expected one of lambertian, diffuse_ggx, rpv\)"):
+        brdf_models.model_class("phong", source="fit.json")
+
+
+def test_to_principled_of_each_model():
+    wl = np.arange(400.0, 1000.0, 10.0)
+    grey = np.full(wl.size, 0.3)
+    # f0 = 0.04 is IOR 1.5 at Specular IOR Level 0.5: (1 + 0.2) / (1 - 0.2)
+    p = DiffuseGGX(grey, roughness=0.5, specular_f0=0.04, metallic=0.0).to_principled(wl)
+    assert p.model_name == "diffuse_ggx"
+    assert (p.metallic, p.roughness, p.specular_ior_level) == (0.0, 0.5, 0.5)
+    assert p.ior == pytest.approx(1.5, rel=1e-12)
+    np.testing.assert_allclose(p.base_colour, 0.3, rtol=1e-12)
+    # a grey Lambertian's hemispherical albedo is its albedo; no specular
+    q = Lambertian(grey).to_principled(wl)
+    assert (q.metallic, q.roughness, q.ior, q.specular_ior_level) == (0.0, 1.0, 1.5, 0.0)
+    np.testing.assert_allclose(q.albedo_colour, 0.3, rtol=1e-9)
+    assert DiffuseGGX(grey, 0.5, specular_f0=0.0).to_principled(wl).specular_ior_level == 0.0
+    with pytest.raises(ValueError, match="no Principled BSDF equivalent of a RPV"):
+        RPV(grey, 0.8, -0.1, 0.7).to_principled(wl)

@@ -6,12 +6,12 @@ fallback, fit.json round trips, and the tiny demo survey against its ground trut
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from spectral_brdf.core import cli
 from spectral_brdf.core.brdf_models import RPV, DiffuseGGX, Lambertian, model_from_dict
 from spectral_brdf.core.errors import InputError
 from spectral_brdf.core.fitting import (
@@ -319,10 +319,12 @@ def test_user_errors_are_one_line_input_errors(tmp_path):
 
 
 @pytest.fixture(scope="session")
-def demo_results(tmp_path_factory):
+def demo_results(tiny, tiny_run, tmp_path_factory):
+    """``survey/`` (the session's tiny demo, tests/conftest.py) and ``res/``: a copy of its
+    run's results, since the fits are written into it (fit.json, summary.json ``fits``)."""
     root = tmp_path_factory.mktemp("fit_demo")
-    assert cli.main(["demo", str(root / "survey"), "--size", "tiny", "--generate-only"]) == 0
-    assert cli.main(["run", str(root / "survey" / "survey.toml"), "--out", str(root / "res")]) == 0
+    (root / "survey").symlink_to(tiny, target_is_directory=True)
+    shutil.copytree(tiny_run["out"], root / "res")
     return root
 
 

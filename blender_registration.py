@@ -12,7 +12,7 @@ import bpy
 
 from . import blender_properties
 from .operators import demo
-from .operators import pick, pipeline_ops
+from .operators import jobs, pick, pipeline_ops
 from .operators import importers
 from .panels import main as main_panel
 from .operators import shading
@@ -108,7 +108,7 @@ def unregister() -> None:
     global _cli_handle
     # Blender frees running modal operators of unregistered classes without their cancel():
     # stop the jobs (worker, timer, progress) and the picker first.
-    pipeline_ops.stop_all_modal(bpy.context)
+    jobs.stop_all_modal(bpy.context)
     if _cli_handle is not None:
         bpy.utils.unregister_cli_command(_cli_handle)
         _cli_handle = None

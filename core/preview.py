@@ -359,3 +359,15 @@ def encode_srgb8(rgba) -> np.ndarray:
     out[..., :3] = np.rint(np.asarray(encoded) * 255.0)
     out[..., 3] = np.rint(np.clip(a[..., 3], 0.0, 1.0) * 255.0)
     return out
+
+
+def linear_to_srgb(linear) -> np.ndarray:
+    """Scene-linear 0-1 (Blender's COLOR properties) to sRGB-encoded 0-1 (IEC 61966-2-1)."""
+    c = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
+    return np.asarray(_import_colour().cctf_encoding(c, function="sRGB"), dtype=np.float64)
+
+
+def srgb_to_linear(srgb) -> np.ndarray:
+    """sRGB-encoded 0-1 (a survey's display colours) to scene-linear 0-1, the inverse."""
+    c = np.clip(np.asarray(srgb, dtype=np.float64), 0.0, 1.0)
+    return np.asarray(_import_colour().cctf_decoding(c, function="sRGB"), dtype=np.float64)

@@ -427,6 +427,23 @@ class MaterialCandidate:
     direction: np.ndarray
 
 
+#: A proposed material's SAM threshold is this many times its cluster's 95th-percentile angle
+CANDIDATE_THRESHOLD_FACTOR = 1.5
+#: ... kept within these bounds (radians): a positive threshold, at most a right angle
+CANDIDATE_THRESHOLD_RANGE_RAD = (1e-3, math.pi / 2)
+
+
+def candidate_threshold_rad(candidate: MaterialCandidate) -> float:
+    """The SAM threshold (radians) a proposed material starts with.
+
+    ``1.5 x`` the cluster's 95th-percentile angle to its direction: the cluster's own pixels
+    pass with a margin (a pixel at the cluster's edge is ~1.5 times farther than most), while
+    clusters farther apart than that stay apart; clipped to (1e-3 rad, pi/2).
+    """
+    lo, hi = CANDIDATE_THRESHOLD_RANGE_RAD
+    return float(min(max(CANDIDATE_THRESHOLD_FACTOR * candidate.p95_angle_rad, lo), hi))
+
+
 def _sample_pixels(cube, band_idx, nb, n_sample, rng, rows_per_chunk, transform=None):
     lines, samples = int(cube.lines), int(cube.samples)
     total = lines * samples

@@ -11,7 +11,8 @@ import os
 
 import bpy
 
-from .pipeline_ops import Job, JobOperator, import_survey
+from .jobs import Job, JobOperator
+from .pipeline_ops import import_survey
 
 _TINY = ("tiny", "Tiny", "A few seconds; the size the tests use")
 _DEMO = ("demo", "Demo", "The default demo survey")

@@ -215,24 +215,3 @@ def image_pixels(img: bpy.types.Image) -> np.ndarray:
     img.pixels.foreach_get(out)
     return out.reshape(h, w, c)[::-1]
 
-
-def _colour():
-    import warnings
-
-    # colour-science warns at import time about optional plotting dependencies (matplotlib).
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        import colour
-    return colour
-
-
-def linear_to_srgb(linear) -> np.ndarray:
-    """Scene-linear 0-1 (Blender's COLOR properties) to sRGB-encoded 0-1 (IEC 61966-2-1)."""
-    c = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
-    return np.asarray(_colour().cctf_encoding(c, function="sRGB"), dtype=np.float64)
-
-
-def srgb_to_linear(srgb) -> np.ndarray:
-    """sRGB-encoded 0-1 (a survey's display colours) to scene-linear 0-1, the inverse."""
-    c = np.clip(np.asarray(srgb, dtype=np.float64), 0.0, 1.0)
-    return np.asarray(_colour().cctf_decoding(c, function="sRGB"), dtype=np.float64)

@@ -267,7 +267,7 @@ class SPECTRAL_BRDF_OT_pick_reference(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        from .pipeline_ops import modal_running
+        from .jobs import modal_running
 
         props = getattr(context.scene, "spectral_brdf", None)
         if props is None or not len(props.materials):
@@ -295,7 +295,7 @@ class SPECTRAL_BRDF_OT_pick_reference(bpy.types.Operator):
         return {"FINISHED"}
 
     def invoke(self, context, event):
-        from .pipeline_ops import begin_modal
+        from .jobs import begin_modal
 
         if context.area is None or context.area.type != "VIEW_3D":
             self.report({"ERROR"}, "Pick Reference runs in a 3D Viewport")
@@ -318,7 +318,7 @@ class SPECTRAL_BRDF_OT_pick_reference(bpy.types.Operator):
         return result
 
     def _end(self, context):
-        from .pipeline_ops import end_modal
+        from .jobs import end_modal
 
         self._session.stop(context)
         end_modal(PickSession.kind, self._session)

@@ -71,6 +71,22 @@ def test_every_core_module_imports_without_blender():
     assert report["leaked"] == []
 
 
+#: The bpy-free helper modules of operators/ (their pure functions are tested without Blender)
+BPY_FREE_OPERATOR_MODULES = ["spectral_brdf.operators.survey_data"]
+
+
+def test_bpy_free_operator_helpers_import_without_blender():
+    proc = subprocess.run(
+        [sys.executable, "-c", _BLOCKER, json.dumps(BLOCKED),
+         json.dumps(BPY_FREE_OPERATOR_MODULES)],
+        capture_output=True, text=True, timeout=300, cwd=REPO_ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["failures"] == {}, "\n".join(f"{k}:\n{v}" for k, v in report["failures"].items())
+    assert report["leaked"] == []
+
+
 def test_blocker_really_blocks():
     # The same harness must fail on a module that imports bpy, or the test above proves nothing.
     proc = subprocess.run(

@@ -418,3 +418,14 @@ def test_propose_materials_is_seeded_and_validates():
         propose_materials(ArrayCube(data), angle_rad=2.0, source="swath.hdr")
     with pytest.raises(InputError, match="every sampled pixel is masked"):
         propose_materials(ArrayCube(np.zeros((3, 3, 4))), source="swath.hdr")
+
+
+def test_a_proposed_materials_threshold_is_1_5_times_its_p95_angle_clipped():
+    from spectral_brdf.core.sam import MaterialCandidate, candidate_threshold_rad
+
+    def cand(p95):
+        return MaterialCandidate(np.ones(3), 10, 0.5, 0, 0, p95 / 2, p95, np.ones(3) / 3 ** 0.5)
+
+    assert candidate_threshold_rad(cand(0.04)) == pytest.approx(0.06, rel=1e-15)
+    assert candidate_threshold_rad(cand(0.0)) == 1e-3
+    assert candidate_threshold_rad(cand(2.0)) == math.pi / 2

@@ -222,16 +222,16 @@ def test_a_swath_file_gone_ends_picking_with_one_line(imported, tmp_path):
 
 
 def test_one_picker_at_a_time_and_unregister_ends_it(imported, addon):
-    from spectral_brdf.operators import pipeline_ops
+    from spectral_brdf.operators import jobs
     from spectral_brdf.operators.pick import PickSession
 
     session = PickSession(Reports())
-    pipeline_ops.begin_modal(imported, PickSession.kind, session)
+    jobs.begin_modal(imported, PickSession.kind, session)
     with pytest.raises(RuntimeError, match="Already picking"):
         bpy.ops.spectral_brdf.pick_reference(location=(0.0, 0.0, 0.0))
     addon.unregister()
     try:
-        assert not pipeline_ops.modal_running(PickSession.kind)
+        assert not jobs.modal_running(PickSession.kind)
     finally:
         addon.register()
     assert bpy.ops.spectral_brdf.pick_reference.poll()

@@ -109,7 +109,7 @@ def cancel_midway(context, job, finish) -> "Reports":
 
     Asserts the driver ends CANCELLED; returns the reports.
     """
-    from spectral_brdf.operators.pipeline_ops import ModalDriver
+    from spectral_brdf.operators.jobs import ModalDriver
 
     reports = Reports()
     seen, release = gated(job)
@@ -265,7 +265,8 @@ def test_segment_rerun_replaces_and_undo_restores(imported):
 
 
 def test_segment_modal_driver_progress_and_finish(imported, core_segmentation):
-    from spectral_brdf.operators.pipeline_ops import ModalDriver, segment_job
+    from spectral_brdf.operators.jobs import ModalDriver
+    from spectral_brdf.operators.pipeline_ops import segment_job
 
     reports = Reports()
     job, finish = segment_job(imported)
@@ -294,7 +295,7 @@ def test_a_running_job_refuses_a_second_start_and_unregister_stops_it(imported, 
     """Blender frees a running modal operator of an unregistered class without its cancel():
     unregister() itself must cancel the worker and remove the timer and the progress."""
     from spectral_brdf.core.pipeline import Cancelled
-    from spectral_brdf.operators import pipeline_ops
+    from spectral_brdf.operators import jobs, pipeline_ops
 
     before = data_counts()
     job, finish = pipeline_ops.segment_job(imported)
@@ -312,9 +313,9 @@ def test_a_running_job_refuses_a_second_start_and_unregister_stops_it(imported, 
 
     job.work = until_cancelled
     reports = Reports()
-    driver = pipeline_ops.ModalDriver(job, finish, reports)
-    pipeline_ops.begin_modal(imported, "segment", driver)
-    assert driver.running and pipeline_ops.job_running("segment")
+    driver = jobs.ModalDriver(job, finish, reports)
+    jobs.begin_modal(imported, "segment", driver)
+    assert driver.running and jobs.job_running("segment")
     assert not bpy.ops.spectral_brdf.segment.poll()
     with pytest.raises(RuntimeError, match="Segmentation is already running"):
         bpy.ops.spectral_brdf.segment()
@@ -323,7 +324,7 @@ def test_a_running_job_refuses_a_second_start_and_unregister_stops_it(imported, 
     try:
         assert job.done.is_set() and isinstance(job.error, Cancelled)
         assert not driver.running
-        assert not pipeline_ops.modal_running("segment")
+        assert not jobs.modal_running("segment")
         assert not job._thread.is_alive()
     finally:
         addon.register()
@@ -523,7 +524,8 @@ def test_default_results_folder(addon, tmp_path):
 
 
 def test_results_of_another_layout_are_reported(imported, tmp_path):
-    from spectral_brdf.operators.pipeline_ops import ModalDriver, brdf_job
+    from spectral_brdf.operators.jobs import ModalDriver
+    from spectral_brdf.operators.pipeline_ops import brdf_job
 
     # A finished job whose folder is not a results folder: the finish reports, builds nothing.
     reports = Reports()

@@ -23,6 +23,7 @@ import math
 import os
 import re
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,7 @@ import numpy as np
 
 from . import figures
 from .errors import InputError
-from .io.cube import atomic_output
+from .io.atomic import replace_atomically
 from .io.survey import slug as _slug
 
 LAYOUT_VERSION = 1
@@ -67,22 +68,14 @@ def _software_version() -> str:
 # Small helpers
 
 
-def _replace_atomically(path: Path, write) -> None:
-    """``write(tmp)`` to a temporary name beside ``path`` (same suffix: numpy insists on
-    .npz), then rename it onto ``path``; the parent folders are created."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_output(path) as (tmp,):
-        write(tmp)
-
-
-def _jsonable(obj: Any) -> Any:
+def json_ready(obj: Any) -> Any:
     """numpy -> Python, NaN/inf -> None, tuples -> lists, paths -> str, keys -> str."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): json_ready(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [json_ready(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
+        return json_ready(obj.tolist())
     if isinstance(obj, (bool, np.bool_)):
         return bool(obj)
     if isinstance(obj, (int, np.integer)):
@@ -321,8 +314,8 @@ class ResultsWriter:
         folder = self.material_dir(slug)
         npz_rel = folder / BRDF_NPZ
         exr_rel = folder / BRDF_EXR
-        _replace_atomically(self.path / npz_rel, lambda p: np.savez_compressed(p, **data))
-        _replace_atomically(self.path / exr_rel,
+        replace_atomically(self.path / npz_rel, lambda p: np.savez_compressed(p, **data))
+        replace_atomically(self.path / exr_rel,
                             lambda p: _write_brdf_exr(p, data, material_name or slug))
         return {"npz": npz_rel, "exr": exr_rel}
 
@@ -336,7 +329,7 @@ class ResultsWriter:
             if array.dtype != np.uint8:
                 raise ValueError("a PNG array must be uint8")
             image = Image.fromarray(array)
-        _replace_atomically(target, lambda p: image.save(p, format="PNG"))
+        replace_atomically(target, lambda p: image.save(p, format="PNG"))
         return rel
 
     def write_material_figures(self, slug: str, count, mean, wavelengths_nm, theta_i_edges_deg,
@@ -360,16 +353,16 @@ class ResultsWriter:
             raise ValueError(f"summary layout_version {version} != {LAYOUT_VERSION}")
         data.setdefault("software", {"name": "spectral-brdf-capture",
                                      "version": _software_version()})
-        text = json.dumps(_jsonable(data), indent=2, allow_nan=False, ensure_ascii=False) + "\n"
+        text = json.dumps(json_ready(data), indent=2, allow_nan=False, ensure_ascii=False) + "\n"
         rel, target = self._target(SUMMARY_NAME)
-        _replace_atomically(target, lambda p: p.write_text(text, encoding="utf-8"))
+        replace_atomically(target, lambda p: p.write_text(text, encoding="utf-8"))
         self._summary_written = True
         return rel
 
     def write_report(self, markdown: str) -> Path:
         """``report.md`` (see :func:`report_markdown`)."""
         rel, target = self._target(REPORT_NAME)
-        _replace_atomically(target, lambda p: p.write_text(markdown, encoding="utf-8"))
+        replace_atomically(target, lambda p: p.write_text(markdown, encoding="utf-8"))
         return rel
 
     def write_label_raster(self, swath_name: str, labels, transform=None, class_names=None,
@@ -790,3 +783,55 @@ def report_markdown(summary: dict) -> str:
                 f"![coverage of {m['name']}]({base}/{COVERAGE_PNG})", "",
                 f"![BRDF of {m['name']}]({base}/{BRDF_BAND_PNG})", ""]
     return "\n".join(out)
+
+
+# --------------------------------------------------------------------------------------------
+# Plain text for the command line
+
+
+def print_tables(summary: dict, stream=None) -> None:
+    """Print Tables 1-5 and the validation (the command line's view of the summary)."""
+    stream = stream or sys.stdout
+    print(report_markdown(summary), file=stream)
+    if summary.get("validation"):
+        print(validation_text(summary), file=stream)
+
+
+def _pct_text(v) -> str:
+    return "n/a" if v is None or not np.isfinite(v) else f"{100.0 * v:.2f} %"
+
+
+def _deg_text(v) -> str:
+    return "n/a" if v is None or not np.isfinite(v) else f"{v:.2f} deg"
+
+
+def validation_text(summary: dict) -> str:
+    """The validation against the ground truth as plain text (overall, then per material)."""
+    v = summary.get("validation") or {}
+    seg, nor, brdf = v.get("segmentation") or {}, v.get("normals") or {}, v.get("brdf") or {}
+    acc, kappa = seg.get("overall_accuracy"), seg.get("kappa")
+    lines = ["Validation against the ground truth",
+             f"  segmentation: overall accuracy "
+             f"{'n/a' if acc is None else f'{acc:.5f}'}, kappa "
+             f"{'n/a' if kappa is None else f'{kappa:.4f}'} over {seg.get('pixels', 0):,} "
+             "truly sunlit pixels",
+             f"  normals on planar facets: median {_deg_text(nor.get('median_deg'))}, p95 "
+             f"{_deg_text(nor.get('p95_deg'))} ({nor.get('count', 0):,} samples); all samples: "
+             f"median {_deg_text((nor.get('all_samples') or {}).get('median_deg'))}",
+             f"  BRDF cells (>= {brdf.get('min_samples', 10)} samples): median relative "
+             f"error {_pct_text(brdf.get('median_relative_error'))}, p95 "
+             f"{_pct_text(brdf.get('p95_relative_error'))} over {brdf.get('cells', 0):,} cells",
+             "  per material:        normals median / p95      BRDF median / p95        cells"]
+    per_class = seg.get("per_class") or {}
+    for m in summary.get("materials") or []:
+        mv = m.get("validation") or {}
+        mn, mb = mv.get("normals") or {}, mv.get("brdf") or {}
+        pc = per_class.get(str(m["id"])) or per_class.get(m["id"]) or {}
+        pa = pc.get("producer_accuracy")
+        lines.append(f"    {m['id']:>2} {m['name'][:18]:18s} "
+                     f"{_deg_text(mn.get('median_deg')):>10} / "
+                     f"{_deg_text(mn.get('p95_deg')):>10}   "
+                     f"{_pct_text(mb.get('median_relative_error')):>8}"
+                     f" / {_pct_text(mb.get('p95_relative_error')):>8}   {mb.get('cells', 0):>5}"
+                     f"   (producer's accuracy {'n/a' if pa is None else f'{pa:.4f}'})")
+    return "\n".join(lines)

@@ -17,7 +17,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import InputError
-from ..io.cube import atomic_output
+from ..io.atomic import atomic_output
 from ..results import _software_version
 from . import common
 from .principled import principled_parameters

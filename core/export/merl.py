@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.cube import atomic_output
+from ..io.atomic import atomic_output
 from . import common
 
 __all__ = ["RES_THETA_H", "RES_THETA_D", "RES_PHI_D", "SCALES", "FROM_FIT", "BELOW_HORIZON",

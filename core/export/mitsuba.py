@@ -41,7 +41,7 @@ import numpy as np
 
 from ..brdf_models import DiffuseGGX, Lambertian
 from ..errors import InputError
-from ..io.cube import atomic_output
+from ..io.atomic import atomic_output
 from ..results import _software_version
 from . import common
 from .mitsuba_measured import PLUGIN_NAME, measured_table, write_measured_table

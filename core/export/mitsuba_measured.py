@@ -74,7 +74,7 @@ def measured_table(table, model) -> dict:
 
 def write_measured_table(path, arrays: dict, *, material_name: str, model) -> None:
     """Write the plugin's ``.measured.npz`` atomically (no pickles)."""
-    from ..io.cube import atomic_output
+    from ..io.atomic import atomic_output
 
     with atomic_output(path) as (tmp,):
         with open(tmp, "wb") as f:
@@ -142,7 +142,9 @@ class MeasuredTable:
 def sampling_lobe(model_dict) -> tuple[float, float]:
     """(q, alpha): the GGX share of the plugin's sampling mixture and the lobe's width, from
     the fit's ``to_dict()`` (module docstring); (0, 1) without a GGX lobe."""
-    if not model_dict or model_dict.get("type") != "DiffuseGGX":
+    from ..brdf_models import DiffuseGGX, model_class
+
+    if not model_dict or model_class(model_dict.get("type")) is not DiffuseGGX:
         return 0.0, 1.0
     albedo = float(np.mean(model_dict["albedo"]))
     metallic = float(model_dict.get("metallic", 0.0))

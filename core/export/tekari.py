@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io.cube import atomic_output
+from ..io.atomic import atomic_output
 from ..results import _software_version
 from . import common
 

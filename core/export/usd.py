@@ -24,7 +24,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import InputError
-from ..io.cube import atomic_output
+from ..io.atomic import atomic_output
 from ..results import _software_version
 from . import common
 from .materialx import openpbr_inputs

@@ -242,7 +242,7 @@ def segment_swath(survey: Survey, swath, cube, sources=None, *, rows_per_chunk: 
         all_cubes = {s.name: open_cube(s.path) for s in survey.swaths}
         all_bands = bands_mod.survey_bands(survey, all_cubes)
         sources = references.reference_sources(survey, all_cubes, all_bands,
-                                     swath_radiometries(survey, all_cubes, all_bands))
+                                               swath_radiometries(survey, all_cubes, all_bands))
     refs = references.references_on_bands(survey, sources, wl, fwhm)
     seg = sam.classify(cube, refs, [m.threshold_rad for m in survey.materials], bands=band_idx,
                        rows_per_chunk=rows_per_chunk, source=f"{survey.path}: swath '{swath.name}'",
@@ -410,7 +410,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                                                    cloud_hi[0] + origin[0],
                                                    cloud_hi[1] + origin[1]))
     sources = references.reference_sources(survey, cubes, bands,
-                                 {j.swath.name: j.radiometry for j in jobs})
+                                           {j.swath.name: j.radiometry for j in jobs})
     truth = truth_mod.Truth.load(survey.truth.path) if survey.truth is not None else None
     grid = binning.BinGrid(tuple(brdf.theta_i_edges_deg), brdf.theta_o_bins, brdf.phi_o_bins)
     wavelengths_used = jobs[0].wavelengths_nm
@@ -433,8 +433,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         refine_ratio=opt.refine_ratio)
     if not checks:
         rules = dataclasses.replace(rules, max_asymmetry=2.0)  # above any asymmetry (<= 1)
-    step_grid = None if opt.height_step_m is None else dsm.height_step_raster(dsm_grid,
-                                                                         opt.height_step_m)
+    step_grid = (None if opt.height_step_m is None
+                 else dsm.height_step_raster(dsm_grid, opt.height_step_m))
     say(f"point cloud: {cloud.count} points, DSM {dsm_grid.shape[0]} x {dsm_grid.shape[1]} "
         f"cells of {cell:g} m, kNN radius {rules.knn_radius_m:.3f} m, surface variation floor "
         f"{rules.variation_floor:.2e}, point spacing {support.spacing.median_m:.3f} m "
@@ -572,7 +572,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     return summary, states
 
 
-def _swath_sky(survey: Survey, job: "_SwathJob", labels, sources, geometry, opt,
+def _swath_sky(survey: Survey, job: "_SwathJob", labels, sources, sky_geometry, opt,
                progress) -> "sky_mod.SkyEstimate":
     """The sky of one swath (core/sky.py): measured, or none with the reason.
 
@@ -581,10 +581,11 @@ def _swath_sky(survey: Survey, job: "_SwathJob", labels, sources, geometry, opt,
     """
     n_mat = len(survey.materials)
     refs = references.references_on_bands(survey, sources, job.wavelengths_nm, job.fwhm_nm)
-    sun_zenith_deg = math.degrees(math.acos(float(np.clip(geometry.w_i[2], -1.0, 1.0))))
+    sun_zenith_deg = math.degrees(math.acos(float(np.clip(sky_geometry.w_i[2], -1.0, 1.0))))
     options = sky_mod.SkyOptions(min_shadow_pixels=survey.radiometry.min_shadow_pixels)
     acc = sky_mod.measure_swath_sky(
-        job.cube, job.band_idx, labels, geometry, refs, [m.threshold_rad for m in survey.materials],
+        job.cube, job.band_idx, labels, sky_geometry, refs,
+        [m.threshold_rad for m in survey.materials],
         sky_mod.prior_sky_fraction(job.wavelengths_nm, sun_zenith_deg),
         rows_per_chunk=opt.rows_per_chunk, options=options, progress=progress,
         to_apparent=job.radiometry.reflectance if job.radiometry.is_radiance else None)
@@ -788,9 +789,9 @@ def _finish_material(st: _MaterialState, survey, grid, wl, writer, opt, plan, tr
     count = st.acc.count
     mean = st.acc.mean().astype(np.float32)
     std = st.acc.std().astype(np.float32)
-    t_count, t_mean, t_std = binning.trimmed_stats_bounded(st.store, grid, st.store.directory.parent
-                                                   / f"{st.slug}.trim",
-                                                   trim_fraction=opt.trim_fraction)
+    t_count, t_mean, t_std = binning.trimmed_stats_bounded(
+        st.store, grid, st.store.directory.parent / f"{st.slug}.trim",
+        trim_fraction=opt.trim_fraction)
     writer.write_material_brdf(
         st.slug, wl, grid.theta_i_edges_deg, grid.theta_o_edges_deg, grid.phi_o_edges_deg,
         count, mean, std, trimmed_mean=t_mean, trimmed_std=t_std, trimmed_count=t_count,

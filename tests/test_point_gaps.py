@@ -23,8 +23,6 @@ from spectral_brdf.core.errors import InputError
 from spectral_brdf.core.io.cube import open_cube
 from spectral_brdf.core.io.pointcloud import PointCloud, read_point_cloud, write_las
 from spectral_brdf.core.io.survey import load_survey
-from spectral_brdf.core.synthetic.config import SurveyConfig
-from spectral_brdf.core.synthetic.generate import generate_survey
 
 # (name, xmin, ymin, xmax, ymax) in map coordinates (UTM 29N) of the tiny survey
 HOLES = (
@@ -66,10 +64,9 @@ def _absolute_survey(src, dst, edit):
 
 
 @pytest.fixture(scope="module")
-def tiny_src(tmp_path_factory):
-    src = tmp_path_factory.mktemp("gaps-tiny")
-    generate_survey(src, SurveyConfig.preset("tiny", seed=0, noise=True))
-    return src
+def tiny_src(tiny):
+    """The session's tiny demo survey (tests/conftest.py); read only here."""
+    return tiny
 
 
 @pytest.fixture(scope="module")

@@ -641,11 +641,9 @@ def open_cube(path, **kwargs) -> SpectralCube:
     InputError
         If the file does not exist, is not a cube, or its header/metadata is wrong.
     """
-    p = Path(path)
-    if not p.exists():
-        raise InputError(p, "file does not exist")
-    if p.is_dir():
-        raise InputError(p, "is a folder, not a cube file")
+    from .guard import regular_file
+
+    p = regular_file(path, "cube file")
     if p.suffix.lower() in GEOTIFF_SUFFIXES:
         from .geotiff import open_geotiff
 

@@ -117,13 +117,11 @@ def find_header(path) -> Path:
 
     Tries ``name.hdr`` (``cube.img.hdr``) then the same stem (``cube.hdr``), both cases.
     """
-    p = Path(path)
+    from .guard import regular_file
+
+    p = regular_file(path)
     if p.suffix.lower() == ".hdr":
-        if not p.is_file():
-            raise InputError(p, "file does not exist")
         return p
-    if not p.exists():
-        raise InputError(p, "file does not exist")
     for cand in (p.with_name(p.name + ".hdr"), p.with_name(p.name + ".HDR"),
                  p.with_suffix(".hdr"), p.with_suffix(".HDR")):
         if cand.is_file() and cand != p:
@@ -383,18 +381,20 @@ def memmap_data(header: EnviHeader, data_path: Path) -> np.memmap:
     L, S, B = header.lines, header.samples, header.bands
     shape = {"bsq": (B, L, S), "bil": (L, B, S), "bip": (L, S, B)}[header.interleave]
     need = header.header_offset + header.data_bytes
-    try:
-        size = data_path.stat().st_size
-    except OSError as exc:
-        raise InputError(data_path, f"cannot read: {exc.strerror or exc}") from None
+    from .guard import regular_file
+
+    size = regular_file(data_path, "data file").stat().st_size
     if size < need:
         raise InputError(
             data_path,
             f"data file is {size} bytes but the header {header.path.name} needs {need} "
             f"({L} lines x {S} samples x {B} bands x {header.dtype.itemsize} bytes"
             f" + {header.header_offset} header offset)")
-    return np.memmap(data_path, dtype=header.dtype, mode="r", offset=header.header_offset,
-                     shape=shape)
+    try:
+        return np.memmap(data_path, dtype=header.dtype, mode="r", offset=header.header_offset,
+                         shape=shape)
+    except (ValueError, OSError) as exc:  # mmap's "length greater than file size" and kin
+        raise InputError(data_path, f"cannot map the data file ({exc})") from None
 
 
 class EnviCube(SpectralCube):

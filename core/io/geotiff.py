@@ -21,7 +21,6 @@
 
 from __future__ import annotations
 
-import logging
 import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -32,6 +31,7 @@ from ..errors import InputError
 from . import georef
 from .cube import SpectralCube
 from .envi import to_nanometres
+from .guard import captured_log, library_errors, regular_file
 
 __all__ = ["GeoTiffCube", "open_geotiff", "read_gdal_metadata"]
 
@@ -52,6 +52,8 @@ def read_gdal_metadata(xml_text: str | None) -> tuple[dict, dict[int, dict]]:
     per_band: dict[int, dict] = {}
     if not xml_text:
         return dataset, per_band
+    if isinstance(xml_text, bytes):  # tifffile gives bytes when the tag is not ASCII text
+        xml_text = xml_text.decode("utf-8")
     root = ET.fromstring(xml_text.strip().strip("\x00"))
     for item in root.iter("Item"):
         name = (item.get("role") or item.get("name") or "").strip().lower()
@@ -76,24 +78,45 @@ class GeoTiffCube(SpectralCube):
         import tifffile
 
         self.path = Path(path)
-        # tifffile logs damage warnings; the user gets one InputError line instead
-        log = logging.getLogger("tifffile")
-        level = log.level
-        log.setLevel(logging.ERROR)
-        try:
+        # tifffile logs damage (bad tag offsets, missing strip tags) instead of raising; what it
+        # logs while the file is opened makes the file unreadable: one InputError line.
+        with captured_log("tifffile") as damage:
             try:
-                self._tif = tifffile.TiffFile(str(self.path))
-            except (tifffile.TiffFileError, ValueError, EOFError) as exc:
+                with library_errors(self.path, "TIFF file"):
+                    self._tif = tifffile.TiffFile(str(self.path))
+            except ValueError as exc:
                 raise InputError(self.path, f"not a readable TIFF file ({exc})") from None
-            except OSError as exc:
-                raise InputError(self.path, f"cannot read: {exc.strerror or exc}") from None
             try:
-                self._init_from_page()
+                with library_errors(self.path, "TIFF file"):
+                    if damage:
+                        raise InputError(self.path, f"not a readable TIFF file: damaged "
+                                                    f"({len(damage)} problems; first: "
+                                                    f"{damage[0][:160]})")
+                    self._check_extent()
+                    self._init_from_page()
             except BaseException:
-                self._tif.close()
+                if getattr(self, "_tif", None) is not None:
+                    self._tif.close()
+                    self._tif = None
                 raise
-        finally:
-            log.setLevel(level)
+
+    def _check_extent(self) -> None:
+        """Refuse an image whose strips/tiles end beyond the file (a truncated TIFF), before
+        any of them is mapped or read."""
+        tif = self._tif
+        if not tif.pages:
+            return
+        page = tif.pages[0]
+        offsets = np.asarray(page.dataoffsets, dtype=np.int64)
+        counts = np.asarray(page.databytecounts, dtype=np.int64)
+        if offsets.size == 0 or offsets.size != counts.size:
+            raise InputError(self.path, "damaged TIFF file (the image has no strip or tile "
+                                        "offsets)")
+        size = self.path.stat().st_size
+        end = int((offsets + counts).max())
+        if end > size:
+            raise InputError(self.path, f"TIFF image data ends at byte {end:,} but the file has "
+                                        f"{size:,} bytes: the file is truncated")
 
     def _init_from_page(self) -> None:
         import tifffile
@@ -121,6 +144,10 @@ class GeoTiffCube(SpectralCube):
             dataset, per_band = read_gdal_metadata(xml)
         except ET.ParseError as exc:
             raise InputError(self.path, f"GDAL metadata (tag 42112) is not valid XML ({exc})") from None
+        except UnicodeDecodeError:
+            raise InputError(self.path, "GDAL metadata (tag 42112) is not UTF-8 text") from None
+        except ValueError as exc:  # int(sample) of a damaged per-band item
+            raise InputError(self.path, f"GDAL metadata (tag 42112) is malformed ({exc})") from None
         self._set_band_metadata(dataset, per_band)
         self.ignore_value = None
         if TAG_GDAL_NODATA in tags:
@@ -147,7 +174,10 @@ class GeoTiffCube(SpectralCube):
             self.metadata["crs_name"] = str(geo["GTCitationGeoKey"])
 
         if page.is_memmappable:
-            mm = tifffile.memmap(str(self.path), page=0, mode="r")
+            try:
+                mm = tifffile.memmap(str(self.path), page=0, mode="r")
+            except (ValueError, OSError) as exc:  # mmap beyond the end of the file
+                raise InputError(self.path, f"cannot map the TIFF image data ({exc})") from None
             data_offset, disk_dtype = int(mm.offset), mm.dtype  # dtype with the file's byte order
             if mm.ndim == 2:
                 mm = mm.reshape(mm.shape[0], mm.shape[1], 1)
@@ -346,7 +376,4 @@ def open_geotiff(path) -> GeoTiffCube:
         Missing or unreadable file, malformed GDAL metadata, per-band metadata missing for
         some bands, bad georeferencing tags.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(p, "file does not exist")
-    return GeoTiffCube(p)
+    return GeoTiffCube(regular_file(path, "GeoTIFF file"))

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import InputError
 from . import envi
+from .guard import regular_file
 from .cube import GEOTIFF_SUFFIXES, SpectralCube, open_cube
 from .pointcloud import PointCloud, read_point_cloud
 from .spectra import SpectralLibrary, Spectrum, read_envi_library, read_spectrum
@@ -32,11 +33,7 @@ def describe(path) -> str:
     InputError
         Missing file, unknown suffix, or whatever the reader finds wrong.
     """
-    p = Path(path)
-    if not p.exists():
-        raise InputError(p, "file does not exist")
-    if p.is_dir():
-        raise InputError(p, "is a folder, not a data file")
+    p = regular_file(path, "data file")
     suffix = p.suffix.lower()
     if suffix in GEOTIFF_SUFFIXES:
         return describe_cube(open_cube(p))

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import InputError
 from .cube import atomic_output
+from .guard import check_counts, las_header_check, library_errors, regular_file
 
 __all__ = ["PointCloud", "read_point_cloud", "write_ply", "write_las", "POINT_CLOUD_SUFFIXES"]
 
@@ -159,9 +160,7 @@ def read_point_cloud(path, origin=None) -> PointCloud:
     InputError
         Missing file, unknown suffix, unreadable or malformed file, no points, no x/y/z.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(p, "file does not exist")
+    p = regular_file(path)
     suffix = p.suffix.lower()
     if suffix in (".las", ".laz"):
         return _read_las(p, origin)
@@ -185,12 +184,12 @@ def _rgb_16bit(r, g, b) -> tuple[np.ndarray, str]:
 def _read_las(p: Path, origin) -> PointCloud:
     import laspy
 
+    las_header_check(p)
     try:
-        las = laspy.read(str(p))
-    except (laspy.errors.LaspyException, ValueError, EOFError) as exc:
+        with library_errors(p, "LAS/LAZ file"):
+            las = laspy.read(str(p))
+    except ValueError as exc:
         raise InputError(p, f"not a readable LAS/LAZ file ({exc})") from None
-    except OSError as exc:
-        raise InputError(p, f"cannot read: {exc.strerror or exc}") from None
     h = las.header
     if len(las.points) == 0:
         raise InputError(p, "LAS file has no points")
@@ -230,10 +229,10 @@ def _ply_vertex(p: Path):
     import plyfile
 
     try:
-        with open(p, "rb") as fh:
+        with library_errors(p, "PLY file"), open(p, "rb") as fh:
             ply = plyfile.PlyData._parse_header(fh)
             data_start = fh.tell()
-    except (plyfile.PlyParseError, UnicodeDecodeError, ValueError, IndexError, KeyError) as exc:
+    except (ValueError, IndexError, KeyError) as exc:
         raise InputError(p, f"not a readable PLY file ({exc})") from None
     names = [e.name for e in ply.elements]
     if "vertex" not in names:
@@ -243,10 +242,12 @@ def _ply_vertex(p: Path):
     before = ply.elements[:k]
     has_list = any(isinstance(q, plyfile.PlyListProperty) for e in [vertex, *before]
                    for q in e.properties)
+    _check_ply_counts(p, ply, data_start)
     if has_list:
         try:
-            full = plyfile.PlyData.read(str(p))
-        except (plyfile.PlyParseError, ValueError, EOFError) as exc:
+            with library_errors(p, "PLY file"):
+                full = plyfile.PlyData.read(str(p))
+        except ValueError as exc:
             raise InputError(p, f"malformed PLY data ({exc})") from None
         return full["vertex"].data, list(ply.comments), ply.text
     n = vertex.count
@@ -272,6 +273,28 @@ def _ply_vertex(p: Path):
                             f"{n} vertices need {need})")
     arr = np.fromfile(p, dtype=dt, count=n, offset=offset)
     return arr, list(ply.comments), False
+
+
+def _check_ply_counts(p: Path, ply, data_start: int) -> None:
+    """Every element's count x its smallest record against the bytes after the header, before
+    anything is allocated (binary: the fixed properties' bytes plus one count byte per list;
+    ASCII: two characters, a digit and a separator, per value)."""
+    import plyfile
+
+    available = p.stat().st_size - data_start
+    need = 0
+    for e in ply.elements:
+        if ply.text:
+            per = 2 * len(e.properties)
+        else:
+            per = 0
+            for q in e.properties:
+                if isinstance(q, plyfile.PlyListProperty):
+                    per += np.dtype(q.list_dtype()[0]).itemsize
+                else:
+                    per += np.dtype(q.dtype()).itemsize
+        check_counts(p, e.count, per, available - need, f"'{e.name}' elements")
+        need += e.count * per
 
 
 def _read_ply(p: Path, origin) -> PointCloud:

@@ -335,8 +335,9 @@ def read_ecostress(path, scale: float | None = None) -> Spectrum:
 
 
 def _read_text_lines(p: Path) -> list[str]:
-    if not p.is_file():
-        raise InputError(p, "file does not exist")
+    from .guard import regular_file
+
+    regular_file(p)
     try:
         text = p.read_text(encoding="utf-8")
     except UnicodeDecodeError:

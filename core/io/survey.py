@@ -31,6 +31,10 @@ from ..binning import BinGrid
 from ..errors import InputError
 
 QUANTITIES = ("reflectance", "radiance")
+# A material's or swath's slug names a folder or file of the results (materials/<slug>/,
+# labels/<slug>.tif) and of the scratch space; file systems refuse names over 255 bytes
+# (ENAMETOOLONG), and suffixes and prefixes are added to them.
+MAX_NAME_CHARS = 100
 
 
 def slug(name: str) -> str:
@@ -328,6 +332,8 @@ def _existing_path(ctx: _Ctx, key: str, value: Any) -> Path:
         raise ctx.error(f"{key} '{text}' does not exist (looked for {path})")
     if path.is_dir():
         raise ctx.error(f"{key} '{text}' is a folder, not a file ({path})")
+    if not path.is_file():
+        raise ctx.error(f"{key} '{text}' is not a regular file (a FIFO or a device?): {path}")
     return path
 
 
@@ -444,7 +450,8 @@ def _parse_swath(ctx: _Ctx, value: dict, index: int, flight_name: str) -> Swath:
         name = _string(path_ctx, "name", value["name"])
     else:
         name = Path(_string(path_ctx, "path", value["path"])).stem
-    ctx = ctx.sub(f"swath '{name}'")
+    ctx = ctx.sub(f"swath '{name[:40]}{'...' if len(name) > 40 else ''}'")
+    _check_name_length(ctx, name, "swath")
     if not slug(name):
         raise ctx.error("the name needs at least one letter or digit (it names the label raster)")
     path = _existing_path(ctx, "path", value["path"])
@@ -469,7 +476,8 @@ def _parse_flight(ctx: _Ctx, value: dict, index: int) -> Flight:
     first = ctx.sub(f"flight {index + 1}")
     _check_keys(first, value, _FLIGHT_KEYS, ("sun", "swath"))
     name = _string(first, "name", value["name"]) if "name" in value else f"flight-{index + 1}"
-    ctx = ctx.sub(f"flight '{name}'")
+    ctx = ctx.sub(f"flight '{name[:40]}{'...' if len(name) > 40 else ''}'")
+    _check_name_length(ctx, name, "flight")
     sun = _parse_sun(ctx, value["sun"])
     tables = _array_of_tables(ctx, value["swath"], "flight.swath")
     if not tables:
@@ -517,7 +525,8 @@ def _parse_material(ctx: _Ctx, value: dict, index: int, swath_names: list[str]) 
     first = ctx.sub(f"material {index + 1}")
     _check_keys(first, value, _MATERIAL_KEYS, ("name", "threshold_rad", "reference"))
     name = _string(first, "name", value["name"])
-    ctx = ctx.sub(f"material '{name}'")
+    ctx = ctx.sub(f"material '{name[:40]}{'...' if len(name) > 40 else ''}'")
+    _check_name_length(ctx, name, "material")
     if not slug(name):
         raise ctx.error("the name needs at least one letter or digit (it names the results folder)")
     threshold = _number(ctx, "threshold_rad", value["threshold_rad"])
@@ -579,6 +588,12 @@ def _parse_brdf(ctx: _Ctx, value: Any) -> BrdfSettings:
     return BrdfSettings(**fields)
 
 
+def _check_name_length(ctx: _Ctx, name: str, what: str) -> None:
+    if len(name) > MAX_NAME_CHARS or len(slug(name)) > MAX_NAME_CHARS:
+        raise ctx.error(f"the {what} name is {len(name)} characters long; at most "
+                        f"{MAX_NAME_CHARS} (it names a folder of the results)")
+
+
 def _check_unique(ctx: _Ctx, what: str, names: list[str]) -> None:
     seen: dict[str, str] = {}
     for name in names:
@@ -611,6 +626,8 @@ def load_survey(path: str | os.PathLike) -> Survey:
     """
     shown = os.fspath(path)
     survey_path = Path(os.path.abspath(os.path.expanduser(shown)))
+    if survey_path.exists() and not survey_path.is_dir() and not survey_path.is_file():
+        raise InputError(shown, "is not a regular file (a FIFO or a device?); give survey.toml")
     try:
         with open(survey_path, "rb") as fh:
             doc = tomllib.load(fh)

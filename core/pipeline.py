@@ -48,6 +48,7 @@ from .io.cube import open_cube
 from .io.pointcloud import read_point_cloud
 from .io.spectra import read_csv_spectrum, read_envi_library
 from .io.survey import Survey, load_survey
+from .io.truth import load_truth
 from .results import ResultsWriter, report_markdown
 
 # Reasons a segmented sample does not reach the BRDF grid (summary.json `discarded`), in the
@@ -708,10 +709,7 @@ class _Truth:
 
     @classmethod
     def load(cls, path: Path) -> "_Truth":
-        try:
-            doc = json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(path, f"cannot read the ground truth: {exc}") from None
+        doc = load_truth(path, check_rasters=False)  # schema checked: core/io/truth.py
         base = Path(path).parent
         models = {int(m["label"]): model_from_dict(m["model"], source=str(path))
                   for m in doc.get("materials", [])}

@@ -261,3 +261,24 @@ def resample_spectrum(src_wl_nm, src_values, dst_wl_nm, dst_fwhm_nm=None, *,
             raise InputError(source, "every destination FWHM must be a positive number of nm")
         weights = gaussian_weights(wl, dst, fwhm)
     return values @ weights.T
+
+
+MIN_BANDS = 10  # fewer bands do not separate materials by spectral angle (docs/SURVEY.md)
+
+
+def check_band_count(n_bands: int, where) -> None:
+    """Refuse a band selection too small for SAM segmentation and spectral BRDFs.
+
+    With one band every spectrum has the same direction (SAM angle 0 to every reference:
+    the demo's one-band run labelled 3 % of pixels right); a handful of bands is still below
+    what separates the materials of a survey. ``where`` names the survey and swath.
+
+    Raises
+    ------
+    InputError
+    """
+    if int(n_bands) < MIN_BANDS:
+        raise InputError(where, f"the band selection (band_range_nm, bad_bands) leaves "
+                                f"{int(n_bands)} band{'s' if n_bands != 1 else ''}; at least "
+                                f"{MIN_BANDS} are needed to tell materials apart by their "
+                                "spectra: widen band_range_nm")

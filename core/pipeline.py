@@ -811,6 +811,7 @@ def swath_bands(survey: Survey, swath, cube) -> tuple[np.ndarray, np.ndarray, np
     band_idx = bands_mod.band_subset(cube.wavelengths_nm, survey.brdf.band_range_nm,
                                      _bad_bands(cube, survey.brdf.bad_bands),
                                      source=f"{where}: brdf.band_range_nm")
+    bands_mod.check_band_count(band_idx.size, f"{where}: brdf")  # issue 11: >= 10 bands
     wl = np.asarray(cube.wavelengths_nm, float)[band_idx]
     fwhm = None if cube.fwhm_nm is None else np.asarray(cube.fwhm_nm, float)[band_idx]
     return band_idx, wl, fwhm

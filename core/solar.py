@@ -106,6 +106,26 @@ def check_sun_above_horizon(elevation_deg, source=None) -> None:
                                  "angle or a local time given as UTC?)")
 
 
+def _check_years(years, source) -> None:
+    """Refuse years outside ``_VALID_YEARS``, naming the first such year as given.
+
+    Called *before* a conversion to ``datetime64[ns]``, whose range (1678-2262) would wrap a
+    year such as 2500 into the valid range or name a wrong year in the message.
+    """
+    years = np.asarray(years, dtype=np.int64)
+    bad = (years < _VALID_YEARS[0]) | (years > _VALID_YEARS[1])
+    if np.any(bad):
+        raise InputError(source, f"time in year {int(years[bad].ravel()[0])} is outside "
+                                 f"{_VALID_YEARS[0]}-{_VALID_YEARS[1]}, the range of the solar "
+                                 "position algorithm")
+
+
+def _datetime64_years(values: np.ndarray) -> np.ndarray:
+    """Calendar years of datetime64 values in their own unit (no ns wrap); NaT as 1970."""
+    y = values.astype("datetime64[Y]")
+    return np.where(np.isnat(y), 0, y.astype(np.int64)) + 1970
+
+
 def _as_datetime64_utc(time_utc, source) -> np.ndarray:
     """Times as ``datetime64[ns]`` in UTC. Naive datetimes and strings are taken as UTC."""
 
@@ -118,16 +138,21 @@ def _as_datetime64_utc(time_utc, source) -> np.ndarray:
                 raise InputError(source, f"time {text!r} is not an ISO 8601 date-time "
                                          "(e.g. 2021-07-14T11:20:00Z)") from None
         if isinstance(t, _dt.datetime):
+            _check_years(t.year, source)
             if t.tzinfo is not None:
                 t = t.astimezone(_dt.timezone.utc).replace(tzinfo=None)
+                _check_years(t.year, source)
             return np.datetime64(t, "ns")
         if isinstance(t, _dt.date):
+            _check_years(t.year, source)
             return np.datetime64(_dt.datetime(t.year, t.month, t.day), "ns")
         if isinstance(t, np.datetime64):
+            _check_years(_datetime64_years(np.asarray(t)), source)
             return t.astype("datetime64[ns]")
         raise InputError(source, f"time {t!r} is not a date-time")
 
     if isinstance(time_utc, np.ndarray) and np.issubdtype(time_utc.dtype, np.datetime64):
+        _check_years(_datetime64_years(time_utc), source)
         times = time_utc.astype("datetime64[ns]")
     elif isinstance(time_utc, (str, _dt.date, np.datetime64)):
         times = np.asarray(one(time_utc))
@@ -137,11 +162,7 @@ def _as_datetime64_utc(time_utc, source) -> np.ndarray:
         times = times.reshape(items.shape)
     if np.any(np.isnat(times)):
         raise InputError(source, "time is missing (NaT)")
-    years = times.astype("datetime64[Y]").astype(np.int64) + 1970
-    if np.any((years < _VALID_YEARS[0]) | (years > _VALID_YEARS[1])):
-        bad = int(years[(years < _VALID_YEARS[0]) | (years > _VALID_YEARS[1])].ravel()[0])
-        raise InputError(source, f"time in year {bad} is outside {_VALID_YEARS[0]}-"
-                                 f"{_VALID_YEARS[1]}, the range of the solar position algorithm")
+    _check_years(times.astype("datetime64[Y]").astype(np.int64) + 1970, source)
     return times
 
 

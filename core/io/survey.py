@@ -35,6 +35,12 @@ QUANTITIES = ("reflectance", "radiance")
 # labels/<slug>.tif) and of the scratch space; file systems refuse names over 255 bytes
 # (ENAMETOOLONG), and suffixes and prefixes are added to them.
 MAX_NAME_CHARS = 100
+# Upper bounds of the [brdf] grid and kNN (docs/SURVEY.md, "Bounds"). The accumulators hold
+# count, sum and sum of squares (float64) per cell, band and material, plus the truth and angle
+# sums; 20,000 cells x 200 bands x 8 materials is ~0.8 GB of float64 already.
+MAX_KNN = 200
+MAX_THETA_I_EDGES = 19  # 18 incidence ranges: 5 deg wide over 0-90
+MAX_GRID_CELLS = 20_000
 
 
 def slug(name: str) -> str:
@@ -365,6 +371,12 @@ def _parse_time_utc(ctx: _Ctx, value: Any) -> _dt.datetime:
         raise ctx.error(f"time_utc {value} has no time of day")
     if not isinstance(value, _dt.datetime):
         raise ctx.error(f"time_utc must be a date and time, not {_show(value)}")
+    from ..solar import _VALID_YEARS
+
+    if not _VALID_YEARS[0] <= value.year <= _VALID_YEARS[1]:
+        raise ctx.error(f"time_utc {value.isoformat()} is in year {value.year}, outside "
+                        f"{_VALID_YEARS[0]}-{_VALID_YEARS[1]} (the range of the solar position "
+                        "algorithm; a typo?)")
     if value.tzinfo is None:  # the key says UTC: a time without offset is taken as UTC
         return value.replace(tzinfo=_dt.timezone.utc)
     return value.astimezone(_dt.timezone.utc)
@@ -563,6 +575,10 @@ def _parse_brdf(ctx: _Ctx, value: Any) -> BrdfSettings:
             raise ctx.error(f"theta_i_edges_deg {shown} is not increasing")
         if edges[0] < 0.0 or edges[-1] > 90.0:
             raise ctx.error(f"theta_i_edges_deg {shown} is outside 0-90")
+        if len(edges) > MAX_THETA_I_EDGES:
+            raise ctx.error(f"theta_i_edges_deg has {len(edges)} edges; at most "
+                            f"{MAX_THETA_I_EDGES} (18 ranges of 5 deg): the sun moves little "
+                            "during a flight, so more ranges stay empty and cost memory")
         fields["theta_i_edges_deg"] = edges
     for key in ("theta_o_bins", "phi_o_bins", "min_cell_samples"):
         if key in brdf:
@@ -573,8 +589,21 @@ def _parse_brdf(ctx: _Ctx, value: Any) -> BrdfSettings:
     for key, most in (("theta_o_bins", 90), ("phi_o_bins", 360)):
         if fields.get(key, 0) > most:
             raise ctx.error(f"{key} {fields[key]} is finer than 1 deg (at most {most})")
+    n_ranges = len(fields.get("theta_i_edges_deg", BrdfSettings.theta_i_edges_deg)) - 1
+    cells = (n_ranges * fields.get("theta_o_bins", BrdfSettings.theta_o_bins)
+             * fields.get("phi_o_bins", BrdfSettings.phi_o_bins))
+    if cells > MAX_GRID_CELLS:
+        raise ctx.error(f"the BRDF grid has {n_ranges} x "
+                        f"{fields.get('theta_o_bins', BrdfSettings.theta_o_bins)} x "
+                        f"{fields.get('phi_o_bins', BrdfSettings.phi_o_bins)} = {cells:,} cells; "
+                        f"at most {MAX_GRID_CELLS:,} (the per-cell sums grow with cells x bands "
+                        "x materials): use fewer theta_o_bins / phi_o_bins or theta_i ranges")
     if "knn" in brdf:
         fields["knn"] = _integer(ctx, "knn", brdf["knn"], 3)
+        if fields["knn"] > MAX_KNN:
+            raise ctx.error(f"knn {fields['knn']} is above {MAX_KNN}: a normal from more "
+                            "neighbours smooths the roof edges away, and the neighbour lists "
+                            "grow with knn")
     if "bad_bands" in brdf:
         if not isinstance(brdf["bad_bands"], list):
             raise ctx.error(f"bad_bands must be a list of 0-based band indices, not "

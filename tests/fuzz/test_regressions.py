@@ -182,3 +182,66 @@ def test_300_letter_name_refused_by_the_validator(tmp_path, what):
         'swath = "swath-1"', f'swath = "{long}"'))
     with pytest.raises(InputError, match=f"the {what} name is 300 characters long; at most 100"):
         load_survey(survey)
+
+
+# -- validator bounds (docs/SURVEY.md, "Bounds") ---------------------------------------------
+def _brdf(**kw):
+    def edit(doc):
+        doc["brdf"].update(kw)
+    return edit
+
+
+@pytest.mark.parametrize("kw, words", [
+    ({"knn": 100000}, "knn 100000 is above 200"),
+    ({"theta_i_edges_deg": list(range(91))}, "theta_i_edges_deg has 91 edges; at most 19"),
+    ({"theta_o_bins": 90, "phi_o_bins": 360}, "= 129,600 cells; at most 20,000"),
+])
+def test_grid_and_knn_bounds(tiny_demo, kw, words):
+    from spectral_brdf.core.io.survey import load_survey
+
+    from .conftest import survey_variant
+
+    with pytest.raises(InputError, match=None) as err:
+        load_survey(survey_variant(tiny_demo, _brdf(**kw)))
+    assert words in str(err.value)
+
+
+@pytest.mark.parametrize("year", [1899, 2101, 2262, 2500, 9999])
+def test_sun_year_outside_1900_2100_names_the_year(tiny_demo, year):
+    from spectral_brdf.core.io.survey import load_survey
+
+    from .conftest import survey_variant
+
+    def edit(doc):
+        doc["flight"][0]["sun"] = {"time_utc": f"{year}-06-21T12:00:00Z", "latitude_deg": 41.3,
+                                   "longitude_deg": -7.7}
+
+    with pytest.raises(InputError) as err:
+        load_survey(survey_variant(tiny_demo, edit))
+    assert f"year {year}" in str(err.value) and "1900-2100" in str(err.value)
+
+
+@pytest.mark.parametrize("value", ["2500-06-21T12:00:00", "9999-06-21T12:00:00",
+                                   "2262-06-21T12:00:00", "2262-04-12T00:00:00"])
+def test_solar_position_year_without_datetime64_wrap(value):
+    import numpy as np
+
+    from spectral_brdf.core import solar
+
+    year = value[:4]
+    for t in (value, np.datetime64(value, "s"), np.array([value], dtype="datetime64[s]")):
+        with pytest.raises(InputError, match=f"year {year} is outside 1900-2100"):
+            solar.solar_position(t, 41.3, -7.7)
+
+
+def test_one_band_range_refused(tiny_demo):
+    from spectral_brdf.core.pipeline import swath_bands
+    from spectral_brdf.core.io.cube import open_cube
+    from spectral_brdf.core.io.survey import load_survey
+
+    from .conftest import survey_variant
+
+    survey = load_survey(survey_variant(tiny_demo, _brdf(band_range_nm=[599.0, 601.5])))
+    with open_cube(survey.swaths[0].path) as cube:
+        with pytest.raises(InputError, match="leaves 1 band; at least 10"):
+            swath_bands(survey, survey.swaths[0], cube)

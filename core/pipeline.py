@@ -41,7 +41,7 @@ from scipy import ndimage
 
 from . import bands as bands_mod
 from . import binning, dsm, forecast, frames, normals, radiometry, sam, sensor, shadows, solar
-from . import statistics, validation
+from . import limits, statistics, validation
 from .brdf_models import model_from_dict
 from .errors import InputError
 from .io.cube import open_cube
@@ -978,6 +978,9 @@ def _preflight(survey: Survey, cubes: dict, cloud_bounds_world) -> tuple[list, l
 def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOptions, report,
          say, sample_hook=None) -> tuple[dict, list]:
     brdf = survey.brdf
+    # issue 11: truth schema, memory budget and disk space, decided before any heavy work
+    limits.check_run(survey, writer.path.parent, rows_per_chunk=opt.rows_per_chunk,
+                     dsm_cell_m=opt.dsm_cell_m)
     report(0.0, "reading the point cloud")
     cloud = read_point_cloud(survey.point_cloud.path, origin="auto")
     origin = np.asarray(cloud.origin, dtype=np.float64)

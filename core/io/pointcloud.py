@@ -24,6 +24,7 @@ import numpy as np
 from ..errors import InputError
 from .cube import atomic_output
 from .guard import check_counts, las_header_check, library_errors, regular_file
+from ..limits import cloud_point_count
 
 __all__ = ["PointCloud", "read_point_cloud", "write_ply", "write_las", "POINT_CLOUD_SUFFIXES"]
 
@@ -163,12 +164,27 @@ def read_point_cloud(path, origin=None) -> PointCloud:
     p = regular_file(path)
     suffix = p.suffix.lower()
     if suffix in (".las", ".laz"):
+        las_header_check(p)  # counts against the file size
+        _check_memory(p)  # a LAZ's points against the memory
+    if suffix in (".las", ".laz"):
         return _read_las(p, origin)
     if suffix == ".ply":
         return _read_ply(p, origin)
     if suffix in (".xyz", ".csv", ".txt", ".pts"):
         return _read_text(p, origin)
     raise InputError(p, f"unknown point cloud suffix {p.suffix!r} (LAS, LAZ, PLY, XYZ, CSV, TXT)")
+
+
+def _check_memory(p: Path) -> None:
+    """Refuse a cloud whose header's point count cannot fit in the physical memory, before
+    the library allocates it (a survey's smaller ``[limits] memory_gb`` is checked by the
+    pipeline, ``core.limits.check_run``)."""
+    from ..limits import check_cloud_memory, physical_memory_bytes
+
+    n, record = cloud_point_count(p)
+    phys = physical_memory_bytes()
+    if phys:
+        check_cloud_memory(p, n, record, budget_bytes=phys)
 
 
 # -- LAS / LAZ -----------------------------------------------------------------------------
@@ -184,7 +200,6 @@ def _rgb_16bit(r, g, b) -> tuple[np.ndarray, str]:
 def _read_las(p: Path, origin) -> PointCloud:
     import laspy
 
-    las_header_check(p)
     try:
         with library_errors(p, "LAS/LAZ file"):
             las = laspy.read(str(p))

@@ -204,6 +204,16 @@ class BrdfSettings:
 
 
 @dataclass(frozen=True)
+class Limits:
+    """``[limits]``: the resource budget of a run (``core.limits``).
+
+    ``memory_gb`` None: half the physical memory (``core.limits.default_memory_budget_bytes``).
+    """
+
+    memory_gb: float | None = None
+
+
+@dataclass(frozen=True)
 class TruthSpec:
     """``[truth]``: ground truth of a synthetic survey (``truth.json``)."""
 
@@ -222,6 +232,7 @@ class Survey:
     materials: tuple[Material, ...]
     brdf: BrdfSettings
     truth: TruthSpec | None = None
+    limits: Limits = Limits()
 
     @property
     def swaths(self) -> tuple[Swath, ...]:
@@ -346,7 +357,7 @@ def _existing_path(ctx: _Ctx, key: str, value: Any) -> Path:
 # --------------------------------------------------------------------------------------------
 # Sections
 
-_TOP_KEYS = ("survey", "point_cloud", "flight", "material", "brdf", "truth")
+_TOP_KEYS = ("survey", "point_cloud", "flight", "material", "brdf", "truth", "limits")
 _SURVEY_KEYS = ("name", "crs")
 _FLIGHT_KEYS = ("name", "sun", "swath")
 _SUN_KEYS = ("elevation_deg", "azimuth_deg", "time_utc", "latitude_deg", "longitude_deg",
@@ -617,6 +628,19 @@ def _parse_brdf(ctx: _Ctx, value: Any) -> BrdfSettings:
     return BrdfSettings(**fields)
 
 
+def _parse_limits(ctx: _Ctx, value: Any) -> Limits:
+    table = _table(ctx, value, "limits")
+    ctx = ctx.sub("limits")
+    _check_keys(ctx, table, ("memory_gb",))
+    fields: dict[str, Any] = {}
+    if "memory_gb" in table:
+        gb = _number(ctx, "memory_gb", table["memory_gb"])
+        if not gb > 0.0:
+            raise ctx.error(f"memory_gb {gb:g} must be a positive number of gigabytes")
+        fields["memory_gb"] = gb
+    return Limits(**fields)
+
+
 def _check_name_length(ctx: _Ctx, name: str, what: str) -> None:
     if len(name) > MAX_NAME_CHARS or len(slug(name)) > MAX_NAME_CHARS:
         raise ctx.error(f"the {what} name is {len(name)} characters long; at most "
@@ -716,5 +740,7 @@ def load_survey(path: str | os.PathLike) -> Survey:
         _check_keys(ctx.sub("truth"), table, ("path",), ("path",))
         truth = TruthSpec(_existing_path(ctx.sub("truth"), "path", table["path"]))
 
+    limits = _parse_limits(ctx, doc["limits"]) if "limits" in doc else Limits()
+
     return Survey(path=survey_path, name=name, crs=crs, point_cloud=cloud, flights=flights,
-                  materials=materials, brdf=brdf, truth=truth)
+                  materials=materials, brdf=brdf, truth=truth, limits=limits)

@@ -9,14 +9,51 @@ Blender CLI registration costs nothing at start-up.
 from __future__ import annotations
 
 import argparse
+import errno
 import os
+import signal
 import sys
+import threading
 
 from .errors import InputError
 
 EXIT_OK = 0
-EXIT_INPUT_ERROR = 2  # the user's input is wrong (message on stderr)
+EXIT_INPUT_ERROR = 2  # the user's input is wrong, or the disk is full (message on stderr)
 EXIT_BROKEN_PIPE = 1  # stdout was closed before everything was printed
+EXIT_SIGNAL_BASE = 128  # interrupted by signal N: exit 128 + N (130 Ctrl-C, 143 SIGTERM)
+_DISK_FULL = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM arrived: unwinds like KeyboardInterrupt, so that every writer's
+    ``except BaseException`` / ``finally`` removes its temporary files."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = int(signum)
+
+
+def _raise_interrupted(signum, _frame):
+    raise Interrupted(signum)
+
+
+class _SignalsCleanUp:
+    """While active (main thread only), SIGINT and SIGTERM raise :class:`Interrupted`."""
+
+    def __enter__(self):
+        self._old = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                try:
+                    self._old[sig] = signal.signal(sig, _raise_interrupted)
+                except (ValueError, OSError):  # not allowed here (embedded interpreter)
+                    pass
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        return False
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -27,7 +64,10 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    from .folders import check_demo_target
     from .synthetic.generate import run_demo
+
+    check_demo_target(args.outdir)  # a user's own survey folder is never overwritten
 
     return run_demo(args.outdir, size=args.size, seed=args.seed, noise=not args.no_noise,
                     run_pipeline=not args.generate_only)
@@ -97,10 +137,17 @@ def main(argv: list[str] | None = None, prog: str = "spectral-brdf", hooks: dict
         return int(exc.code or 0)
     args.hooks = hooks
     try:
-        return int(args.handler(args) or EXIT_OK)
+        with _SignalsCleanUp():
+            return int(args.handler(args) or EXIT_OK)
     except InputError as err:
         print(f"{prog}: error: {err}", file=sys.stderr)
         return EXIT_INPUT_ERROR
+    except (Interrupted, KeyboardInterrupt) as exc:
+        signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
+        name = signal.Signals(signum).name
+        print(f"{prog}: interrupted ({name}); stopped, temporary files removed",
+              file=sys.stderr)
+        return EXIT_SIGNAL_BASE + int(signum)
     except BrokenPipeError:
         # The reader of stdout went away (``spectral-brdf info FILE | head``): stop quietly.
         # stdout is pointed at the null device so that the interpreter's final flush does
@@ -109,6 +156,14 @@ def main(argv: list[str] | None = None, prog: str = "spectral-brdf", hooks: dict
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return EXIT_BROKEN_PIPE
+    except OSError as exc:
+        if exc.errno not in _DISK_FULL:
+            raise
+        where = exc.filename or "the output folder"
+        print(f"{prog}: error: {where}: no space left on the disk ({exc.strerror or exc}); "
+              "temporary files removed, no results written: free some space or choose another "
+              "--out", file=sys.stderr)
+        return EXIT_INPUT_ERROR
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ from scipy import ndimage
 
 from . import bands as bands_mod
 from . import binning, dsm, forecast, frames, normals, radiometry, sam, sensor, shadows, solar
-from . import limits, statistics, validation
+from . import folders, limits, statistics, validation
 from .brdf_models import model_from_dict
 from .errors import InputError
 from .io.cube import open_cube
@@ -918,7 +918,7 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
 
     writer = ResultsWriter(out_dir, overwrite=overwrite)
     writer.open()
-    scratch = Path(tempfile.mkdtemp(prefix=".spectral-brdf-samples-", dir=writer.path.parent))
+    scratch = folders.make_scratch(writer.path.parent, folders.SAMPLES_PREFIX)  # with a lock
     try:
         summary, states = _run(survey, writer, scratch, options, report, say, sample_hook)
         summary["timing_s"] = round(time.perf_counter() - t_start, 3)

@@ -23,7 +23,6 @@ import math
 import os
 import re
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -31,11 +30,17 @@ import numpy as np
 
 from . import figures
 from .errors import InputError
+from .folders import LOCK_NAME, make_scratch, remove_stale_scratch
 from .io.cube import atomic_output
 from .io.survey import slug as _slug
 
 LAYOUT_VERSION = 1
 SUMMARY_NAME = "summary.json"
+# Marks a folder the project wrote; lists its files (docs/RESULTS.md, "--overwrite").
+MARKER_NAME = ".spectral-brdf-results"
+# Files the project's other tools add to a results folder after the run (fitting, the shading
+# atlas); a folder holding them is still the project's.
+PROJECT_FILE_PATTERNS = ("fit.json", "materials/*/shading_atlas.exr", "materials/*/fit.json")
 REPORT_NAME = "report.md"
 MATERIALS_DIR = "materials"
 LABELS_DIR = "labels"
@@ -136,6 +141,57 @@ def _check_grid(wavelengths_nm, edges, count, arrays: dict) -> None:
 MEAN_ANGLE_KEYS = ("theta_i_mean_deg", "theta_o_mean_deg", "phi_o_mean_deg")
 
 
+def _walk(folder: Path) -> tuple[list[str], list[str]]:
+    """(files, folders) under ``folder``, relative POSIX paths, symlinks as files."""
+    files, dirs = [], []
+    for root, dirnames, filenames in os.walk(folder):
+        rel = Path(root).relative_to(folder)
+        for d in list(dirnames):
+            if (Path(root) / d).is_symlink():
+                dirnames.remove(d)
+                files.append((rel / d).as_posix())
+            else:
+                dirs.append((rel / d).as_posix())
+        files.extend((rel / f).as_posix() for f in filenames)
+    return sorted(files), sorted(dirs)
+
+
+def _write_marker(folder: Path) -> None:
+    """Remove the scratch lock and write the marker listing every file of ``folder``."""
+    (folder / LOCK_NAME).unlink(missing_ok=True)
+    files, _ = _walk(folder)
+    doc = {"program": "spectral-brdf-capture", "layout_version": LAYOUT_VERSION,
+           "files": [f for f in files if f != MARKER_NAME]}
+    (folder / MARKER_NAME).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+
+
+def foreign_files(folder) -> list[str] | None:
+    """Files and folders inside a results folder that the project did not write (relative
+    paths), or None if the folder has no valid marker.
+
+    The project's files are those the marker lists, those matching
+    :data:`PROJECT_FILE_PATTERNS`, and the folders that hold them.
+    """
+    import fnmatch
+
+    folder = Path(folder)
+    try:
+        doc = json.loads((folder / MARKER_NAME).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(doc, dict) or not isinstance(doc.get("files"), list):
+        return None
+    ours = {f for f in doc["files"] if isinstance(f, str)} | {MARKER_NAME}
+    files, dirs = _walk(folder)
+    extra_files = [f for f in files if f not in ours
+                   and not any(fnmatch.fnmatchcase(f, pat) for pat in PROJECT_FILE_PATTERNS)]
+    kept = set(files) - set(extra_files)
+    parents = {p.as_posix() for f in kept for p in Path(f).parents if p != Path(".")}
+    extra_dirs = [d for d in dirs if d not in parents
+                  and not any(e.startswith(d + "/") for e in extra_files)]
+    return sorted(extra_files + extra_dirs)
+
+
 class ResultsWriter:
     """Write a results folder atomically.
 
@@ -151,8 +207,11 @@ class ResultsWriter:
     out_dir : str or os.PathLike
         The results folder ``DIR`` to create. Its parent is created if needed.
     overwrite : bool
-        Replace an existing ``DIR``. Only an empty folder or a results folder (one holding
-        summary.json) is ever replaced; anything else raises InputError.
+        Replace an existing ``DIR``. Only an empty folder or a results folder the project
+        wrote (its ``.spectral-brdf-results`` marker lists its files) holding no other files
+        is ever replaced; anything else raises InputError (listing the other files).
+        Opening also removes the scratch folders of killed runs beside ``DIR``
+        (:func:`core.folders.remove_stale_scratch`).
 
     While open, ``path`` is the temporary folder being written; every ``write_*`` method
     returns the written path relative to the results folder.
@@ -174,9 +233,21 @@ class ResultsWriter:
             raise InputError(out, "exists and is not a folder; choose another --out")
         if not self.overwrite:
             raise InputError(out, "already exists; pass --overwrite to replace it")
-        if any(out.iterdir()) and not (out / SUMMARY_NAME).is_file():
+        if not any(out.iterdir()):
+            return
+        if not (out / SUMMARY_NAME).is_file():
             raise InputError(out, "is not a results folder (no summary.json); refusing to "
                              "replace it, choose another --out")
+        foreign = foreign_files(out)
+        if foreign is None:
+            raise InputError(out, f"has no {MARKER_NAME} marker, so it was not written by this "
+                             "version of spectral-brdf; refusing to replace it: remove it "
+                             "yourself or choose another --out")
+        if foreign:
+            shown = ", ".join(foreign[:5]) + (f", ... ({len(foreign) - 5} more)"
+                                              if len(foreign) > 5 else "")
+            raise InputError(out, f"holds files spectral-brdf did not write ({shown}); "
+                             "refusing to replace it: move them out or choose another --out")
 
     def open(self) -> "ResultsWriter":
         if self._tmp is not None:
@@ -185,7 +256,8 @@ class ResultsWriter:
         parent = self.out_dir.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
-            self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.out_dir.name}.partial-", dir=parent))
+            remove_stale_scratch(parent, self.out_dir.name)  # of runs killed before
+            self._tmp = make_scratch(parent, f".{self.out_dir.name}.partial-")
         except OSError as exc:
             raise InputError(self.out_dir, f"cannot create the results folder: {exc.strerror}") from None
         self._summary_written = False
@@ -214,9 +286,14 @@ class ResultsWriter:
         except InputError:
             self.abort()
             raise
+        try:
+            _write_marker(tmp)
+        except BaseException:
+            self.abort()
+            raise
         trash = None
         if self.out_dir.exists():
-            trash = Path(tempfile.mkdtemp(prefix=f".{self.out_dir.name}.old-", dir=self.out_dir.parent))
+            trash = make_scratch(self.out_dir.parent, f".{self.out_dir.name}.old-")
             os.replace(self.out_dir, trash / "old")
         os.replace(tmp, self.out_dir)
         self._tmp = None

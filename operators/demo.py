@@ -11,6 +11,8 @@ import os
 
 import bpy
 
+from ..core.folders import check_demo_target  # shared with the CLI demo
+from ..core.folders import demo_generator as _demo_generator
 from .pipeline_ops import Job, JobOperator, import_survey
 
 _TINY = ("tiny", "Tiny", "A few seconds; the size the tests use")
@@ -102,20 +104,6 @@ def demo_folder(size: str, seed: int, noise: bool, directory: str = "") -> str:
     return os.path.join(tempfile.gettempdir(), "spectral_brdf_demo", leaf)
 
 
-def _demo_generator(folder: str) -> dict | None:
-    """The ``generator`` record of a demo survey folder's truth.json, None if it is not one."""
-    import json
-
-    try:
-        with open(os.path.join(folder, "truth", "truth.json"), encoding="utf-8") as fh:
-            generator = json.load(fh)["generator"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    if not isinstance(generator, dict) or not os.path.isfile(os.path.join(folder, "survey.toml")):
-        return None
-    return generator
-
-
 def demo_is_current(folder: str, config) -> bool:
     """True if ``folder`` already holds the demo survey of exactly this configuration."""
     import dataclasses
@@ -128,27 +116,6 @@ def demo_is_current(folder: str, config) -> bool:
     wanted = {k: (list(v) if isinstance(v, tuple) else v)
               for k, v in dataclasses.asdict(config).items()}
     return generator.get("version") == GENERATOR_VERSION and generator.get("config") == wanted
-
-
-def check_demo_target(folder: str) -> None:
-    """Refuse a target the demo must not replace: a file, or a folder of other files.
-
-    Only an empty folder or an earlier demo survey (its truth.json names the generator) is
-    replaced, so a user's own survey folder is never deleted.
-
-    Raises
-    ------
-    InputError
-    """
-    from ..core.errors import InputError
-
-    if not os.path.exists(folder):
-        return
-    if not os.path.isdir(folder):
-        raise InputError(folder, "is a file, not a folder for the demo survey")
-    if os.listdir(folder) and _demo_generator(folder) is None:
-        raise InputError(folder, "holds other files (not a demo survey); refusing to replace "
-                         "them, choose an empty or new folder")
 
 
 def frame_survey(context) -> bool:

@@ -143,7 +143,7 @@ def test_results_layout_matches_docs(tiny_run):
     out, summary = tiny_run["out"], tiny_run["summary"]
     assert check_results_layout(out) == LAYOUT_VERSION
     names = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()}
-    expected = {"summary.json", "report.md"}
+    expected = {"summary.json", "report.md", ".spectral-brdf-results"}
     for m in MATERIALS:
         for f in ("brdf.npz", "brdf.exr", "coverage.png", "brdf_band.png"):
             expected.add(f"materials/{slug(m)}/{f}")
@@ -377,13 +377,16 @@ def test_failure_mid_run_writes_nothing(tiny, tmp_path, monkeypatch):
     assert _leftovers(tmp_path) == []
 
     # an existing results folder survives a failed --overwrite run untouched
-    out.mkdir()
-    (out / "summary.json").write_text('{"layout_version": 1, "old": true}')
+    from spectral_brdf.core.results import ResultsWriter
+
+    with ResultsWriter(out) as w:
+        w.write_summary({"old": True})
+    old = (out / "summary.json").read_text()
     calls["n"] = 0
     with pytest.raises(RuntimeError, match="disk on fire"):
         pipeline.run_survey(tiny / "survey.toml", out, overwrite=True)
     assert _leftovers(tmp_path) == ["results"]
-    assert json.loads((out / "summary.json").read_text()) == {"layout_version": 1, "old": True}
+    assert (out / "summary.json").read_text() == old
 
 
 def test_cancel_writes_nothing(tiny, tmp_path):

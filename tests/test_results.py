@@ -15,7 +15,7 @@ from PIL import Image
 
 from spectral_brdf.core import figures
 from spectral_brdf.core.errors import InputError
-from spectral_brdf.core.results import (LAYOUT_VERSION, ResultsWriter, check_results_layout,
+from spectral_brdf.core.results import (LAYOUT_VERSION, MARKER_NAME, ResultsWriter, check_results_layout,
                                         exr_channel_name, read_material_brdf, read_summary,
                                         report_markdown)
 
@@ -145,17 +145,26 @@ def test_failed_run_leaves_nothing(tmp_path: Path):
 
 def test_existing_folder_rules(tmp_path: Path):
     out = tmp_path / "res"
-    out.mkdir()
-    (out / "summary.json").write_text('{"layout_version": 1}')
-    (out / "old.txt").write_text("old")
+    with ResultsWriter(out) as w:
+        w.write_summary({"materials": [{"name": "old"}]})
+        w.write_report("# old")
     with pytest.raises(InputError) as info:
         ResultsWriter(out).open()
     assert str(info.value) == f"{out}: already exists; pass --overwrite to replace it"
     with ResultsWriter(out, overwrite=True) as w:
         w.write_summary({"materials": [{"name": "a"}]})
-    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == [MARKER_NAME, "summary.json"]
     assert [p.name for p in tmp_path.iterdir()] == ["res"]  # no temporary siblings left
     assert read_summary(out)["materials"] == [{"name": "a"}]
+    assert json.loads((out / MARKER_NAME).read_text())["files"] == ["summary.json"]
+
+    # a summary.json without the project's marker: not replaced
+    legacy = tmp_path / "legacy"
+    legacy.mkdir()
+    (legacy / "summary.json").write_text('{"layout_version": 1}')
+    with pytest.raises(InputError, match="has no .spectral-brdf-results marker"):
+        ResultsWriter(legacy, overwrite=True).open()
+    assert (legacy / "summary.json").is_file()
 
     precious = tmp_path / "precious"
     precious.mkdir()
@@ -379,3 +388,64 @@ def test_label_raster_is_an_envi_classification(tmp_path: Path):
     assert peer.metadata["file type"] == "ENVI Classification"
     assert peer.metadata["class names"] == ["Unclassified", "red roof tile", "ceramic tile", "pavement"]
     assert [int(v) for v in peer.metadata["class lookup"]] == [0, 0, 0, 255, 0, 0, 0, 255, 0, 0, 0, 255]
+
+
+def test_overwrite_refuses_and_lists_a_users_file(tmp_path: Path):
+    """Issue 11: --overwrite deleted a file the user had put inside the old results folder."""
+    out = tmp_path / "res"
+    with ResultsWriter(out) as w:
+        w.write_summary({"materials": []})
+        w.write_report("# old")
+    (out / "my notes.txt").write_text("precious")
+    (out / "materials").mkdir()
+    (out / "materials" / "sketch.png").write_bytes(b"x")
+    (out / "materials" / "a" ).mkdir()
+    (out / "materials" / "a" / "fit.json").write_text("{}")  # the project's fitting output
+    with pytest.raises(InputError) as info:
+        ResultsWriter(out, overwrite=True).open()
+    assert str(info.value) == (f"{out}: holds files spectral-brdf did not write (materials/"
+                               "sketch.png, my notes.txt); refusing to replace it: move them "
+                               "out or choose another --out")
+    assert (out / "my notes.txt").read_text() == "precious"
+    (out / "my notes.txt").unlink()
+    (out / "materials" / "sketch.png").unlink()
+    with ResultsWriter(out, overwrite=True) as w:  # only the project's files are left
+        w.write_summary({"materials": [{"name": "new"}]})
+    assert read_summary(out)["materials"] == [{"name": "new"}]
+
+
+def test_stale_scratch_of_a_dead_process_is_removed(tmp_path: Path):
+    import subprocess
+    import sys
+
+    from spectral_brdf.core import folders
+
+    # a scratch folder locked by a process that has exited, one by this live process, one
+    # without a lock (not provably the project's), and a user's folder with a similar name
+    child = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                           capture_output=True, text=True, check=True)
+    dead_pid = int(child.stdout)
+    dead = tmp_path / ".res.partial-dead"
+    dead.mkdir()
+    (dead / folders.LOCK_NAME).write_text(json.dumps(
+        {"program": "spectral-brdf", "host": __import__("socket").gethostname(),
+         "pid": dead_pid, "start": "1"}))
+    samples = tmp_path / ".spectral-brdf-samples-dead"
+    samples.mkdir()
+    (samples / folders.LOCK_NAME).write_text((dead / folders.LOCK_NAME).read_text())
+    live = folders.make_scratch(tmp_path, ".res.partial-")
+    reused = tmp_path / ".res.old-reused"  # this PID, but another start time: a reused PID
+    reused.mkdir()
+    (reused / folders.LOCK_NAME).write_text(json.dumps(
+        {"program": "spectral-brdf", "host": __import__("socket").gethostname(),
+         "pid": __import__("os").getpid(), "start": "0"}))
+    unlocked = tmp_path / ".res.partial-nolock"
+    unlocked.mkdir()
+    mine = tmp_path / ".res.partial-user"
+    mine.mkdir()
+    (mine / "data.txt").write_text("x")
+    with ResultsWriter(tmp_path / "res") as w:
+        w.write_summary({})
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == sorted(["res", live.name, unlocked.name, mine.name])
+    assert folders.lock_is_live(folders.read_lock(live))

@@ -245,3 +245,169 @@ def test_one_band_range_refused(tiny_demo):
     with open_cube(survey.swaths[0].path) as cube:
         with pytest.raises(InputError, match="leaves 1 band; at least 10"):
             swath_bands(survey, survey.swaths[0], cube)
+
+
+# -- nothing lost, nothing left ---------------------------------------------------------------
+def _scratch(folder):
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+def _start_run(survey, out):
+    import subprocess
+    import sys
+
+    return subprocess.Popen([sys.executable, "-m", "spectral_brdf.core.cli", "run", str(survey),
+                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _wait_for_samples(proc, folder, limit_s=120.0):
+    """Poll until the run has made its samples scratch (it is then mid-run)."""
+    import time
+
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < limit_s:
+        if proc.poll() is not None:
+            pytest.fail(f"the run ended before it could be killed: {proc.stderr.read()[-2000:]}")
+        if any(folder.glob(".spectral-brdf-samples-*/*/chunk_*")):  # samples on disk
+            return
+        time.sleep(0.05)
+    proc.kill()
+    pytest.fail("no samples scratch appeared")
+
+
+def test_sigkill_debris_is_removed_by_the_next_run(tiny_demo, tmp_path):
+    import signal
+
+    out = tmp_path / "res"
+    proc = _start_run(tiny_demo / "survey.toml", out)
+    _wait_for_samples(proc, tmp_path)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    debris = _scratch(tmp_path)
+    assert any(n.startswith(".res.partial-") for n in debris), debris
+    assert any(n.startswith(".spectral-brdf-samples-") for n in debris), debris
+    assert not out.exists()
+    proc = _start_run(tiny_demo / "survey.toml", out)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err[-3000:]
+    assert _scratch(tmp_path) == []  # the killed run's folders are gone, the new run's too
+    assert (out / "summary.json").is_file() and (out / ".spectral-brdf-results").is_file()
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_sigterm_and_sigint_clean_up_and_print_one_line(tiny_demo, tmp_path, sig):
+    import signal
+
+    out = tmp_path / "res"
+    proc = _start_run(tiny_demo / "survey.toml", out)
+    _wait_for_samples(proc, tmp_path)
+    signum = getattr(signal, sig)
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signum, err[-3000:]
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]
+    last = err.strip().splitlines()[-1]
+    assert last == f"spectral-brdf: interrupted ({sig}); stopped, temporary files removed"
+    assert [ln for ln in err.splitlines() if not ln.startswith("[")] == [last]  # progress lines
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_demo_refuses_a_users_survey_folder(tmp_path):
+    folder = tmp_path / "my-survey"
+    folder.mkdir()
+    (folder / "survey.toml").write_text("# mine\n")
+    (folder / "cloud.laz").write_bytes(b"mine")
+    out = run_cli(["demo", folder, "--size", "tiny", "--generate-only"], timeout_s=120)
+    line = assert_clean_error(out, "my-survey", "holds other files (not a demo survey)")
+    assert "cloud.laz, survey.toml" in line
+    assert (folder / "survey.toml").read_text() == "# mine\n"
+    assert (folder / "cloud.laz").read_bytes() == b"mine"
+
+
+def test_demo_replaces_an_earlier_demo(tmp_path):
+    folder = tmp_path / "demo"
+    for _ in range(2):
+        out = run_cli(["demo", folder, "--size", "tiny", "--generate-only"], timeout_s=300)
+        assert out.returncode == 0, out.stderr[-3000:]
+    assert (folder / "survey.toml").is_file()
+
+
+def test_disk_full_is_one_line(tiny_demo, tmp_path, monkeypatch, capsys):
+    import errno
+
+    from spectral_brdf.core import cli
+    from spectral_brdf.core.results import ResultsWriter
+
+    def full(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(self.path / "labels"))
+
+    monkeypatch.setattr(ResultsWriter, "write_label_raster", full)
+    out = tmp_path / "res"
+    status = cli.main(["run", str(tiny_demo / "survey.toml"), "--out", str(out)])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if not ln.startswith("[")]
+    assert status == 2 and len(lines) == 1, err
+    assert "no space left on the disk" in lines[0] and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_too_little_free_disk_refused_before_the_run(tiny_demo, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    from spectral_brdf.core import cli
+
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=5 * 2**20))
+    status = cli.main(["run", str(tiny_demo / "survey.toml"), "--out", str(tmp_path / "res")])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if not ln.startswith("[")]
+    assert status == 2 and len(lines) == 1 and "of disk space" in lines[0], err
+    assert "5 MB is free" in lines[0]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_empty_truth_json_is_one_line_before_heavy_work(tiny_demo, tmp_path):
+    from .conftest import survey_variant
+
+    (tiny_demo / "truth" / "empty.json").write_text("{}")
+
+    def edit(doc):
+        doc["truth"]["path"] = "truth/empty.json"
+
+    out = run_cli(["run", survey_variant(tiny_demo, edit), "--out", tmp_path / "r"], timeout_s=60)
+    assert_clean_error(out, "empty.json", "has no 'materials'")
+    assert "reading the point cloud" not in out.stderr
+
+
+def test_255_materials_refused_by_the_memory_budget(tiny_demo, tmp_path):
+    from .conftest import survey_variant
+
+    def edit(doc):
+        first = doc["material"][0]
+        doc["material"] = [dict(first, name=f"m-{k}", display_color=first["display_color"])
+                           for k in range(255)]
+        doc.pop("truth")
+        doc["limits"] = {"memory_gb": 1.0}
+
+    out = run_cli(["run", survey_variant(tiny_demo, edit), "--out", tmp_path / "r"], timeout_s=60)
+    line = assert_clean_error(out, "variant-", "more than the budget of 1.00 GB")
+    assert "largest: sample_buffers" in line and "fewer materials" in line  # 2.84 GB in all
+
+
+def test_outlier_point_does_not_size_the_dsm_estimate(tiny_demo):
+    """One point 10 km away: the DSM extent comes from the swath footprints, not the cloud."""
+    from spectral_brdf.core import limits
+    from spectral_brdf.core.io.cube import open_cube
+    from spectral_brdf.core.io.survey import load_survey
+
+    survey = load_survey(tiny_demo / "survey.toml")
+    cubes = {s.name: open_cube(s.path) for s in survey.swaths}
+    est = limits.estimate_run_memory(survey, cubes, 204_800)
+    xmin, ymin, xmax, ymax = limits.footprint_bounds(cubes.values(), limits.DSM_MARGIN_M)
+    assert (xmax - xmin) < 200 and (ymax - ymin) < 100  # the demo is 102.4 x 20 m
+    assert est["dsm"] < 100 * 2**20
+    import numpy as np
+
+    xy = np.array([[xmin + 1, ymin + 1], [xmin + 10_000, ymin]])
+    assert limits.count_outside(xy, (xmin, ymin, xmax, ymax)) == 1

@@ -24,3 +24,9 @@ def shared_data() -> Path:
             pytrace=False,
         )
     return SHARED_DATA
+
+
+def pytest_addoption(parser):
+    parser.addoption("--fuzz-long", action="store_true", default=False,
+                     help="tests/fuzz: run many random examples (hypothesis profile 'long') "
+                          "instead of CI's fixed, seeded budget")

@@ -82,7 +82,7 @@ class GeoTiffCube(SpectralCube):
         # logs while the file is opened makes the file unreadable: one InputError line.
         with captured_log("tifffile") as damage:
             try:
-                with library_errors(self.path, "TIFF file"):
+                with library_errors(self.path, "TIFF file", parsing=True):
                     self._tif = tifffile.TiffFile(str(self.path))
             except ValueError as exc:
                 raise InputError(self.path, f"not a readable TIFF file ({exc})") from None
@@ -135,6 +135,9 @@ class GeoTiffCube(SpectralCube):
         self.lines, self.samples = int(length), int(width)
         self._separate = sep > 1 or (page.planarconfig == 2)
         self.bands = int(sep if self._separate else contig)
+        if min(self.lines, self.samples, self.bands) < 1:
+            raise InputError(self.path, f"TIFF image is {self.lines} x {self.samples} px x "
+                                        f"{self.bands} bands: nothing to read")
         self.interleave = "bsq" if self._separate and self.bands > 1 else "bip"
         self.dtype = np.dtype(page.dtype)
 

@@ -161,18 +161,26 @@ def damage_exceptions() -> tuple[type[BaseException], ...]:
     return tuple(types)
 
 
+# What a parsing library raises from deep inside when a file's bytes are not what its format
+# says (a tag count used as a slice, a truncated table indexed): caught only around the
+# library's own parse call (``library_errors(..., parsing=True)``), never around project code.
+PARSE_ERRORS = (TypeError, ValueError, IndexError, KeyError, OverflowError, ZeroDivisionError)
+
+
 @contextmanager
-def library_errors(path, what: str):
+def library_errors(path, what: str, parsing: bool = False):
     """Turn a library's damaged-file exceptions into ``InputError(path, ...)``.
 
     ``what`` names the format (``"LAS/LAZ file"``). ``OSError`` becomes "cannot read: ...";
-    an ``InputError`` raised inside passes unchanged.
+    an ``InputError`` raised inside passes unchanged. ``parsing=True`` (the block is a single
+    call of the library that parses the file) also converts :data:`PARSE_ERRORS`.
     """
+    caught = damage_exceptions() + (PARSE_ERRORS if parsing else ())
     try:
         yield
     except InputError:
         raise
-    except damage_exceptions() as exc:
+    except caught as exc:
         text = " ".join(str(exc).split())[:200] or type(exc).__name__
         raise InputError(path, f"not a readable {what} ({text})") from None
     except MemoryError:

@@ -36,7 +36,8 @@ def describe(path) -> str:
     p = regular_file(path, "data file")
     suffix = p.suffix.lower()
     if suffix in GEOTIFF_SUFFIXES:
-        return describe_cube(open_cube(p))
+        with open_cube(p) as cube:
+            return describe_cube(cube)
     if suffix in (".las", ".laz", ".ply", ".xyz", ".pts"):
         return describe_point_cloud(read_point_cloud(p))
     if suffix in (".csv", ".txt"):
@@ -48,7 +49,8 @@ def describe(path) -> str:
         header = envi.read_header(p)
         if header.is_library:
             return describe_library(read_envi_library(p), header)
-        return describe_cube(open_cube(p))
+        with open_cube(p) as cube:
+            return describe_cube(cube)
     raise InputError(p, f"unknown file type {p.suffix or '(no suffix)'!r}: expected ENVI "
                         "(.hdr), GeoTIFF, LAS/LAZ, PLY, XYZ/CSV or a spectrum file")
 

@@ -201,7 +201,7 @@ def _read_las(p: Path, origin) -> PointCloud:
     import laspy
 
     try:
-        with library_errors(p, "LAS/LAZ file"):
+        with library_errors(p, "LAS/LAZ file", parsing=True):
             las = laspy.read(str(p))
     except ValueError as exc:
         raise InputError(p, f"not a readable LAS/LAZ file ({exc})") from None
@@ -244,7 +244,7 @@ def _ply_vertex(p: Path):
     import plyfile
 
     try:
-        with library_errors(p, "PLY file"), open(p, "rb") as fh:
+        with library_errors(p, "PLY file", parsing=True), open(p, "rb") as fh:
             ply = plyfile.PlyData._parse_header(fh)
             data_start = fh.tell()
     except (ValueError, IndexError, KeyError) as exc:
@@ -260,7 +260,7 @@ def _ply_vertex(p: Path):
     _check_ply_counts(p, ply, data_start)
     if has_list:
         try:
-            with library_errors(p, "PLY file"):
+            with library_errors(p, "PLY file", parsing=True):
                 full = plyfile.PlyData.read(str(p))
         except ValueError as exc:
             raise InputError(p, f"malformed PLY data ({exc})") from None

@@ -168,7 +168,12 @@ def _sorted_by_wavelength(path: Path, wl_nm: np.ndarray, values: np.ndarray, fwh
         raise InputError(path, f"wavelength {wl_nm[bad][0]:g} nm (value {int(np.flatnonzero(bad)[0]) + 1}) "
                                "is not a positive number")
     order = np.argsort(wl_nm, kind="stable")
-    return wl_nm[order], values[..., order], None if fwhm_nm is None else fwhm_nm[order]
+    wl_sorted = wl_nm[order]
+    same = np.flatnonzero(np.diff(wl_sorted) == 0)
+    if same.size:
+        raise InputError(path, f"wavelength {wl_sorted[same[0]]:g} nm appears twice: a spectrum "
+                               "has one value per wavelength")
+    return wl_sorted, values[..., order], None if fwhm_nm is None else fwhm_nm[order]
 
 
 # -- ENVI spectral library -----------------------------------------------------------------
@@ -199,8 +204,16 @@ def read_envi_library(path, scale: float | None = None) -> SpectralLibrary:
     raw = envi.memmap_data(header, data_path)
     values = np.array(raw, dtype=np.float64).reshape(header.lines, header.samples)
     del raw
+    bad = ~np.isfinite(values)
     if header.ignore_value is not None:
-        values[values == header.ignore_value] = np.nan
+        ignored = values == header.ignore_value
+        bad &= ~ignored
+        values[ignored] = np.nan
+    if bad.any():
+        k = int(np.argwhere(bad)[0][0])
+        raise InputError(data_path, f"spectrum {k + 1} holds non-finite values (NaN or infinity): "
+                                    "a damaged file, or a wrong 'data type' / 'byte order' / "
+                                    "'header offset' in the header")
     rule_factor = header.reflectance_scale_factor
     if "data gain values" in header.fields or "data offset values" in header.fields:
         # gains/offsets (and the reflectance scale factor) give physical values directly

@@ -8,8 +8,35 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 _counter = itertools.count()
+
+# CI: a fixed budget of examples chosen deterministically (derandomize), ~2 minutes for the
+# suite; `pytest tests/fuzz --fuzz-long`: many more, random (the database keeps failures).
+settings.register_profile("fuzz-ci", max_examples=16, derandomize=True, deadline=None,
+                          database=None, print_blob=True,
+                          suppress_health_check=list(HealthCheck))
+settings.register_profile("fuzz-long", max_examples=400, deadline=None, print_blob=True,
+                          suppress_health_check=list(HealthCheck))
+
+
+def pytest_configure(config):
+    # per test (harness.fuzz_settings), not load_profile: other suites' hypothesis tests keep
+    # their own defaults
+    from . import harness
+
+    harness.FUZZ_PROFILE[0] = "fuzz-long" if config.getoption("--fuzz-long") else "fuzz-ci"
+
+
+@pytest.fixture(scope="session")
+def worker():
+    """The reader worker (tests/fuzz/worker.py) under a 3 GB memory cap, 30 s per file."""
+    from .harness import Worker
+
+    w = Worker(timeout_s=30.0)
+    yield w
+    w.close()
 
 
 @pytest.fixture(scope="session")

@@ -18,6 +18,19 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[2]
 MEMORY_CAP_BYTES = 3 * 1024**3
 TIME_LIMIT_S = 60.0
+FUZZ_PROFILE = ["fuzz-ci"]  # set by tests/fuzz/conftest.py from --fuzz-long
+
+
+def fuzz_settings(**overrides):
+    """The hypothesis settings of a fuzz test: the active profile (CI or --fuzz-long); in CI
+    ``ci_examples`` (when given) replaces the profile's example count."""
+    from hypothesis import settings
+
+    ci = overrides.pop("ci_examples", None)
+    parent = settings.get_profile(FUZZ_PROFILE[0])
+    if ci is not None and FUZZ_PROFILE[0] == "fuzz-ci":
+        overrides["max_examples"] = ci
+    return settings(parent, **overrides)
 
 
 @dataclass
@@ -72,3 +85,57 @@ def assert_clean(out: Outcome, name: str) -> None:
         assert "Traceback" not in out.stderr, out.stderr[-3000:]
         return
     assert_clean_error(out, name)
+
+
+class Worker:
+    """A long-lived :mod:`tests.fuzz.worker` child under ``RLIMIT_AS``; a request that takes
+    longer than ``timeout_s`` kills it (the outcome is ``hang``) and the next request starts a
+    new one. Python's start-up (numpy, scipy) is paid once, not per example."""
+
+    def __init__(self, memory_bytes: int = MEMORY_CAP_BYTES, timeout_s: float = 30.0):
+        self.memory_bytes = memory_bytes
+        self.timeout_s = timeout_s
+        self.proc = None
+
+    def _start(self):
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("worker.py"))],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     stderr=subprocess.DEVNULL, text=True, bufsize=1,
+                                     preexec_fn=_limit(self.memory_bytes))
+
+    def request(self, **req) -> dict:
+        import json
+        import select
+
+        if self.proc is None or self.proc.poll() is not None:
+            self._start()
+        self.proc.stdin.write(json.dumps({k: str(v) for k, v in req.items()}) + "\n")
+        self.proc.stdin.flush()
+        ready, _, _ = select.select([self.proc.stdout], [], [], self.timeout_s)
+        if not ready:
+            self.close()
+            return {"outcome": "hang", "message": f"no answer within {self.timeout_s:g} s"}
+        line = self.proc.stdout.readline()
+        if not line:
+            code = self.proc.wait()
+            self.proc = None
+            return {"outcome": "crash", "message": f"the worker died (status {code}: killed by "
+                                                   "the memory cap?)"}
+        return json.loads(line)
+
+    def close(self):
+        if self.proc is not None:
+            self.proc.kill()
+            self.proc.wait()
+            self.proc = None
+
+
+def assert_contract(reply: dict, path) -> None:
+    """A clean InputError naming the file (its stem), or a success that passed validation."""
+    outcome, message = reply["outcome"], reply["message"]
+    if outcome == "ok":
+        return
+    assert outcome == "error", f"{outcome} on {path}:\n{message}"
+    assert "\n" not in message, message
+    stem = Path(path).name.split(".")[0]
+    assert stem in message, (stem, message)

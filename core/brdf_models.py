@@ -298,7 +298,7 @@ def model_from_dict(d: Mapping[str, Any], source: str | None = None) -> BrdfMode
     if not isinstance(d, Mapping):
         raise InputError(source, f"a BRDF model must be a table, got {type(d).__name__}")
     kind = d.get("type")
-    cls = _MODELS.get(kind)  # type: ignore[arg-type]
+    cls = _MODELS.get(kind) if isinstance(kind, str) else None  # type: ignore[arg-type]
     if cls is None:
         raise InputError(source, f"unknown BRDF model type {kind!r} "
                                  f"(expected one of {', '.join(_MODELS)})")

@@ -205,10 +205,12 @@ class SpectralCube:
                 np.copyto(out, np.nan, where=mask)
         scale = self.scale[idx] if np.ndim(self.scale) else self.scale
         offset = self.offset[idx] if np.ndim(self.offset) else self.offset
-        if np.any(np.asarray(scale) != 1.0):
-            out /= np.asarray(scale, dtype=np.float32)
-        if np.any(np.asarray(offset) != 0.0):
-            out += np.asarray(offset, dtype=np.float32)
+        # stored values may be NaN or infinite (a damaged or float file): they stay so, quietly
+        with np.errstate(invalid="ignore", over="ignore"):
+            if np.any(np.asarray(scale) != 1.0):
+                out /= np.asarray(scale, dtype=np.float32)
+            if np.any(np.asarray(offset) != 0.0):
+                out += np.asarray(offset, dtype=np.float32)
 
     def _read_physical(self, row0: int, row1: int, sel, idx, buffer: "ReadBuffer") -> np.ndarray:
         """Positioned reads converted to physical units piece by piece.

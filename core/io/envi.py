@@ -254,6 +254,15 @@ def to_nanometres(units: str | None, wavelengths_raw, fwhm_raw, source=None):
         k = int(np.flatnonzero(~(fwhm_raw > 0))[0])
         raise InputError(source, f"'fwhm' of band {k + 1} is {fwhm_raw[k]:g}; band widths must "
                                  "be > 0 (leave the key out when they are unknown)")
+    if wavelengths_raw is not None:
+        wl_raw = np.asarray(wavelengths_raw, dtype=np.float64)
+        with np.errstate(over="ignore"):
+            wl_nm = wl_raw * factor
+        bad = ~(np.isfinite(wl_nm) & (wl_nm > 0))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise InputError(source, f"'wavelength' of band {k + 1} is {wl_raw[k]:g}; a band "
+                                     "centre must be a positive wavelength")
     return (None if wavelengths_raw is None else wavelengths_raw * factor,
             None if fwhm_raw is None else fwhm_raw * factor, rule)
 

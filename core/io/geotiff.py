@@ -262,7 +262,11 @@ class GeoTiffCube(SpectralCube):
         if gain is not None:
             if np.any(gain == 0):
                 raise InputError(self.path, "GDAL metadata SCALE is zero for a band")
-            s = 1.0 / gain
+            with np.errstate(over="ignore"):
+                s = 1.0 / gain
+            if not np.isfinite(s).all():
+                raise InputError(self.path, "GDAL metadata SCALE is too small for a band (1/SCALE "
+                                            "overflows)")
             self.scale = float(s[0]) if np.all(s == s[0]) else s
         if off is not None:
             self.offset = float(off[0]) if np.all(off == off[0]) else off

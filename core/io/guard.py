@@ -119,6 +119,31 @@ def las_header_check(path) -> None:
     compressed = bool(point_format & 0x80) or p.suffix.lower() == ".laz"
     if not compressed and record_len:
         check_counts(p, n_points, record_len, size - offset_points, "points")
+    if compressed:
+        _laz_chunk_table_check(p, offset_points, n_points, size)
+
+
+def _laz_chunk_table_check(p: Path, offset_points: int, n_points: int, size: int) -> None:
+    """The LAZ chunk table (LASzip: an int64 offset at the start of the point data, then
+    version and chunk count, uint32) must lie inside the file and count no more chunks than
+    there are bytes of point data or points: lazrs allocates an entry per chunk before reading
+    (a damaged count asked for 40 GB and aborted the interpreter)."""
+    if offset_points + 8 > size:
+        raise InputError(p, "LAZ point data is missing (the file ends at the chunk table offset)")
+    with open(p, "rb") as fh:
+        fh.seek(offset_points)
+        table, = struct.unpack("<q", fh.read(8))
+        if table == -1:
+            return  # written in streaming mode: no table (lazrs reads chunk by chunk)
+        if not offset_points + 8 <= table <= size - 8:
+            raise InputError(p, f"LAZ chunk table offset {table:,} is outside the file "
+                                f"({size:,} bytes): truncated or damaged")
+        fh.seek(table)
+        _version, n_chunks = struct.unpack("<II", fh.read(8))
+    most = min(table - offset_points - 8, max(int(n_points), 1))
+    if n_chunks > most:
+        raise InputError(p, f"LAZ chunk table counts {n_chunks:,} chunks, more than the "
+                            f"{most:,} the point data can hold: truncated or damaged")
 
 
 def damage_exceptions() -> tuple[type[BaseException], ...]:

@@ -29,6 +29,7 @@ from ..limits import cloud_point_count
 __all__ = ["PointCloud", "read_point_cloud", "write_ply", "write_las", "POINT_CLOUD_SUFFIXES"]
 
 POINT_CLOUD_SUFFIXES = (".las", ".laz", ".ply", ".xyz", ".csv", ".txt", ".pts")
+MAX_COORDINATE_M = 1.0e9  # 25 x the Earth's circumference: larger is no projected coordinate
 
 _NORMAL_NAMES = (("normalx", "normaly", "normalz"), ("normal_x", "normal_y", "normal_z"),
                  ("nx", "ny", "nz"))
@@ -114,6 +115,10 @@ def _finish(path: Path, xyz_world: np.ndarray, origin, **kw) -> PointCloud:
         raise InputError(path, "point cloud has no points")
     if not np.isfinite(xyz_world).all():
         raise InputError(path, "point cloud has non-finite coordinates")
+    big = float(np.abs(xyz_world).max())
+    if big > MAX_COORDINATE_M:
+        raise InputError(path, f"a coordinate is {big:.3g}: beyond {MAX_COORDINATE_M:.0e}, not a "
+                               "map coordinate in metres or feet (damaged file or wrong scale?)")
     o = _resolve_origin(xyz_world, origin)
     if np.any(o != 0):
         xyz_world -= o  # the array is ours (a fresh copy from the reader)

@@ -292,6 +292,16 @@ _NM_RE = re.compile(r"(^|[^a-z])(nm|nano)", re.IGNORECASE)
 
 
 def _x_to_nm(x: np.ndarray, units: str | None, path: Path) -> tuple[np.ndarray, str]:
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        nm, rule = _x_to_nm_raw(x, units, path)
+    if not np.isfinite(nm).all():
+        k = int(np.flatnonzero(~np.isfinite(nm))[0])
+        raise InputError(path, f"wavelength value {k + 1} ({x[k]:g}) is not a finite wavelength "
+                               f"in nm ({rule})")
+    return nm, rule
+
+
+def _x_to_nm_raw(x: np.ndarray, units: str | None, path: Path) -> tuple[np.ndarray, str]:
     u = (units or "").lower()
     if "wavenumber" in u or "cm-1" in u or "cm^-1" in u:
         if np.any(x <= 0):

@@ -411,3 +411,96 @@ def test_outlier_point_does_not_size_the_dsm_estimate(tiny_demo):
 
     xy = np.array([[xmin + 1, ymin + 1], [xmin + 10_000, ymin]])
     assert limits.count_outside(xy, (xmin, ymin, xmax, ymax)) == 1
+
+
+# -- mmap -------------------------------------------------------------------------------------
+def test_geotiff_strips_beyond_the_end_refused_before_the_memory_map(shared_data, tmp_path):
+    data = _enmap(shared_data).read_bytes()
+    p = tmp_path / "cut90.tif"
+    p.write_bytes(data[: int(len(data) * 0.9)])
+    with pytest.raises(InputError, match="the file is truncated"):
+        open_cube(p)
+
+
+def test_mmap_value_error_is_one_line(shared_data, tmp_path, monkeypatch):
+    import numpy as np
+
+    def refuse(*args, **kwargs):
+        raise ValueError("mmap length is greater than file size")
+
+    monkeypatch.setattr(np, "memmap", refuse)
+    with pytest.raises(InputError, match="cannot map the data file .mmap length"):
+        open_cube(shared_data / "corn-kernel-envi-bil" / "corn-kernel-hyperspectral.hdr")
+
+
+# -- found by the fuzz suite (tests/fuzz/test_fuzz_readers.py) --------------------------------
+def test_laz_chunk_table_count_damaged_refused_before_lazrs_allocates(shared_data, tmp_path):
+    data = bytearray((shared_data / "autzen-lidar-rgb" / "autzen_trim.laz").read_bytes())
+    del data[2152]  # shifts the chunk table by a byte: lazrs asked for 40 GB and aborted
+    p = tmp_path / "shifted.laz"
+    p.write_bytes(data)
+    out = run_cli(["info", p], timeout_s=60)
+    assert_clean_error(out, "shifted.laz", "LAZ chunk table counts 2,533,359,616 chunks")
+
+
+def test_zero_wavelength_refused(shared_data, tmp_path):
+    import re
+
+    src = shared_data / "corn-kernel-envi-bil"
+    text = (src / "corn-kernel-hyperspectral.hdr").read_text()
+    text = re.sub(r"(wavelength\s*=\s*\{\s*)[0-9.]+", r"\g<1>0", text)
+    (tmp_path / "c.hdr").write_text(text)
+    os.symlink(src / "corn-kernel-hyperspectral.raw", tmp_path / "c.raw")
+    with pytest.raises(InputError, match="'wavelength' of band 1 is 0; a band centre must be"):
+        open_cube(tmp_path / "c.hdr")
+
+
+def test_geotiff_width_zero_refused(shared_data, tmp_path):
+    data = bytearray(_enmap(shared_data).read_bytes())
+    import tifffile
+
+    with tifffile.TiffFile(_enmap(shared_data)) as tif:
+        tag = tif.pages[0].tags["ImageWidth"]
+        offset = tag.valueoffset
+    data[offset:offset + 2] = b"\0\0"
+    p = tmp_path / "w0.tif"
+    p.write_bytes(data)
+    with pytest.raises(InputError):
+        open_cube(p)
+
+
+def test_ecostress_wavelength_overflow_refused(shared_data, tmp_path):
+    lines = (shared_data / "ecostress-spectra" / "a.spectrum.txt").read_text(
+        encoding="latin-1").splitlines()
+    k = next(i for i, ln in enumerate(lines) if ln.strip() and ln.split()[0][0].isdigit()
+             and ":" not in ln)
+    lines[k] = "1e308 " + lines[k].split()[1]
+    p = tmp_path / "big.txt"
+    p.write_text("\n".join(lines), encoding="latin-1")
+    from spectral_brdf.core.io.spectra import read_spectrum
+
+    with pytest.raises(InputError, match="is not a finite wavelength"):
+        read_spectrum(p)
+
+
+def test_duplicate_wavelength_refused(tmp_path):
+    from spectral_brdf.core.io.spectra import read_csv_spectrum
+
+    p = tmp_path / "dup.csv"
+    p.write_text("wavelength_nm,reflectance\n400,0.1\n500,0.2\n500,0.3\n600,0.2\n")
+    with pytest.raises(InputError, match="wavelength 500 nm appears twice"):
+        read_csv_spectrum(p)
+
+
+def test_point_coordinates_beyond_any_map_refused(tmp_path):
+    p = tmp_path / "far.xyz"
+    p.write_text("0 0 0\n1e300 0 0\n1 1 1\n")
+    with pytest.raises(InputError, match="not a map coordinate"):
+        read_point_cloud(p)
+
+
+def test_truth_model_type_not_a_string(tiny_demo, tmp_path):
+    from spectral_brdf.core.brdf_models import model_from_dict
+
+    with pytest.raises(InputError, match="unknown BRDF model type"):
+        model_from_dict({"type": ["RPV"], "albedo": [0.1]}, source="truth.json")

@@ -294,8 +294,9 @@ _NM_RE = re.compile(r"(^|[^a-z])(nm|nano)", re.IGNORECASE)
 def _x_to_nm(x: np.ndarray, units: str | None, path: Path) -> tuple[np.ndarray, str]:
     with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
         nm, rule = _x_to_nm_raw(x, units, path)
-    if not np.isfinite(nm).all():
-        k = int(np.flatnonzero(~np.isfinite(nm))[0])
+    overflow = ~np.isfinite(nm) & np.isfinite(x)  # NaN input: reported by the caller
+    if overflow.any():
+        k = int(np.flatnonzero(overflow)[0])
         raise InputError(path, f"wavelength value {k + 1} ({x[k]:g}) is not a finite wavelength "
                                f"in nm ({rule})")
     return nm, rule

@@ -28,6 +28,14 @@ def test_truncated_laz_is_one_line(shared_data, tmp_path):
     data = (shared_data / "autzen-lidar-rgb" / "autzen_trim.laz").read_bytes()
     p = tmp_path / "cut.laz"
     p.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match="LAZ chunk table offset 603,333 is outside the file"):
+        read_point_cloud(p)
+    # a LAZ written without a chunk table (streaming mode, offset -1) cut short: lazrs's error
+    import struct
+
+    data = bytearray(data)
+    data[2144:2152] = struct.pack("<q", -1)
+    p.write_bytes(data[: len(data) // 2])
     with pytest.raises(InputError, match="not a readable LAS/LAZ file") as err:
         read_point_cloud(p)
     assert str(p) in str(err.value)

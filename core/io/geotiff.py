@@ -354,7 +354,9 @@ class GeoTiffCube(SpectralCube):
         fh = self._tif.filehandle
         decode = p.decode
         for data, index in fh.read_segments(offsets, counts, indices=ids, sort=True):
-            seg, (s, _d, h, w, _c), _shape = decode(data, index)
+            # a strip that does not decode to its declared size is a damaged file
+            with library_errors(self.path, "TIFF file", parsing=True):
+                seg, (s, _d, h, w, _c), _shape = decode(data, index)
             if seg is None:  # a missing (sparse) segment keeps zeros
                 continue
             seg = seg.reshape(seg.shape[-3], seg.shape[-2], seg.shape[-1])  # (h, w, comps)

@@ -148,7 +148,9 @@ def _laz_chunk_table_check(p: Path, offset_points: int, n_points: int, size: int
 
 def damage_exceptions() -> tuple[type[BaseException], ...]:
     """Exception types that the reading libraries raise for a damaged or foreign file."""
-    types: list[type[BaseException]] = [struct.error, EOFError, UnicodeDecodeError]
+    import zlib
+
+    types: list[type[BaseException]] = [struct.error, EOFError, UnicodeDecodeError, zlib.error]
     try:
         import lazrs
 

@@ -17,7 +17,7 @@ _counter = itertools.count()
 settings.register_profile("fuzz-ci", max_examples=16, derandomize=True, deadline=None,
                           database=None, print_blob=True,
                           suppress_health_check=list(HealthCheck))
-settings.register_profile("fuzz-long", max_examples=400, deadline=None, print_blob=True,
+settings.register_profile("fuzz-long", max_examples=3000, deadline=None, print_blob=True,
                           suppress_health_check=list(HealthCheck))
 
 
@@ -62,3 +62,13 @@ def survey_variant(demo: Path, edit=None, text: str | None = None) -> Path:
         text = tomli_w.dumps(doc)
     path.write_text(text, encoding="utf-8")
     return path
+
+
+def pytest_terminal_summary(terminalreporter):
+    from .harness import OUTCOMES
+
+    if OUTCOMES:
+        kinds = sorted({k for k, _ in OUTCOMES})
+        parts = [f"{k}: " + ", ".join(f"{o} {n}" for (kk, o), n in sorted(OUTCOMES.items())
+                                      if kk == k) for k in kinds]
+        terminalreporter.write_line("fuzz outcomes: " + "; ".join(parts))

@@ -114,20 +114,32 @@ class Worker:
         ready, _, _ = select.select([self.proc.stdout], [], [], self.timeout_s)
         if not ready:
             self.close()
-            return {"outcome": "hang", "message": f"no answer within {self.timeout_s:g} s"}
+            reply = {"outcome": "hang", "message": f"no answer within {self.timeout_s:g} s"}
+            count(req.get("kind", "?"), reply)
+            return reply
         line = self.proc.stdout.readline()
         if not line:
             code = self.proc.wait()
             self.proc = None
             return {"outcome": "crash", "message": f"the worker died (status {code}: killed by "
                                                    "the memory cap?)"}
-        return json.loads(line)
+        reply = json.loads(line)
+        count(req.get("kind", "?"), reply)
+        return reply
 
     def close(self):
         if self.proc is not None:
             self.proc.kill()
             self.proc.wait()
             self.proc = None
+
+
+OUTCOMES: dict = {}  # (kind, outcome) -> count, printed at the end of the session
+
+
+def count(kind: str, reply: dict) -> None:
+    key = (kind, reply["outcome"])
+    OUTCOMES[key] = OUTCOMES.get(key, 0) + 1
 
 
 def assert_contract(reply: dict, path) -> None:

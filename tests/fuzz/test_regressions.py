@@ -512,3 +512,22 @@ def test_truth_model_type_not_a_string(tiny_demo, tmp_path):
 
     with pytest.raises(InputError, match="unknown BRDF model type"):
         model_from_dict({"type": ["RPV"], "albedo": [0.1]}, source="truth.json")
+
+
+def test_geotiff_corrupted_compressed_strip_is_one_line(shared_data, tmp_path):
+    """A strip that does not decode to its size: tifffile raises while rows are read."""
+    import numpy as np
+    import tifffile
+
+    a = np.arange(32 * 32 * 12, dtype=np.uint16).reshape(32, 32, 12)
+    p = tmp_path / "z.tif"
+    tifffile.imwrite(p, a, photometric="minisblack", planarconfig="contig",
+                     compression="zlib", rowsperstrip=4)
+    data = bytearray(p.read_bytes())
+    with tifffile.TiffFile(p) as tif:
+        off, n = tif.pages[0].dataoffsets[0], tif.pages[0].databytecounts[0]
+    data[off:off + n] = b"\x78\x9c" + b"\x03\x00" + b"\0" * (n - 4)  # a valid, empty zlib stream
+    p.write_bytes(data)
+    with open_cube(p) as cube:
+        with pytest.raises(InputError, match="z.tif: not a readable TIFF file"):
+            cube.read_rows(0, 4)

@@ -23,13 +23,16 @@ FUZZ_PROFILE = ["fuzz-ci"]  # set by tests/fuzz/conftest.py from --fuzz-long
 
 def fuzz_settings(**overrides):
     """The hypothesis settings of a fuzz test: the active profile (CI or --fuzz-long); in CI
-    ``ci_examples`` (when given) replaces the profile's example count."""
+    ``ci_examples`` / ``long_examples`` (when given) replace the profile's example count."""
     from hypothesis import settings
 
     ci = overrides.pop("ci_examples", None)
+    long = overrides.pop("long_examples", None)
     parent = settings.get_profile(FUZZ_PROFILE[0])
     if ci is not None and FUZZ_PROFILE[0] == "fuzz-ci":
         overrides["max_examples"] = ci
+    if long is not None and FUZZ_PROFILE[0] == "fuzz-long":
+        overrides["max_examples"] = long
     return settings(parent, **overrides)
 
 

@@ -213,7 +213,12 @@ def _read_las(p: Path, origin) -> PointCloud:
     h = las.header
     if len(las.points) == 0:
         raise InputError(p, "LAS file has no points")
-    xyz = _columns([las.x, las.y, las.z], np.float64)
+    scales, offsets = np.asarray(h.scales, float), np.asarray(h.offsets, float)
+    if not (np.isfinite(scales).all() and (scales != 0).all() and np.isfinite(offsets).all()):
+        raise InputError(p, f"LAS header scales {scales.tolist()} / offsets {offsets.tolist()} "
+                            "are not finite non-zero numbers (damaged header)")
+    with np.errstate(over="ignore", invalid="ignore"):  # checked by _finish: one line
+        xyz = _columns([las.x, las.y, las.z], np.float64)
     dims = set(las.point_format.dimension_names)
     meta = {"format": "LAZ" if p.suffix.lower() == ".laz" else "LAS",
             "version": str(h.version), "point_format": int(h.point_format.id),

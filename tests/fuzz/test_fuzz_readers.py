@@ -56,7 +56,7 @@ ENVI_CUBES = {"corn": ("corn-kernel-envi-bil/corn-kernel-hyperspectral.hdr",
                            "gamsberg-envi-cube-and-speclib/cubus_gamsberg_subset", "")}
 
 
-@fuzz_settings(ci_examples=180)
+@fuzz_settings(ci_examples=360)
 @given(which=st.sampled_from(sorted(ENVI_CUBES)), part=st.sampled_from(("header", "header", "data")),
        text=text_ops(), raw_ops=bytes_ops(4096))
 def test_envi_cube(shared_data, worker, which, part, text, raw_ops):
@@ -81,7 +81,7 @@ LIBRARIES = {"berlin": ("berlin-urban-speclib/library_berlin.hdr",
                           "gamsberg-envi-cube-and-speclib/gamsberg_field_library", "")}
 
 
-@fuzz_settings(ci_examples=120)
+@fuzz_settings(ci_examples=240)
 @given(which=st.sampled_from(sorted(LIBRARIES)), part=st.sampled_from(("header", "data")),
        text=text_ops(), raw_ops=bytes_ops())
 def test_envi_spectral_library(shared_data, worker, which, part, text, raw_ops):
@@ -100,7 +100,7 @@ def test_envi_spectral_library(shared_data, worker, which, part, text, raw_ops):
 
 
 # -- GeoTIFF --------------------------------------------------------------------------------
-@fuzz_settings(ci_examples=150)
+@fuzz_settings(ci_examples=300)
 @given(region=st.sampled_from(("ifd", "xml", "anywhere")), text=text_ops(),
        ifd_ops=bytes_ops(4096), any_ops=bytes_ops(2**24))
 def test_geotiff(shared_data, worker, region, text, ifd_ops, any_ops):
@@ -129,7 +129,7 @@ LAS_FILES = ("autzen-lidar-rgb/simple.las", "autzen-lidar-rgb/autzen_trim.laz",
              "classified-lidar-las14/file_with_both_wkt_and_geotiff_vlrs.las")
 
 
-@fuzz_settings(ci_examples=180)
+@fuzz_settings(ci_examples=360)
 @given(rel=st.sampled_from(LAS_FILES), ops=bytes_ops(375))
 def test_las_laz(shared_data, worker, rel, ops):
     src = (shared_data / rel).read_bytes()
@@ -139,7 +139,7 @@ def test_las_laz(shared_data, worker, rel, ops):
         _check(worker, "cloud", p)
 
 
-@fuzz_settings(ci_examples=120)
+@fuzz_settings(ci_examples=240)
 @given(kind=st.sampled_from(("binary", "ascii")), part=st.sampled_from(("header", "body")),
        text=text_ops(), ops=bytes_ops(256))
 def test_ply(small_ply, worker, kind, part, text, ops):
@@ -157,7 +157,7 @@ def test_ply(small_ply, worker, kind, part, text, ops):
 
 
 # -- text spectra ---------------------------------------------------------------------------
-@fuzz_settings(ci_examples=120)
+@fuzz_settings(ci_examples=240)
 @given(which=st.sampled_from(("ecostress", "csv")), text=text_ops())
 def test_csv_and_ecostress_spectra(shared_data, worker, which, text):
     if which == "ecostress":
@@ -191,7 +191,7 @@ def _assert_survey_contract(reply, path, demo):
     assert any(n in message for n in names) or "/dev/" in message, message
 
 
-@fuzz_settings(ci_examples=180)
+@fuzz_settings(ci_examples=360)
 @given(data=st.data(), recipe=text_ops())
 def test_survey_toml(tiny_demo, worker, data, recipe):
     import tomli_w
@@ -211,7 +211,7 @@ def test_survey_toml(tiny_demo, worker, data, recipe):
         p.unlink()
 
 
-@fuzz_settings(ci_examples=120)
+@fuzz_settings(ci_examples=240)
 @given(data=st.data())
 def test_truth_json(tiny_demo, worker, data):
     truth = tiny_demo / "truth" / "truth.json"
@@ -235,7 +235,7 @@ def test_truth_json(tiny_demo, worker, data):
 
 
 # -- `info` on any damaged file ---------------------------------------------------------------
-@fuzz_settings(ci_examples=120)
+@fuzz_settings(ci_examples=240)
 @given(rel=st.sampled_from(
     LAS_FILES[:1] + ("ecostress-spectra/b.spectrum.txt",
                      "enmap-potsdam-geotiff/enmap_landcover_unstyled.tif",

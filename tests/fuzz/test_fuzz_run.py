@@ -45,7 +45,7 @@ def _apply(doc, edits):
             doc["brdf"][k] = v
 
 
-@fuzz_settings(ci_examples=2, long_examples=30)
+@fuzz_settings(ci_examples=4, long_examples=30)
 @given(edits=EDITS)
 def test_run_on_survey_variants(tiny_demo, edits):
     from spectral_brdf.core.results import check_results_layout, read_summary

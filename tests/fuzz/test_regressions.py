@@ -531,3 +531,18 @@ def test_geotiff_corrupted_compressed_strip_is_one_line(shared_data, tmp_path):
     with open_cube(p) as cube:
         with pytest.raises(InputError, match="z.tif: not a readable TIFF file"):
             cube.read_rows(0, 4)
+
+
+def test_las_scale_overflow_is_one_line(shared_data, tmp_path):
+    """A LAS scale factor of ~1e304 (two bytes of the header changed): no RuntimeWarning, one
+    line."""
+    import warnings
+
+    data = bytearray((shared_data / "autzen-lidar-rgb" / "simple.las").read_bytes())
+    data[137:139] = struct.pack("<H", 0x7F00)  # high bytes of the x scale factor (float64 @131)
+    p = tmp_path / "scale.las"
+    p.write_bytes(data)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(InputError, match="scale.las: point cloud has non-finite coordinates"):
+            read_point_cloud(p)

@@ -141,17 +141,19 @@ def generate_atomically(folder: str, config, progress, cancel) -> str:
     An existing ``folder`` is replaced only if :func:`check_demo_target` allows it.
     """
     import shutil
-    import tempfile
 
+    from ..core import folders
     from ..core.errors import InputError
     from ..core.pipeline import Cancelled
     from ..core.synthetic.generate import generate_survey
 
     check_demo_target(folder)
     parent = os.path.dirname(os.path.abspath(folder))
+    name = os.path.basename(folder)
     try:
         os.makedirs(parent, exist_ok=True)
-        tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(folder)}.partial-", dir=parent)
+        folders.remove_stale_scratch(parent, name)  # of a Blender killed while generating
+        tmp = str(folders.make_scratch(parent, f".{name}.partial-"))
     except OSError as exc:
         raise InputError(folder, f"cannot create the folder: {exc.strerror or exc}") from None
     steps = [0]
@@ -164,6 +166,7 @@ def generate_atomically(folder: str, config, progress, cancel) -> str:
 
     try:
         generate_survey(tmp, config, progress=say)
+        os.remove(os.path.join(tmp, folders.LOCK_NAME))
         if os.path.isdir(folder):
             shutil.rmtree(folder)
         os.replace(tmp, folder)

@@ -131,8 +131,12 @@ class GeoTiffCube(SpectralCube):
             raise InputError(self.path, "TIFF sample format/bit depth is not supported")
         if getattr(page, "imagedepth", 1) > 1:
             raise InputError(self.path, "volumetric (3-D) TIFF images are not supported")
-        sep, _depth, length, width, contig = page.shaped
-        self.lines, self.samples = int(length), int(width)
+        try:  # tag values of the wrong count arrive here as tuples
+            sep, _depth, length, width, contig = (int(v) for v in page.shaped)
+        except (TypeError, ValueError):
+            raise InputError(self.path, f"TIFF image size tags are malformed ({page.shaped!r})") \
+                from None
+        self.lines, self.samples = length, width
         self._separate = sep > 1 or (page.planarconfig == 2)
         self.bands = int(sep if self._separate else contig)
         if min(self.lines, self.samples, self.bands) < 1:

@@ -282,8 +282,11 @@ def _ply_vertex(p: Path):
             fh.seek(data_start)
             text = io.TextIOWrapper(fh, encoding="ascii", errors="replace")
             try:
-                arr = np.loadtxt(text, dtype=vertex.dtype("="), skiprows=skip, max_rows=n,
-                                 ndmin=1)
+                with warnings.catch_warnings():
+                    # blank lines: the row count below says what is missing, in one line
+                    warnings.filterwarnings("ignore", "Input line", UserWarning)
+                    arr = np.loadtxt(text, dtype=vertex.dtype("="), skiprows=skip, max_rows=n,
+                                     ndmin=1)
             except ValueError as exc:
                 raise InputError(p, f"malformed ASCII PLY vertex data ({exc})") from None
         if arr.shape[0] != n:

@@ -345,8 +345,12 @@ def _existing_path(ctx: _Ctx, key: str, value: Any) -> Path:
     if not path.is_absolute():
         path = ctx.base_dir / path
     path = Path(os.path.normpath(path))
-    if not path.exists():
-        raise ctx.error(f"{key} '{text}' does not exist (looked for {path})")
+    try:
+        os.stat(path)
+    except FileNotFoundError:
+        raise ctx.error(f"{key} '{text}' does not exist (looked for {path})") from None
+    except OSError as exc:  # a name too long, a loop of links, no permission
+        raise ctx.error(f"{key} '{text[:80]}' cannot be used: {exc.strerror or exc}") from None
     if path.is_dir():
         raise ctx.error(f"{key} '{text}' is a folder, not a file ({path})")
     if not path.is_file():

@@ -546,3 +546,44 @@ def test_las_scale_overflow_is_one_line(shared_data, tmp_path):
         warnings.simplefilter("error")
         with pytest.raises(InputError, match="scale.las: point cloud has non-finite coordinates"):
             read_point_cloud(p)
+
+
+def test_survey_path_name_too_long_is_one_line(tiny_demo):
+    from spectral_brdf.core.io.survey import load_survey
+
+    from .conftest import survey_variant
+
+    def edit(doc):
+        doc["point_cloud"]["path"] = "a" * 300
+
+    with pytest.raises(InputError, match="path 'a+' cannot be used: File name too long"):
+        load_survey(survey_variant(tiny_demo, edit))
+
+
+def test_ascii_ply_blank_lines_without_warning(tmp_path):
+    import warnings
+
+    p = tmp_path / "blank.ply"
+    p.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                 "property float z\nend_header\n\n1.5 2.5 3.5\n4.5 5.5 6.5\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(InputError, match="PLY header says 3 vertices, the file has 2"):
+            read_point_cloud(p)
+
+
+def test_geotiff_size_tag_with_two_values_is_one_line(tmp_path):
+    import numpy as np
+    import tifffile
+
+    p = tmp_path / "two.tif"
+    tifffile.imwrite(p, np.zeros((8, 8, 3), np.uint16), photometric="minisblack",
+                     planarconfig="contig")
+    data = bytearray(p.read_bytes())
+    with tifffile.TiffFile(p) as tif:
+        tag = tif.pages[0].tags["ImageWidth"]
+        entry = tag.offset  # the IFD entry: code, type, count, value
+    data[entry + 4:entry + 8] = struct.pack("<I", 2)  # ImageWidth with 2 values
+    p.write_bytes(data)
+    with pytest.raises(InputError, match="two.tif"):
+        open_cube(p)

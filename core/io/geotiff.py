@@ -165,7 +165,7 @@ class GeoTiffCube(SpectralCube):
                 raise InputError(self.path, f"GDAL_NODATA (tag 42113) is not a number: {text!r}") from None
         self.transform = self._read_transform(tags)
 
-        geo = (tif.geotiff_metadata or {}) if page.is_geotiff else {}
+        geo = self._geokeys()
         self.metadata.update({
             "format": "GeoTIFF",
             "compression": getattr(page.compression, "name", str(page.compression)),
@@ -176,7 +176,11 @@ class GeoTiffCube(SpectralCube):
         })
         epsg = geo.get("ProjectedCSTypeGeoKey") or geo.get("GeographicTypeGeoKey")
         if epsg is not None:
-            self.metadata["epsg"] = int(epsg)
+            try:
+                self.metadata["epsg"] = int(epsg)
+            except (TypeError, ValueError):
+                raise InputError(self.path, f"GeoKey CRS code {epsg!r} is not an EPSG number") \
+                    from None
         if geo.get("GTCitationGeoKey"):
             self.metadata["crs_name"] = str(geo["GTCitationGeoKey"])
 
@@ -202,6 +206,13 @@ class GeoTiffCube(SpectralCube):
             kind = "tiles" if page.is_tiled else "strips"
             self.storage = f"{kind} ({self.metadata['compression'].lower()})"
         self.metadata["storage"] = self.storage
+
+    def _geokeys(self) -> dict:
+        """tifffile's GeoKey directory, parsed on access (a damaged one is one line)."""
+        if not self._page.is_geotiff:
+            return {}
+        with library_errors(self.path, "GeoTIFF file (GeoKey directory)", parsing=True):
+            return self._tif.geotiff_metadata or {}
 
     def _refuse_page_stack(self, tif, page) -> None:
         """A second full-resolution image of the first one's size is a band-per-page stack
@@ -298,8 +309,13 @@ class GeoTiffCube(SpectralCube):
             t = georef.Affine(x - i * sx, sx, 0.0, y + j * sy, 0.0, -sy)
         else:
             return None
-        geo = (self._tif.geotiff_metadata or {}) if self._page.is_geotiff else {}
-        if int(geo.get("GTRasterTypeGeoKey", 1)) == 2:  # PixelIsPoint: tie at pixel centre
+        geo = self._geokeys()
+        try:
+            raster_type = int(geo.get("GTRasterTypeGeoKey", 1))
+        except (TypeError, ValueError):
+            raise InputError(self.path, "GeoKey GTRasterTypeGeoKey is not 1 (area) or 2 "
+                                        "(point)") from None
+        if raster_type == 2:  # PixelIsPoint: tie at pixel centre
             t = t.shifted(-0.5, -0.5)
         try:
             return georef.check_invertible(t)

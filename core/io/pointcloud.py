@@ -285,6 +285,7 @@ def _ply_vertex(p: Path):
                 with warnings.catch_warnings():
                     # blank lines: the row count below says what is missing, in one line
                     warnings.filterwarnings("ignore", "Input line", UserWarning)
+                    warnings.filterwarnings("ignore", "loadtxt: input contained no data")
                     arr = np.loadtxt(text, dtype=vertex.dtype("="), skiprows=skip, max_rows=n,
                                      ndmin=1)
             except ValueError as exc:

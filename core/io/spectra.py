@@ -202,7 +202,8 @@ def read_envi_library(path, scale: float | None = None) -> SpectralLibrary:
                                       "supported (expected 1)")
     data_path = p if p.suffix.lower() != ".hdr" else envi.find_data_file(header.path)
     raw = envi.memmap_data(header, data_path)
-    values = np.array(raw, dtype=np.float64).reshape(header.lines, header.samples)
+    with np.errstate(invalid="ignore", over="ignore"):  # non-finite values: refused below
+        values = np.array(raw, dtype=np.float64).reshape(header.lines, header.samples)
     del raw
     bad = ~np.isfinite(values)
     if header.ignore_value is not None:

@@ -587,3 +587,47 @@ def test_geotiff_size_tag_with_two_values_is_one_line(tmp_path):
     p.write_bytes(data)
     with pytest.raises(InputError, match="two.tif"):
         open_cube(p)
+
+
+def test_library_read_with_the_wrong_data_type_is_one_line(shared_data, tmp_path):
+    """float64 data read as float32 (data type 5 -> 4): NaN patterns, no RuntimeWarning."""
+    import warnings
+
+    src = shared_data / "berlin-urban-speclib"
+    text = (src / "library_berlin.hdr").read_text(encoding="latin-1")
+    (tmp_path / "lib.hdr").write_text(text.replace("data type = 5", "data type = 4"),
+                                      encoding="latin-1")
+    os.symlink(src / "library_berlin.sli", tmp_path / "lib.sli")
+    from spectral_brdf.core.io.spectra import read_envi_library
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            lib = read_envi_library(tmp_path / "lib.hdr")
+        except InputError as err:
+            assert "lib" in str(err) and "\n" not in str(err)
+        else:
+            import numpy as np
+
+            assert np.isfinite(lib.reflectance[np.isfinite(lib.reflectance)]).all()
+
+
+def test_geotiff_damaged_geokey_directory_is_one_line(shared_data, tmp_path):
+    data = bytearray(_enmap(shared_data).read_bytes())
+    data[171] = 1  # the GeoKeyDirectory tag's count: tifffile's reshape fails
+    p = tmp_path / "geokey.tif"
+    p.write_bytes(data)
+    with pytest.raises(InputError, match="geokey.tif"):
+        open_cube(p)
+
+
+def test_ascii_ply_with_no_vertices_without_warning(tmp_path):
+    import warnings
+
+    p = tmp_path / "none.ply"
+    p.write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+                 "property float z\nend_header\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(InputError, match="no points"):
+            read_point_cloud(p)

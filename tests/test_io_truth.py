@@ -62,8 +62,11 @@ def test_schema_errors_are_one_line(tiny, tmp_path, doc, words):
 def test_swath_errors(tiny, tmp_path):
     survey, truth = tiny
     real = json.loads(truth.read_text())
+    # a truth swath the survey does not use is accepted (a survey of part of the demo)
     doc = dict(real, swaths=[dict(real["swaths"][0], name="swath-9")])
-    with pytest.raises(InputError, match="swath 'swath-9' is not a swath of the survey"):
+    assert load_truth(_write(tmp_path, truth, doc), survey)["swaths"][0]["name"] == "swath-9"
+    doc = dict(real, swaths=[dict(real["swaths"][0], normals="swath-1_labels.hdr")])
+    with pytest.raises(InputError, match="normals raster swath-1_labels.hdr has 1 bands, needs 3"):
         load_truth(_write(tmp_path, truth, doc), survey)
     doc = dict(real, swaths=[dict(real["swaths"][0], normals="missing.hdr")])
     with pytest.raises(InputError, match="normals 'missing.hdr' does not exist"):

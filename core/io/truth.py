@@ -39,9 +39,10 @@ def load_truth(path, survey=None, check_rasters: bool = True) -> dict:
     path : path-like
         The truth file; raster paths inside it are relative to its folder.
     survey : core.io.survey.Survey, optional
-        When given: every material label is one of the survey's materials, every truth swath
-        is a swath of the survey, and (``check_rasters``) each truth raster has the lines and
-        samples of that swath's cube (headers only are read).
+        When given: every material label is one of the survey's materials, and
+        (``check_rasters``) each truth raster of a swath of the survey has the lines and
+        samples of that swath's cube (headers only are read). Truth swaths the survey does
+        not use are checked for consistency among their own rasters.
     check_rasters : bool
         Open the truth rasters' headers and check their sizes and band counts.
 
@@ -119,9 +120,8 @@ def _check_swaths(p: Path, swaths: list, survey, check_rasters: bool) -> None:
         if name in seen:
             raise InputError(p, f"{where} appears twice")
         seen.add(name)
-        if names is not None and name not in names:
-            raise InputError(p, f"{where} is not a swath of the survey (swaths: "
-                                f"{', '.join(repr(n) for n in names)})")
+        # a truth file may cover more swaths than a survey uses (a survey of one swath of the
+        # demo): those are checked on their own, not against a swath
         rasters = {}
         for key in TRUTH_RASTERS:
             rel = s.get(key)
@@ -134,7 +134,8 @@ def _check_swaths(p: Path, swaths: list, survey, check_rasters: bool) -> None:
                                     f"{target})")
             rasters[key] = regular_file(target, "truth raster")
         if check_rasters:
-            _check_raster_shapes(p, where, rasters, survey.swath(name) if names else None)
+            _check_raster_shapes(p, where, rasters,
+                                 survey.swath(name) if names and name in names else None)
 
 
 def _check_raster_shapes(p: Path, where: str, rasters: dict, swath) -> None:

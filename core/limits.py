@@ -78,8 +78,7 @@ def default_memory_budget_bytes() -> int:
 
 def memory_budget_bytes(survey=None) -> int:
     """The survey's ``[limits] memory_gb`` in bytes, else :func:`default_memory_budget_bytes`."""
-    limits = getattr(survey, "limits", None)
-    gb = getattr(limits, "memory_gb", None)
+    gb = None if survey is None else survey.limits.memory_gb
     return int(gb * GB) if gb is not None else default_memory_budget_bytes()
 
 

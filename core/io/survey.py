@@ -371,6 +371,7 @@ _LINE_KEYS = ("line_start", "line_end", "altitude_m")
 _SENSOR_KEYS = _LINE_KEYS + ("trajectory",)
 _MATERIAL_KEYS = ("name", "threshold_rad", "reference", "display_color")
 _REFERENCE_KEYS = ("library", "spectrum", "csv", "swath", "row", "col", "radius_px")
+_LIMITS_KEYS = ("memory_gb",)
 _BRDF_KEYS = ("band_range_nm", "theta_i_edges_deg", "theta_o_bins", "phi_o_bins", "bad_bands",
               "knn", "report_band_nm", "min_cell_samples")
 
@@ -635,7 +636,7 @@ def _parse_brdf(ctx: _Ctx, value: Any) -> BrdfSettings:
 def _parse_limits(ctx: _Ctx, value: Any) -> Limits:
     table = _table(ctx, value, "limits")
     ctx = ctx.sub("limits")
-    _check_keys(ctx, table, ("memory_gb",))
+    _check_keys(ctx, table, _LIMITS_KEYS)
     fields: dict[str, Any] = {}
     if "memory_gb" in table:
         gb = _number(ctx, "memory_gb", table["memory_gb"])

@@ -386,6 +386,7 @@ def survey_bands(survey: Survey, cubes: dict) -> SurveyBands:
         raise InputError(first.path, "no band is left after the bad bands of every swath and "
                          "the bands NaN (the 'data ignore value') in most pixels")
     band_idx = ref[keep]
+    check_band_count(band_idx.size, f"{where}: brdf")
     fwhm = None if first.fwhm_nm is None else np.asarray(first.fwhm_nm, float)[band_idx]
     dropped = {"bad_bands_nm": sorted(float(w) for w in bad_nm), "mostly_nan_nm": mostly_nan}
     return SurveyBands(band_idx, wl_all[band_idx], fwhm, dropped,
@@ -408,3 +409,24 @@ def _bad_bands(cube, survey_bad) -> np.ndarray | None:
             raise InputError(cube.path, f"bad band index {b} is outside 0-{cube.bands - 1}")
         bad[int(b)] = True
     return bad
+
+
+MIN_BANDS = 10  # fewer bands do not separate materials by spectral angle (docs/SURVEY.md)
+
+
+def check_band_count(n_bands: int, where) -> None:
+    """Refuse a band selection too small for SAM segmentation and spectral BRDFs.
+
+    With one band every spectrum has the same direction (SAM angle 0 to every reference:
+    the demo's one-band run labelled 3 % of pixels right); a handful of bands is still below
+    what separates the materials of a survey. ``where`` names the survey and swath.
+
+    Raises
+    ------
+    InputError
+    """
+    if int(n_bands) < MIN_BANDS:
+        raise InputError(where, f"the band selection (band_range_nm, bad_bands) leaves "
+                                f"{int(n_bands)} band{'s' if n_bands != 1 else ''}; at least "
+                                f"{MIN_BANDS} are needed to tell materials apart by their "
+                                "spectra: widen band_range_nm")

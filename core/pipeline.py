@@ -33,7 +33,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,7 +44,7 @@ from . import bands as bands_mod
 from . import binning, dsm, forecast, frames, gaps, geometry, normals, radiance, references, sam
 from . import sensor, shadows, skyview, solar
 from . import sky as sky_mod
-from . import statistics, validation
+from . import folders, limits, statistics, validation
 from . import truth as truth_mod
 from .errors import InputError
 from .io.cube import open_cube
@@ -338,7 +337,7 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
 
     writer = ResultsWriter(out_dir, overwrite=overwrite)
     writer.open()
-    scratch = Path(tempfile.mkdtemp(prefix=".spectral-brdf-samples-", dir=writer.path.parent))
+    scratch = folders.make_scratch(writer.path.parent, folders.SAMPLES_PREFIX)  # with a lock
     try:
         summary, states = _run(survey, writer, scratch, options, report, say, sample_hook)
         summary["timing_s"] = round(time.perf_counter() - t_start, 3)
@@ -398,6 +397,9 @@ def _preflight(survey: Survey, cubes: dict,
 def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOptions, report,
          say, sample_hook=None) -> tuple[dict, list]:
     brdf = survey.brdf
+    # issue 11: truth schema, memory budget and disk space, decided before any heavy work
+    limits.check_run(survey, writer.path.parent, rows_per_chunk=opt.rows_per_chunk,
+                     dsm_cell_m=opt.dsm_cell_m)
     report(0.0, "reading the point cloud")
     cloud = read_point_cloud(survey.point_cloud.path, origin="auto")
     origin = np.asarray(cloud.origin, dtype=np.float64)
@@ -418,14 +420,27 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     report(0.01, "indexing the point cloud")
     index = normals.build_neighbour_index(cloud.xyz)
     gsd = min(abs(v) for v in jobs[0].cube.transform.pixel_size_m)
-    area = max((cloud_hi[0] - cloud_lo[0]) * (cloud_hi[1] - cloud_lo[1]), 1e-6)
-    spacing = math.sqrt(area / cloud.count)
+    # The DSM covers the cloud within the swath footprints plus a margin: outlier points far
+    # from every swath do not size it (they are counted in summary.json).
+    fp = limits.footprint_bounds([j.cube for j in jobs], limits.DSM_MARGIN_M)
+    lo = np.maximum(cloud_lo[:2], (fp[0] - origin[0], fp[1] - origin[1]))
+    hi = np.minimum(cloud_hi[:2], (fp[2] - origin[0], fp[3] - origin[1]))
+    dsm_bounds = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+    points_outside = limits.count_outside(cloud.xyz, dsm_bounds)
+    area = max((hi[0] - lo[0]) * (hi[1] - lo[1]), 1e-6)
+    spacing = math.sqrt(area / max(cloud.count - points_outside, 1))
     cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
     report(0.02, "building the surface model")
     support = gaps.CloudSupport(cloud.xyz, survey.geometry.max_point_gap_m, path=cloud.path)
     checks = bool(opt.support_checks)
     dsm_grid, dsm_transform = dsm.rasterize_dsm(
-        cloud.xyz, cell, max_fill_distance_m=support.max_gap_m if checks else None)
+        cloud.xyz, cell, max_fill_distance_m=support.max_gap_m if checks else None,
+        bounds=None if points_outside == 0 else dsm_bounds)
+    for job in jobs:  # a sensor below the surface it looks at (e.g. altitude above ground)
+        limits.check_sensor_above_surface(
+            job.trajectory[:, 2] if job.trajectory is not None else job.swath.sensor.altitude_m,
+            limits.swath_surface_heights(dsm_grid, dsm_transform, job.cube, origin),
+            f"{survey.path}: swath '{job.swath.name}'")
     shadow_dsm = gaps.shadow_surface(dsm_grid) if checks else dsm_grid
     rules = geometry.geometry_rules(
         index, cloud.count, area, brdf.knn, refine_accept_variation=opt.refine_accept_variation,
@@ -558,6 +573,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                   "range_nm": [float(wavelengths_used[0]), float(wavelengths_used[-1])],
                   "report_band_nm": float(brdf.report_band_nm), "dropped": bands.dropped},
         "point_cloud": {"path": str(cloud.path), "points": int(cloud.count),
+                        "points_outside_dsm": int(points_outside),
                         "origin": [float(v) for v in origin], "dsm_cell_m": cell},
         "geometry": {**rules.to_dict(), **support.to_dict(), "support_checks": checks,
                      "shadow_margin_m": float(opt.shadow_margin_m),

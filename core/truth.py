@@ -5,7 +5,6 @@ swaths, and the per-sample comparison the pipeline's validation reduces (:mod:`.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +15,7 @@ from . import binning, validation
 from .brdf_models import model_from_dict
 from .errors import InputError
 from .io.cube import open_cube
+from .io.truth import load_truth
 
 
 @dataclass
@@ -28,10 +28,7 @@ class Truth:
 
     @classmethod
     def load(cls, path: Path) -> "Truth":
-        try:
-            doc = json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(path, f"cannot read the ground truth: {exc}") from None
+        doc = load_truth(path, check_rasters=False)  # schema checked: core/io/truth.py
         base = Path(path).parent
         models = {int(m["label"]): model_from_dict(m["model"], source=str(path))
                   for m in doc.get("materials", [])}

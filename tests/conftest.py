@@ -26,6 +26,12 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
+def pytest_addoption(parser):
+    parser.addoption("--fuzz-long", action="store_true", default=False,
+                     help="tests/fuzz: run many random examples (hypothesis profile 'long') "
+                          "instead of CI's fixed, seeded budget")
+
+
 # --------------------------------------------------------------------------------------------
 # The tiny demo survey (noise on, seed 0: what ``spectral-brdf demo --size tiny`` writes) and
 # its one run, shared by tests/test_pipeline.py, tests/test_fitting.py and

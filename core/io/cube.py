@@ -211,10 +211,12 @@ class SpectralCube:
                 np.copyto(out, np.nan, where=mask)
         scale = self.scale[idx] if np.ndim(self.scale) else self.scale
         offset = self.offset[idx] if np.ndim(self.offset) else self.offset
-        if np.any(np.asarray(scale) != 1.0):
-            out /= np.asarray(scale, dtype=np.float32)
-        if np.any(np.asarray(offset) != 0.0):
-            out += np.asarray(offset, dtype=np.float32)
+        # stored values may be NaN or infinite (a damaged or float file): they stay so, quietly
+        with np.errstate(invalid="ignore", over="ignore"):
+            if np.any(np.asarray(scale) != 1.0):
+                out /= np.asarray(scale, dtype=np.float32)
+            if np.any(np.asarray(offset) != 0.0):
+                out += np.asarray(offset, dtype=np.float32)
 
     def _read_physical(self, row0: int, row1: int, sel, idx, buffer: "ReadBuffer") -> np.ndarray:
         """Positioned reads converted to physical units piece by piece.
@@ -647,11 +649,9 @@ def open_cube(path, **kwargs) -> SpectralCube:
     InputError
         If the file does not exist, is not a cube, or its header/metadata is wrong.
     """
-    p = Path(path)
-    if not p.exists():
-        raise InputError(p, "file does not exist")
-    if p.is_dir():
-        raise InputError(p, "is a folder, not a cube file")
+    from .guard import regular_file
+
+    p = regular_file(path, "cube file")
     if p.suffix.lower() in GEOTIFF_SUFFIXES:
         from .geotiff import open_geotiff
 

@@ -119,13 +119,11 @@ def find_header(path) -> Path:
 
     Tries ``name.hdr`` (``cube.img.hdr``) then the same stem (``cube.hdr``), both cases.
     """
-    p = Path(path)
+    from .guard import regular_file
+
+    p = regular_file(path)
     if p.suffix.lower() == ".hdr":
-        if not p.is_file():
-            raise InputError(p, "file does not exist")
         return p
-    if not p.exists():
-        raise InputError(p, "file does not exist")
     for cand in (p.with_name(p.name + ".hdr"), p.with_name(p.name + ".HDR"),
                  p.with_suffix(".hdr"), p.with_suffix(".HDR")):
         if cand.is_file() and cand != p:
@@ -258,6 +256,15 @@ def to_nanometres(units: str | None, wavelengths_raw, fwhm_raw, source=None):
         k = int(np.flatnonzero(~(fwhm_raw > 0))[0])
         raise InputError(source, f"'fwhm' of band {k + 1} is {fwhm_raw[k]:g}; band widths must "
                                  "be > 0 (leave the key out when they are unknown)")
+    if wavelengths_raw is not None:
+        wl_raw = np.asarray(wavelengths_raw, dtype=np.float64)
+        with np.errstate(over="ignore"):
+            wl_nm = wl_raw * factor
+        bad = ~(np.isfinite(wl_nm) & (wl_nm > 0))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise InputError(source, f"'wavelength' of band {k + 1} is {wl_raw[k]:g}; a band "
+                                     "centre must be a positive wavelength")
     return (None if wavelengths_raw is None else wavelengths_raw * factor,
             None if fwhm_raw is None else fwhm_raw * factor, rule)
 
@@ -392,18 +399,20 @@ def memmap_data(header: EnviHeader, data_path: Path) -> np.memmap:
     L, S, B = header.lines, header.samples, header.bands
     shape = {"bsq": (B, L, S), "bil": (L, B, S), "bip": (L, S, B)}[header.interleave]
     need = header.header_offset + header.data_bytes
-    try:
-        size = data_path.stat().st_size
-    except OSError as exc:
-        raise InputError(data_path, f"cannot read: {exc.strerror or exc}") from None
+    from .guard import regular_file
+
+    size = regular_file(data_path, "data file").stat().st_size
     if size < need:
         raise InputError(
             data_path,
             f"data file is {size} bytes but the header {header.path.name} needs {need} "
             f"({L} lines x {S} samples x {B} bands x {header.dtype.itemsize} bytes"
             f" + {header.header_offset} header offset)")
-    return np.memmap(data_path, dtype=header.dtype, mode="r", offset=header.header_offset,
-                     shape=shape)
+    try:
+        return np.memmap(data_path, dtype=header.dtype, mode="r", offset=header.header_offset,
+                         shape=shape)
+    except (ValueError, OSError) as exc:  # mmap's "length greater than file size" and kin
+        raise InputError(data_path, f"cannot map the data file ({exc})") from None
 
 
 class EnviCube(SpectralCube):

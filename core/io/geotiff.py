@@ -21,7 +21,6 @@
 
 from __future__ import annotations
 
-import logging
 import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -32,6 +31,7 @@ from ..errors import InputError
 from . import georef
 from .cube import SpectralCube
 from .envi import to_nanometres
+from .guard import captured_log, library_errors, regular_file
 
 __all__ = ["GeoTiffCube", "open_geotiff", "read_gdal_metadata"]
 
@@ -52,6 +52,8 @@ def read_gdal_metadata(xml_text: str | None) -> tuple[dict, dict[int, dict]]:
     per_band: dict[int, dict] = {}
     if not xml_text:
         return dataset, per_band
+    if isinstance(xml_text, bytes):  # tifffile gives bytes when the tag is not ASCII text
+        xml_text = xml_text.decode("utf-8")
     root = ET.fromstring(xml_text.strip().strip("\x00"))
     for item in root.iter("Item"):
         name = (item.get("role") or item.get("name") or "").strip().lower()
@@ -76,24 +78,45 @@ class GeoTiffCube(SpectralCube):
         import tifffile
 
         self.path = Path(path)
-        # tifffile logs damage warnings; the user gets one InputError line instead
-        log = logging.getLogger("tifffile")
-        level = log.level
-        log.setLevel(logging.ERROR)
-        try:
+        # tifffile logs damage (bad tag offsets, missing strip tags) instead of raising; what it
+        # logs while the file is opened makes the file unreadable: one InputError line.
+        with captured_log("tifffile") as damage:
             try:
-                self._tif = tifffile.TiffFile(str(self.path))
-            except (tifffile.TiffFileError, ValueError, EOFError) as exc:
+                with library_errors(self.path, "TIFF file", parsing=True):
+                    self._tif = tifffile.TiffFile(str(self.path))
+            except ValueError as exc:
                 raise InputError(self.path, f"not a readable TIFF file ({exc})") from None
-            except OSError as exc:
-                raise InputError(self.path, f"cannot read: {exc.strerror or exc}") from None
             try:
-                self._init_from_page()
+                with library_errors(self.path, "TIFF file"):
+                    if damage:
+                        raise InputError(self.path, f"not a readable TIFF file: damaged "
+                                                    f"({len(damage)} problems; first: "
+                                                    f"{damage[0][:160]})")
+                    self._check_extent()
+                    self._init_from_page()
             except BaseException:
-                self._tif.close()
+                if getattr(self, "_tif", None) is not None:
+                    self._tif.close()
+                    self._tif = None
                 raise
-        finally:
-            log.setLevel(level)
+
+    def _check_extent(self) -> None:
+        """Refuse an image whose strips/tiles end beyond the file (a truncated TIFF), before
+        any of them is mapped or read."""
+        tif = self._tif
+        if not tif.pages:
+            return
+        page = tif.pages[0]
+        offsets = np.asarray(page.dataoffsets, dtype=np.int64)
+        counts = np.asarray(page.databytecounts, dtype=np.int64)
+        if offsets.size == 0 or offsets.size != counts.size:
+            raise InputError(self.path, "damaged TIFF file (the image has no strip or tile "
+                                        "offsets)")
+        size = self.path.stat().st_size
+        end = int((offsets + counts).max())
+        if end > size:
+            raise InputError(self.path, f"TIFF image data ends at byte {end:,} but the file has "
+                                        f"{size:,} bytes: the file is truncated")
 
     def _init_from_page(self) -> None:
         import tifffile
@@ -108,10 +131,17 @@ class GeoTiffCube(SpectralCube):
             raise InputError(self.path, "TIFF sample format/bit depth is not supported")
         if getattr(page, "imagedepth", 1) > 1:
             raise InputError(self.path, "volumetric (3-D) TIFF images are not supported")
-        sep, _depth, length, width, contig = page.shaped
-        self.lines, self.samples = int(length), int(width)
+        try:  # tag values of the wrong count arrive here as tuples
+            sep, _depth, length, width, contig = (int(v) for v in page.shaped)
+        except (TypeError, ValueError):
+            raise InputError(self.path, f"TIFF image size tags are malformed ({page.shaped!r})") \
+                from None
+        self.lines, self.samples = length, width
         self._separate = sep > 1 or (page.planarconfig == 2)
         self.bands = int(sep if self._separate else contig)
+        if min(self.lines, self.samples, self.bands) < 1:
+            raise InputError(self.path, f"TIFF image is {self.lines} x {self.samples} px x "
+                                        f"{self.bands} bands: nothing to read")
         self.interleave = "bsq" if self._separate and self.bands > 1 else "bip"
         self.dtype = np.dtype(page.dtype)
 
@@ -121,6 +151,10 @@ class GeoTiffCube(SpectralCube):
             dataset, per_band = read_gdal_metadata(xml)
         except ET.ParseError as exc:
             raise InputError(self.path, f"GDAL metadata (tag 42112) is not valid XML ({exc})") from None
+        except UnicodeDecodeError:
+            raise InputError(self.path, "GDAL metadata (tag 42112) is not UTF-8 text") from None
+        except ValueError as exc:  # int(sample) of a damaged per-band item
+            raise InputError(self.path, f"GDAL metadata (tag 42112) is malformed ({exc})") from None
         self._set_band_metadata(dataset, per_band)
         self.ignore_value = None
         if TAG_GDAL_NODATA in tags:
@@ -131,7 +165,7 @@ class GeoTiffCube(SpectralCube):
                 raise InputError(self.path, f"GDAL_NODATA (tag 42113) is not a number: {text!r}") from None
         self.transform = self._read_transform(tags)
 
-        geo = (tif.geotiff_metadata or {}) if page.is_geotiff else {}
+        geo = self._geokeys()
         self.metadata.update({
             "format": "GeoTIFF",
             "compression": getattr(page.compression, "name", str(page.compression)),
@@ -142,12 +176,19 @@ class GeoTiffCube(SpectralCube):
         })
         epsg = geo.get("ProjectedCSTypeGeoKey") or geo.get("GeographicTypeGeoKey")
         if epsg is not None:
-            self.metadata["epsg"] = int(epsg)
+            try:
+                self.metadata["epsg"] = int(epsg)
+            except (TypeError, ValueError):
+                raise InputError(self.path, f"GeoKey CRS code {epsg!r} is not an EPSG number") \
+                    from None
         if geo.get("GTCitationGeoKey"):
             self.metadata["crs_name"] = str(geo["GTCitationGeoKey"])
 
         if page.is_memmappable:
-            mm = tifffile.memmap(str(self.path), page=0, mode="r")
+            try:
+                mm = tifffile.memmap(str(self.path), page=0, mode="r")
+            except (ValueError, OSError) as exc:  # mmap beyond the end of the file
+                raise InputError(self.path, f"cannot map the TIFF image data ({exc})") from None
             data_offset, disk_dtype = int(mm.offset), mm.dtype  # dtype with the file's byte order
             if mm.ndim == 2:
                 mm = mm.reshape(mm.shape[0], mm.shape[1], 1)
@@ -165,6 +206,13 @@ class GeoTiffCube(SpectralCube):
             kind = "tiles" if page.is_tiled else "strips"
             self.storage = f"{kind} ({self.metadata['compression'].lower()})"
         self.metadata["storage"] = self.storage
+
+    def _geokeys(self) -> dict:
+        """tifffile's GeoKey directory, parsed on access (a damaged one is one line)."""
+        if not self._page.is_geotiff:
+            return {}
+        with library_errors(self.path, "GeoTIFF file (GeoKey directory)", parsing=True):
+            return self._tif.geotiff_metadata or {}
 
     def _refuse_page_stack(self, tif, page) -> None:
         """A second full-resolution image of the first one's size is a band-per-page stack
@@ -229,7 +277,11 @@ class GeoTiffCube(SpectralCube):
         if gain is not None:
             if np.any(gain == 0):
                 raise InputError(self.path, "GDAL metadata SCALE is zero for a band")
-            s = 1.0 / gain
+            with np.errstate(over="ignore"):
+                s = 1.0 / gain
+            if not np.isfinite(s).all():
+                raise InputError(self.path, "GDAL metadata SCALE is too small for a band (1/SCALE "
+                                            "overflows)")
             self.scale = float(s[0]) if np.all(s == s[0]) else s
         if off is not None:
             self.offset = float(off[0]) if np.all(off == off[0]) else off
@@ -257,8 +309,13 @@ class GeoTiffCube(SpectralCube):
             t = georef.Affine(x - i * sx, sx, 0.0, y + j * sy, 0.0, -sy)
         else:
             return None
-        geo = (self._tif.geotiff_metadata or {}) if self._page.is_geotiff else {}
-        if int(geo.get("GTRasterTypeGeoKey", 1)) == 2:  # PixelIsPoint: tie at pixel centre
+        geo = self._geokeys()
+        try:
+            raster_type = int(geo.get("GTRasterTypeGeoKey", 1))
+        except (TypeError, ValueError):
+            raise InputError(self.path, "GeoKey GTRasterTypeGeoKey is not 1 (area) or 2 "
+                                        "(point)") from None
+        if raster_type == 2:  # PixelIsPoint: tie at pixel centre
             t = t.shifted(-0.5, -0.5)
         try:
             return georef.check_invertible(t)
@@ -317,7 +374,9 @@ class GeoTiffCube(SpectralCube):
         fh = self._tif.filehandle
         decode = p.decode
         for data, index in fh.read_segments(offsets, counts, indices=ids, sort=True):
-            seg, (s, _d, h, w, _c), _shape = decode(data, index)
+            # a strip that does not decode to its declared size is a damaged file
+            with library_errors(self.path, "TIFF file", parsing=True):
+                seg, (s, _d, h, w, _c), _shape = decode(data, index)
             if seg is None:  # a missing (sparse) segment keeps zeros
                 continue
             seg = seg.reshape(seg.shape[-3], seg.shape[-2], seg.shape[-1])  # (h, w, comps)
@@ -346,7 +405,4 @@ def open_geotiff(path) -> GeoTiffCube:
         Missing or unreadable file, malformed GDAL metadata, per-band metadata missing for
         some bands, bad georeferencing tags.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(p, "file does not exist")
-    return GeoTiffCube(p)
+    return GeoTiffCube(regular_file(path, "GeoTIFF file"))

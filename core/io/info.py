@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import InputError
 from . import envi
+from .guard import regular_file
 from .cube import ENVI_DATA_SUFFIXES, GEOTIFF_SUFFIXES, SpectralCube, open_cube
 from .pointcloud import POINT_CLOUD_SUFFIXES, PointCloud, read_point_cloud
 from .spectra import SpectralLibrary, Spectrum, read_envi_library, read_spectrum
@@ -31,14 +32,11 @@ def describe(path) -> str:
     InputError
         Missing file, unknown suffix, or whatever the reader finds wrong.
     """
-    p = Path(path)
-    if not p.exists():
-        raise InputError(p, "file does not exist")
-    if p.is_dir():
-        raise InputError(p, "is a folder, not a data file")
+    p = regular_file(path, "data file")
     suffix = p.suffix.lower()
     if suffix in GEOTIFF_SUFFIXES:
-        return describe_cube(open_cube(p))
+        with open_cube(p) as cube:
+            return describe_cube(cube)
     if suffix in POINT_CLOUD_SUFFIXES and suffix not in (".csv", ".txt"):
         return describe_point_cloud(read_point_cloud(p))
     if suffix in (".csv", ".txt"):
@@ -50,7 +48,8 @@ def describe(path) -> str:
         header = envi.read_header(p)
         if header.is_library:
             return describe_library(read_envi_library(p), header)
-        return describe_cube(open_cube(p))
+        with open_cube(p) as cube:
+            return describe_cube(cube)
     raise InputError(p, f"unknown file type {p.suffix or '(no suffix)'!r}: expected ENVI "
                         "(.hdr), GeoTIFF, LAS/LAZ, PLY, XYZ/CSV or a spectrum file")
 

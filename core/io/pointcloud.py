@@ -23,6 +23,8 @@ import numpy as np
 
 from ..errors import InputError
 from .atomic import atomic_output
+from .guard import check_counts, las_header_check, library_errors, regular_file
+from ..limits import cloud_point_count
 
 __all__ = ["PointCloud", "read_point_cloud", "write_ply", "write_las", "POINT_CLOUD_SUFFIXES",
            "LAS_SUFFIXES", "PLY_SUFFIXES", "TEXT_POINT_CLOUD_SUFFIXES"]
@@ -32,6 +34,7 @@ LAS_SUFFIXES = (".las", ".laz")
 PLY_SUFFIXES = (".ply",)
 TEXT_POINT_CLOUD_SUFFIXES = (".xyz", ".csv", ".txt", ".pts")
 POINT_CLOUD_SUFFIXES = LAS_SUFFIXES + PLY_SUFFIXES + TEXT_POINT_CLOUD_SUFFIXES
+MAX_COORDINATE_M = 1.0e9  # 25 x the Earth's circumference: larger is no projected coordinate
 
 _NORMAL_NAMES = (("normalx", "normaly", "normalz"), ("normal_x", "normal_y", "normal_z"),
                  ("nx", "ny", "nz"))
@@ -117,6 +120,10 @@ def _finish(path: Path, xyz_world: np.ndarray, origin, **kw) -> PointCloud:
         raise InputError(path, "point cloud has no points")
     if not np.isfinite(xyz_world).all():
         raise InputError(path, "point cloud has non-finite coordinates")
+    big = float(np.abs(xyz_world).max())
+    if big > MAX_COORDINATE_M:
+        raise InputError(path, f"a coordinate is {big:.3g}: beyond {MAX_COORDINATE_M:.0e}, not a "
+                               "map coordinate in metres or feet (damaged file or wrong scale?)")
     o = _resolve_origin(xyz_world, origin)
     if np.any(o != 0):
         xyz_world -= o  # the array is ours (a fresh copy from the reader)
@@ -164,10 +171,11 @@ def read_point_cloud(path, origin=None) -> PointCloud:
     InputError
         Missing file, unknown suffix, unreadable or malformed file, no points, no x/y/z.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(p, "file does not exist")
+    p = regular_file(path)
     suffix = p.suffix.lower()
+    if suffix in LAS_SUFFIXES:
+        las_header_check(p)  # counts against the file size
+        _check_memory(p)  # a LAZ's points against the memory
     if suffix in LAS_SUFFIXES:
         return _read_las(p, origin)
     if suffix in PLY_SUFFIXES:
@@ -175,6 +183,18 @@ def read_point_cloud(path, origin=None) -> PointCloud:
     if suffix in TEXT_POINT_CLOUD_SUFFIXES:
         return _read_text(p, origin)
     raise InputError(p, f"unknown point cloud suffix {p.suffix!r} (LAS, LAZ, PLY, XYZ, CSV, TXT)")
+
+
+def _check_memory(p: Path) -> None:
+    """Refuse a cloud whose header's point count cannot fit in the physical memory, before
+    the library allocates it (a survey's smaller ``[limits] memory_gb`` is checked by the
+    pipeline, ``core.limits.check_run``)."""
+    from ..limits import check_cloud_memory, physical_memory_bytes
+
+    n, record = cloud_point_count(p)
+    phys = physical_memory_bytes()
+    if phys:
+        check_cloud_memory(p, n, record, budget_bytes=phys)
 
 
 # -- LAS / LAZ -----------------------------------------------------------------------------
@@ -191,15 +211,19 @@ def _read_las(p: Path, origin) -> PointCloud:
     import laspy
 
     try:
-        las = laspy.read(str(p))
-    except (laspy.errors.LaspyException, ValueError, EOFError) as exc:
+        with library_errors(p, "LAS/LAZ file", parsing=True):
+            las = laspy.read(str(p))
+    except ValueError as exc:
         raise InputError(p, f"not a readable LAS/LAZ file ({exc})") from None
-    except OSError as exc:
-        raise InputError(p, f"cannot read: {exc.strerror or exc}") from None
     h = las.header
     if len(las.points) == 0:
         raise InputError(p, "LAS file has no points")
-    xyz = _columns([las.x, las.y, las.z], np.float64)
+    scales, offsets = np.asarray(h.scales, float), np.asarray(h.offsets, float)
+    if not (np.isfinite(scales).all() and (scales != 0).all() and np.isfinite(offsets).all()):
+        raise InputError(p, f"LAS header scales {scales.tolist()} / offsets {offsets.tolist()} "
+                            "are not finite non-zero numbers (damaged header)")
+    with np.errstate(over="ignore", invalid="ignore"):  # checked by _finish: one line
+        xyz = _columns([las.x, las.y, las.z], np.float64)
     dims = set(las.point_format.dimension_names)
     meta = {"format": "LAZ" if p.suffix.lower() == ".laz" else "LAS",
             "version": str(h.version), "point_format": int(h.point_format.id),
@@ -235,10 +259,10 @@ def _ply_vertex(p: Path):
     import plyfile
 
     try:
-        with open(p, "rb") as fh:
+        with library_errors(p, "PLY file", parsing=True), open(p, "rb") as fh:
             ply = plyfile.PlyData._parse_header(fh)
             data_start = fh.tell()
-    except (plyfile.PlyParseError, UnicodeDecodeError, ValueError, IndexError, KeyError) as exc:
+    except (ValueError, IndexError, KeyError) as exc:
         raise InputError(p, f"not a readable PLY file ({exc})") from None
     names = [e.name for e in ply.elements]
     if "vertex" not in names:
@@ -248,10 +272,12 @@ def _ply_vertex(p: Path):
     before = ply.elements[:k]
     has_list = any(isinstance(q, plyfile.PlyListProperty) for e in [vertex, *before]
                    for q in e.properties)
+    _check_ply_counts(p, ply, data_start)
     if has_list:
         try:
-            full = plyfile.PlyData.read(str(p))
-        except (plyfile.PlyParseError, ValueError, EOFError) as exc:
+            with library_errors(p, "PLY file", parsing=True):
+                full = plyfile.PlyData.read(str(p))
+        except ValueError as exc:
             raise InputError(p, f"malformed PLY data ({exc})") from None
         return full["vertex"].data, list(ply.comments), ply.text
     n = vertex.count
@@ -261,8 +287,12 @@ def _ply_vertex(p: Path):
             fh.seek(data_start)
             text = io.TextIOWrapper(fh, encoding="ascii", errors="replace")
             try:
-                arr = np.loadtxt(text, dtype=vertex.dtype("="), skiprows=skip, max_rows=n,
-                                 ndmin=1)
+                with warnings.catch_warnings():
+                    # blank lines: the row count below says what is missing, in one line
+                    warnings.filterwarnings("ignore", "Input line", UserWarning)
+                    warnings.filterwarnings("ignore", "loadtxt: input contained no data")
+                    arr = np.loadtxt(text, dtype=vertex.dtype("="), skiprows=skip, max_rows=n,
+                                     ndmin=1)
             except ValueError as exc:
                 raise InputError(p, f"malformed ASCII PLY vertex data ({exc})") from None
         if arr.shape[0] != n:
@@ -277,6 +307,28 @@ def _ply_vertex(p: Path):
                             f"{n} vertices need {need})")
     arr = np.fromfile(p, dtype=dt, count=n, offset=offset)
     return arr, list(ply.comments), False
+
+
+def _check_ply_counts(p: Path, ply, data_start: int) -> None:
+    """Every element's count x its smallest record against the bytes after the header, before
+    anything is allocated (binary: the fixed properties' bytes plus one count byte per list;
+    ASCII: two characters, a digit and a separator, per value)."""
+    import plyfile
+
+    available = p.stat().st_size - data_start
+    need = 0
+    for e in ply.elements:
+        if ply.text:
+            per = 2 * len(e.properties)
+        else:
+            per = 0
+            for q in e.properties:
+                if isinstance(q, plyfile.PlyListProperty):
+                    per += np.dtype(q.list_dtype()[0]).itemsize
+                else:
+                    per += np.dtype(q.dtype()).itemsize
+        check_counts(p, e.count, per, available - need, f"'{e.name}' elements")
+        need += e.count * per
 
 
 def _read_ply(p: Path, origin) -> PointCloud:

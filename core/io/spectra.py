@@ -168,7 +168,12 @@ def _sorted_by_wavelength(path: Path, wl_nm: np.ndarray, values: np.ndarray, fwh
         raise InputError(path, f"wavelength {wl_nm[bad][0]:g} nm (value {int(np.flatnonzero(bad)[0]) + 1}) "
                                "is not a positive number")
     order = np.argsort(wl_nm, kind="stable")
-    return wl_nm[order], values[..., order], None if fwhm_nm is None else fwhm_nm[order]
+    wl_sorted = wl_nm[order]
+    same = np.flatnonzero(np.diff(wl_sorted) == 0)
+    if same.size:
+        raise InputError(path, f"wavelength {wl_sorted[same[0]]:g} nm appears twice: a spectrum "
+                               "has one value per wavelength")
+    return wl_sorted, values[..., order], None if fwhm_nm is None else fwhm_nm[order]
 
 
 # -- ENVI spectral library -----------------------------------------------------------------
@@ -197,10 +202,19 @@ def read_envi_library(path, scale: float | None = None) -> SpectralLibrary:
                                       "supported (expected 1)")
     data_path = p if p.suffix.lower() != ".hdr" else envi.find_data_file(header.path)
     raw = envi.memmap_data(header, data_path)
-    values = np.array(raw, dtype=np.float64).reshape(header.lines, header.samples)
+    with np.errstate(invalid="ignore", over="ignore"):  # non-finite values: refused below
+        values = np.array(raw, dtype=np.float64).reshape(header.lines, header.samples)
     del raw
+    bad = ~np.isfinite(values)
     if header.ignore_value is not None:
-        values[values == header.ignore_value] = np.nan
+        ignored = values == header.ignore_value
+        bad &= ~ignored
+        values[ignored] = np.nan
+    if bad.any():
+        k = int(np.argwhere(bad)[0][0])
+        raise InputError(data_path, f"spectrum {k + 1} holds non-finite values (NaN or infinity): "
+                                    "a damaged file, or a wrong 'data type' / 'byte order' / "
+                                    "'header offset' in the header")
     rule_factor = header.reflectance_scale_factor
     if "data gain values" in header.fields or "data offset values" in header.fields:
         # gains/offsets (and the reflectance scale factor) give physical values directly
@@ -279,6 +293,17 @@ _NM_RE = re.compile(r"(^|[^a-z])(nm|nano)", re.IGNORECASE)
 
 
 def _x_to_nm(x: np.ndarray, units: str | None, path: Path) -> tuple[np.ndarray, str]:
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        nm, rule = _x_to_nm_raw(x, units, path)
+    overflow = ~np.isfinite(nm) & np.isfinite(x)  # NaN input: reported by the caller
+    if overflow.any():
+        k = int(np.flatnonzero(overflow)[0])
+        raise InputError(path, f"wavelength value {k + 1} ({x[k]:g}) is not a finite wavelength "
+                               f"in nm ({rule})")
+    return nm, rule
+
+
+def _x_to_nm_raw(x: np.ndarray, units: str | None, path: Path) -> tuple[np.ndarray, str]:
     u = (units or "").lower()
     if "wavenumber" in u or "cm-1" in u or "cm^-1" in u:
         if np.any(x <= 0):
@@ -335,8 +360,9 @@ def read_ecostress(path, scale: float | None = None) -> Spectrum:
 
 
 def _read_text_lines(p: Path) -> list[str]:
-    if not p.is_file():
-        raise InputError(p, "file does not exist")
+    from .guard import regular_file
+
+    regular_file(p)
     try:
         text = p.read_text(encoding="utf-8")
     except UnicodeDecodeError:

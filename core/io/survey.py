@@ -32,6 +32,16 @@ from ..radiometry import DEFAULT_RADIANCE_UNIT, radiance_unit
 from ..errors import InputError
 
 QUANTITIES = ("reflectance", "radiance")
+# A material's or swath's slug names a folder or file of the results (materials/<slug>/,
+# labels/<slug>.tif) and of the scratch space; file systems refuse names over 255 bytes
+# (ENAMETOOLONG), and suffixes and prefixes are added to them.
+MAX_NAME_CHARS = 100
+# Upper bounds of the [brdf] grid and kNN (docs/SURVEY.md, "Bounds"). The accumulators hold
+# count, sum and sum of squares (float64) per cell, band and material, plus the truth and angle
+# sums; 20,000 cells x 200 bands x 8 materials is ~0.8 GB of float64 already.
+MAX_KNN = 200
+MAX_THETA_I_EDGES = 19  # 18 incidence ranges: 5 deg wide over 0-90
+MAX_GRID_CELLS = 20_000
 
 
 def slug(name: str) -> str:
@@ -209,6 +219,16 @@ class GeometrySettings:
 
 
 @dataclass(frozen=True)
+class Limits:
+    """``[limits]``: the resource budget of a run (``core.limits``).
+
+    ``memory_gb`` None: half the physical memory (``core.limits.default_memory_budget_bytes``).
+    """
+
+    memory_gb: float | None = None
+
+
+@dataclass(frozen=True)
 class TruthSpec:
     """``[truth]``: ground truth of a synthetic survey (``truth.json``)."""
 
@@ -243,6 +263,7 @@ class Survey:
     truth: TruthSpec | None = None
     geometry: GeometrySettings = GeometrySettings()
     radiometry: RadiometrySettings = RadiometrySettings()
+    limits: Limits = Limits()
 
     @property
     def swaths(self) -> tuple[Swath, ...]:
@@ -355,10 +376,16 @@ def _existing_path(ctx: _Ctx, key: str, value: Any) -> Path:
     if not path.is_absolute():
         path = ctx.base_dir / path
     path = Path(os.path.normpath(path))
-    if not path.exists():
-        raise ctx.error(f"{key} '{text}' does not exist (looked for {path})")
+    try:
+        os.stat(path)
+    except FileNotFoundError:
+        raise ctx.error(f"{key} '{text}' does not exist (looked for {path})") from None
+    except OSError as exc:  # a name too long, a loop of links, no permission
+        raise ctx.error(f"{key} '{text[:80]}' cannot be used: {exc.strerror or exc}") from None
     if path.is_dir():
         raise ctx.error(f"{key} '{text}' is a folder, not a file ({path})")
+    if not path.is_file():
+        raise ctx.error(f"{key} '{text}' is not a regular file (a FIFO or a device?): {path}")
     return path
 
 
@@ -366,7 +393,7 @@ def _existing_path(ctx: _Ctx, key: str, value: Any) -> Path:
 # Sections
 
 _TOP_KEYS = ("survey", "point_cloud", "flight", "material", "brdf", "radiometry", "truth",
-             "geometry")
+             "geometry", "limits")
 _GEOMETRY_KEYS = ("max_point_gap_m",)
 _RADIOMETRY_KEYS = ("sky", "min_shadow_pixels")
 SKY_MODES = ("none", "estimate")
@@ -379,6 +406,7 @@ _LINE_KEYS = ("line_start", "line_end", "altitude_m")
 _SENSOR_KEYS = _LINE_KEYS + ("trajectory",)
 _MATERIAL_KEYS = ("name", "threshold_rad", "reference", "display_color")
 _REFERENCE_KEYS = ("library", "spectrum", "csv", "swath", "row", "col", "radius_px")
+_LIMITS_KEYS = ("memory_gb",)
 _BRDF_KEYS = ("band_range_nm", "theta_i_edges_deg", "theta_o_bins", "phi_o_bins", "bad_bands",
               "knn", "report_band_nm", "min_cell_samples")
 
@@ -394,6 +422,12 @@ def _parse_time_utc(ctx: _Ctx, value: Any) -> _dt.datetime:
         raise ctx.error(f"time_utc {value} has no time of day")
     if not isinstance(value, _dt.datetime):
         raise ctx.error(f"time_utc must be a date and time, not {_show(value)}")
+    from ..solar import _VALID_YEARS
+
+    if not _VALID_YEARS[0] <= value.year <= _VALID_YEARS[1]:
+        raise ctx.error(f"time_utc {value.isoformat()} is in year {value.year}, outside "
+                        f"{_VALID_YEARS[0]}-{_VALID_YEARS[1]} (the range of the solar position "
+                        "algorithm; a typo?)")
     if value.tzinfo is None:  # the key says UTC: a time without offset is taken as UTC
         return value.replace(tzinfo=_dt.timezone.utc)
     return value.astimezone(_dt.timezone.utc)
@@ -479,7 +513,8 @@ def _parse_swath(ctx: _Ctx, value: dict, index: int, flight_name: str) -> Swath:
         name = _string(path_ctx, "name", value["name"])
     else:
         name = Path(_string(path_ctx, "path", value["path"])).stem
-    ctx = ctx.sub(f"swath '{name}'")
+    ctx = ctx.sub(f"swath '{name[:40]}{'...' if len(name) > 40 else ''}'")
+    _check_name_length(ctx, name, "swath")
     if not slug(name):
         raise ctx.error("the name needs at least one letter or digit (it names the label raster)")
     path = _existing_path(ctx, "path", value["path"])
@@ -517,7 +552,8 @@ def _parse_flight(ctx: _Ctx, value: dict, index: int) -> Flight:
     first = ctx.sub(f"flight {index + 1}")
     _check_keys(first, value, _FLIGHT_KEYS, ("sun", "swath"))
     name = _string(first, "name", value["name"]) if "name" in value else f"flight-{index + 1}"
-    ctx = ctx.sub(f"flight '{name}'")
+    ctx = ctx.sub(f"flight '{name[:40]}{'...' if len(name) > 40 else ''}'")
+    _check_name_length(ctx, name, "flight")
     sun = _parse_sun(ctx, value["sun"])
     tables = _array_of_tables(ctx, value["swath"], "flight.swath")
     if not tables:
@@ -565,7 +601,8 @@ def _parse_material(ctx: _Ctx, value: dict, index: int, swath_names: list[str]) 
     first = ctx.sub(f"material {index + 1}")
     _check_keys(first, value, _MATERIAL_KEYS, ("name", "threshold_rad", "reference"))
     name = _string(first, "name", value["name"])
-    ctx = ctx.sub(f"material '{name}'")
+    ctx = ctx.sub(f"material '{name[:40]}{'...' if len(name) > 40 else ''}'")
+    _check_name_length(ctx, name, "material")
     if not slug(name):
         raise ctx.error("the name needs at least one letter or digit (it names the results folder)")
     threshold = _number(ctx, "threshold_rad", value["threshold_rad"])
@@ -602,6 +639,10 @@ def _parse_brdf(ctx: _Ctx, value: Any) -> BrdfSettings:
             raise ctx.error(f"theta_i_edges_deg {shown} is not increasing")
         if edges[0] < 0.0 or edges[-1] > 90.0:
             raise ctx.error(f"theta_i_edges_deg {shown} is outside 0-90")
+        if len(edges) > MAX_THETA_I_EDGES:
+            raise ctx.error(f"theta_i_edges_deg has {len(edges)} edges; at most "
+                            f"{MAX_THETA_I_EDGES} (18 ranges of 5 deg): the sun moves little "
+                            "during a flight, so more ranges stay empty and cost memory")
         fields["theta_i_edges_deg"] = edges
     for key in ("theta_o_bins", "phi_o_bins", "min_cell_samples"):
         if key in brdf:
@@ -612,8 +653,21 @@ def _parse_brdf(ctx: _Ctx, value: Any) -> BrdfSettings:
     for key, most in (("theta_o_bins", 90), ("phi_o_bins", 360)):
         if fields.get(key, 0) > most:
             raise ctx.error(f"{key} {fields[key]} is finer than 1 deg (at most {most})")
+    n_ranges = len(fields.get("theta_i_edges_deg", BrdfSettings.theta_i_edges_deg)) - 1
+    cells = (n_ranges * fields.get("theta_o_bins", BrdfSettings.theta_o_bins)
+             * fields.get("phi_o_bins", BrdfSettings.phi_o_bins))
+    if cells > MAX_GRID_CELLS:
+        raise ctx.error(f"the BRDF grid has {n_ranges} x "
+                        f"{fields.get('theta_o_bins', BrdfSettings.theta_o_bins)} x "
+                        f"{fields.get('phi_o_bins', BrdfSettings.phi_o_bins)} = {cells:,} cells; "
+                        f"at most {MAX_GRID_CELLS:,} (the per-cell sums grow with cells x bands "
+                        "x materials): use fewer theta_o_bins / phi_o_bins or theta_i ranges")
     if "knn" in brdf:
         fields["knn"] = _integer(ctx, "knn", brdf["knn"], 3)
+        if fields["knn"] > MAX_KNN:
+            raise ctx.error(f"knn {fields['knn']} is above {MAX_KNN}: a normal from more "
+                            "neighbours smooths the roof edges away, and the neighbour lists "
+                            "grow with knn")
     if "bad_bands" in brdf:
         if not isinstance(brdf["bad_bands"], list):
             raise ctx.error(f"bad_bands must be a list of 0-based band indices, not "
@@ -638,6 +692,25 @@ def _parse_geometry(ctx: _Ctx, value: Any) -> GeometrySettings:
             raise ctx.error(f"max_point_gap_m {gap:g} must be a positive distance in metres")
         fields["max_point_gap_m"] = gap
     return GeometrySettings(**fields)
+
+
+def _parse_limits(ctx: _Ctx, value: Any) -> Limits:
+    table = _table(ctx, value, "limits")
+    ctx = ctx.sub("limits")
+    _check_keys(ctx, table, _LIMITS_KEYS)
+    fields: dict[str, Any] = {}
+    if "memory_gb" in table:
+        gb = _number(ctx, "memory_gb", table["memory_gb"])
+        if not gb > 0.0:
+            raise ctx.error(f"memory_gb {gb:g} must be a positive number of gigabytes")
+        fields["memory_gb"] = gb
+    return Limits(**fields)
+
+
+def _check_name_length(ctx: _Ctx, name: str, what: str) -> None:
+    if len(name) > MAX_NAME_CHARS or len(slug(name)) > MAX_NAME_CHARS:
+        raise ctx.error(f"the {what} name is {len(name)} characters long; at most "
+                        f"{MAX_NAME_CHARS} (it names a folder of the results)")
 
 
 def _check_unique(ctx: _Ctx, what: str, names: list[str]) -> None:
@@ -689,6 +762,8 @@ def load_survey(path: str | os.PathLike) -> Survey:
     """
     shown = os.fspath(path)
     survey_path = Path(os.path.abspath(os.path.expanduser(shown)))
+    if survey_path.exists() and not survey_path.is_dir() and not survey_path.is_file():
+        raise InputError(shown, "is not a regular file (a FIFO or a device?); give survey.toml")
     try:
         with open(survey_path, "rb") as fh:
             doc = tomllib.load(fh)
@@ -752,6 +827,8 @@ def load_survey(path: str | os.PathLike) -> Survey:
         _check_keys(ctx.sub("truth"), table, ("path",), ("path",))
         truth = TruthSpec(_existing_path(ctx.sub("truth"), "path", table["path"]))
 
+    limits = _parse_limits(ctx, doc["limits"]) if "limits" in doc else Limits()
+
     return Survey(path=survey_path, name=name, crs=crs, point_cloud=cloud, flights=flights,
                   materials=materials, brdf=brdf, truth=truth, geometry=geometry,
-                  radiometry=radiometry)
+                  radiometry=radiometry, limits=limits)

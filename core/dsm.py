@@ -33,7 +33,9 @@ from .io.georef import Affine
 from .normals import world_points
 
 __all__ = [
+    "DSM_MARGIN_M",
     "bilinear_at_pixel",
+    "dsm_window",
     "check_footprint_overlap",
     "cloud_bounds",
     "footprint_overlap",
@@ -56,6 +58,44 @@ def cloud_bounds(points) -> tuple[float, float, float, float]:
     lo = xy[:, :2].min(axis=0)
     hi = xy[:, :2].max(axis=0)
     return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+
+
+# How far beyond the swath footprints the DSM reaches (kNN neighbourhoods, shadow casters and
+# the sky-view horizons, core/skyview.py, which look 40 m out).
+DSM_MARGIN_M = 100.0
+
+
+def dsm_window(xy, footprint, *, margin_m: float = DSM_MARGIN_M, quantile: float = 0.001):
+    """The extent of the DSM: the cloud without its far outliers, near the swaths.
+
+    The cloud's bounding box clipped to (a) its own ``quantile`` .. ``1 - quantile`` range in
+    x and y, widened by ``margin_m`` (stray points far from the rest, such as a GNSS glitch,
+    do not size the raster), and (b) the swath ``footprint`` ``(xmin, ymin, xmax, ymax)``
+    widened by ``margin_m`` (kNN neighbourhoods, shadow casters and horizons just outside
+    the swaths). Same frame as ``xy``.
+
+    Returns
+    -------
+    (xmin, ymin, xmax, ymax), the box of the points inside the window, or None when nothing
+    is clipped (the cloud's own box: a run of some of a survey's swaths then grids the cloud
+    exactly as a run of all of them).
+    """
+    xy = np.asarray(xy)[:, :2]
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    q_lo, q_hi = np.quantile(xy, [quantile, 1.0 - quantile], axis=0)
+    f_lo = np.asarray(footprint[:2], float) - margin_m
+    f_hi = np.asarray(footprint[2:], float) + margin_m
+    w_lo = np.maximum(lo, np.maximum(q_lo - margin_m, f_lo))
+    w_hi = np.minimum(hi, np.minimum(q_hi + margin_m, f_hi))
+    if np.all(w_lo <= lo) and np.all(w_hi >= hi):
+        return None
+    # the box of the points kept: the raster of a cloud with a stray point added is the
+    # raster of the cloud without it
+    inside = np.all((xy >= w_lo) & (xy <= w_hi), axis=1)
+    if not inside.any():
+        return float(w_lo[0]), float(w_lo[1]), float(w_hi[0]), float(w_hi[1])
+    k_lo, k_hi = xy[inside].min(axis=0), xy[inside].max(axis=0)
+    return float(k_lo[0]), float(k_lo[1]), float(k_hi[0]), float(k_hi[1])
 
 
 def rasterize_dsm(

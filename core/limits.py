@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .dsm import DSM_MARGIN_M  # the DSM's reach beyond the swath footprints
 from .errors import InputError
 
 __all__ = ["physical_memory_bytes", "default_memory_budget_bytes", "memory_budget_bytes",
@@ -38,7 +39,6 @@ __all__ = ["physical_memory_bytes", "default_memory_budget_bytes", "memory_budge
 
 DEFAULT_MEMORY_FRACTION = 0.5  # of the physical memory, when [limits] memory_gb is not given
 BASE_BYTES = 250 * 1024**2  # interpreter, numpy, scipy, laspy, tifffile loaded (measured ~230 MB)
-DSM_MARGIN_M = 20.0  # beyond the swath footprints: kNN neighbourhoods and shadow casters
 GB = 1024**3
 
 # Bytes per point while a cloud is read and indexed, on top of the file's own record:
@@ -53,6 +53,10 @@ _INDEX_BYTES_PER_POINT = 112
 # raster plus the sweep's float32 work rows; the height-step raster (bool).
 _DSM_BYTES_PER_CELL = 48
 _DSM_BYTES_PER_CELL_PER_FLIGHT = 9
+# ... and with a sky estimate (core/skyview.py): the horizons (16 x float32), the DSM normals
+# (3 x float32), the sweep's two float32 work rasters, per flight the raw and core shadows.
+_SKY_BYTES_PER_CELL = 84
+_SKY_BYTES_PER_CELL_PER_FLIGHT = 2
 # kNN: a batch of at most 4096 queries per thread; per neighbour its index (int64), distance
 # (float64) and gathered coordinates (3 x float64), and the refinement's shifted searches.
 _KNN_BATCH = 4096
@@ -305,6 +309,8 @@ def estimate_run_memory(survey, cubes, n_points: int, *, record_bytes: int = 34,
         dsm_cell_m = float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
     dsm_cells = math.ceil((xmax - xmin) / dsm_cell_m + 1) * math.ceil((ymax - ymin) / dsm_cell_m + 1)
     est["dsm"] = dsm_cells * (_DSM_BYTES_PER_CELL + _DSM_BYTES_PER_CELL_PER_FLIGHT * n_flights)
+    if getattr(getattr(survey, "radiometry", None), "sky", "none") != "none":
+        est["dsm"] += dsm_cells * (_SKY_BYTES_PER_CELL + _SKY_BYTES_PER_CELL_PER_FLIGHT * n_flights)
 
     # per material: BrdfAccumulator (count int64, mean and m2 float64 per band) for the measured
     # values, the true values (truth), the four mean angles, the normal counts (int64), and the

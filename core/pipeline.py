@@ -420,13 +420,13 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     report(0.01, "indexing the point cloud")
     index = normals.build_neighbour_index(cloud.xyz)
     gsd = min(abs(v) for v in jobs[0].cube.transform.pixel_size_m)
-    # The DSM covers the cloud within the swath footprints plus a margin: outlier points far
-    # from every swath do not size it (they are counted in summary.json).
-    fp = limits.footprint_bounds([j.cube for j in jobs], limits.DSM_MARGIN_M)
-    lo = np.maximum(cloud_lo[:2], (fp[0] - origin[0], fp[1] - origin[1]))
-    hi = np.minimum(cloud_hi[:2], (fp[2] - origin[0], fp[3] - origin[1]))
-    dsm_bounds = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
-    points_outside = limits.count_outside(cloud.xyz, dsm_bounds)
+    # The DSM covers the cloud near the swaths: far outliers do not size it (they are counted
+    # in summary.json; dsm.dsm_window).
+    fp = limits.footprint_bounds([j.cube for j in jobs], 0.0)
+    dsm_bounds = dsm.dsm_window(cloud.xyz, (fp[0] - origin[0], fp[1] - origin[1],
+                                            fp[2] - origin[0], fp[3] - origin[1]))
+    points_outside = 0 if dsm_bounds is None else limits.count_outside(cloud.xyz, dsm_bounds)
+    lo, hi = (cloud_lo, cloud_hi) if dsm_bounds is None else (dsm_bounds[:2], dsm_bounds[2:])
     area = max((hi[0] - lo[0]) * (hi[1] - lo[1]), 1e-6)
     spacing = math.sqrt(area / max(cloud.count - points_outside, 1))
     cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
@@ -435,7 +435,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     checks = bool(opt.support_checks)
     dsm_grid, dsm_transform = dsm.rasterize_dsm(
         cloud.xyz, cell, max_fill_distance_m=support.max_gap_m if checks else None,
-        bounds=None if points_outside == 0 else dsm_bounds)
+        bounds=dsm_bounds)
     for job in jobs:  # a sensor below the surface it looks at (e.g. altitude above ground)
         limits.check_sensor_above_surface(
             job.trajectory[:, 2] if job.trajectory is not None else job.swath.sensor.altitude_m,

@@ -15,12 +15,10 @@ import json
 import math
 import os
 import shutil
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
-import tomli_w
 
 from spectral_brdf.core import cli, pipeline, radiometry
 from spectral_brdf.core.binning import BrdfAccumulator
@@ -31,6 +29,7 @@ from spectral_brdf.core.results import (LAYOUT_VERSION, check_results_layout, re
 from spectral_brdf.core.synthetic.config import SurveyConfig
 from spectral_brdf.core.synthetic.generate import generate_survey
 from spectral_brdf.core.truth import planar_mask
+from survey_edit import edited_survey
 
 MATERIALS = ("red roof tile", "ceramic tile", "grey pavement", "artificial grass", "metal roof",
              "vegetation", "granite", "grass")
@@ -45,30 +44,6 @@ def tiny_clean(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tiny-clean")
     generate_survey(out, SurveyConfig.preset("tiny", seed=0, noise=False))
     return out
-
-
-def edited_survey(src: Path, dst: Path, edit=None) -> Path:
-    """A copy of ``src/survey.toml`` in ``dst`` with absolute paths, changed by ``edit(doc)``."""
-    doc = tomllib.loads((src / "survey.toml").read_text(encoding="utf-8"))
-
-    def absolute(p):
-        return str((src / p).resolve())
-
-    doc["point_cloud"]["path"] = absolute(doc["point_cloud"]["path"])
-    for flight in doc["flight"]:
-        for swath in flight["swath"]:
-            swath["path"] = absolute(swath["path"])
-    for m in doc["material"]:
-        if "library" in m["reference"]:
-            m["reference"]["library"] = absolute(m["reference"]["library"])
-    if "truth" in doc:
-        doc["truth"]["path"] = absolute(doc["truth"]["path"])
-    if edit is not None:
-        edit(doc)
-    dst.mkdir(parents=True, exist_ok=True)
-    path = dst / "survey.toml"
-    path.write_text(tomli_w.dumps(doc), encoding="utf-8")
-    return path
 
 
 def only_swath(k: int):

@@ -13,12 +13,10 @@ must give the same labels and the same BRDF.
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
-import tomli_w
 
 from spectral_brdf.core import bands, pipeline, radiometry
 from spectral_brdf.core.errors import InputError
@@ -30,6 +28,7 @@ from spectral_brdf.core.radiance import irradiance_on_bands, swath_radiometry
 from spectral_brdf.core.results import read_material_brdf, read_summary
 from spectral_brdf.core.synthetic.config import SurveyConfig
 from spectral_brdf.core.synthetic.generate import generate_survey
+from survey_edit import edited_survey
 
 
 # --------------------------------------------------------------------------------------------
@@ -180,26 +179,6 @@ def tiny(tmp_path_factory) -> Path:
     return out
 
 
-def _edited(src: Path, dst: Path, edit) -> Path:
-    doc = tomllib.loads((src / "survey.toml").read_text(encoding="utf-8"))
-
-    def absolute(p):
-        return str((src / p).resolve())
-
-    doc["point_cloud"]["path"] = absolute(doc["point_cloud"]["path"])
-    for flight in doc["flight"]:
-        for swath in flight["swath"]:
-            swath["path"] = absolute(swath["path"])
-    for m in doc["material"]:
-        if "library" in m["reference"]:
-            m["reference"]["library"] = absolute(m["reference"]["library"])
-    doc["truth"]["path"] = absolute(doc["truth"]["path"])
-    edit(doc)
-    dst.mkdir(parents=True, exist_ok=True)
-    (dst / "survey.toml").write_text(tomli_w.dumps(doc), encoding="utf-8")
-    return dst / "survey.toml"
-
-
 def test_survey_radiance_keys(tiny, tmp_path):
     csv = tmp_path / "E.csv"
     csv.write_text("wavelength_nm,irradiance\n400,1\n1000,1\n")
@@ -207,7 +186,7 @@ def test_survey_radiance_keys(tiny, tmp_path):
     def irradiance_on_reflectance(doc):
         doc["flight"][0]["swath"][0]["irradiance"] = {"csv": str(csv)}
 
-    path = _edited(tiny, tmp_path / "a", irradiance_on_reflectance)
+    path = edited_survey(tiny, tmp_path / "a", irradiance_on_reflectance)
     with pytest.raises(InputError) as err:
         load_survey(path)
     assert str(err.value).startswith(str(path)) and "swath 'swath-1'" in str(err.value)
@@ -217,7 +196,7 @@ def test_survey_radiance_keys(tiny, tmp_path):
         doc["flight"][0]["swath"][0]["radiance_unit"] = "W m-2 sr-1 nm-1"
 
     with pytest.raises(InputError, match="'radiance_unit' is given for a reflectance swath"):
-        load_survey(_edited(tiny, tmp_path / "b", unit_on_reflectance))
+        load_survey(edited_survey(tiny, tmp_path / "b", unit_on_reflectance))
 
     def radiance(unit):
         def edit(doc):
@@ -227,14 +206,14 @@ def test_survey_radiance_keys(tiny, tmp_path):
                 s["radiance_unit"] = unit
         return edit
 
-    sv = load_survey(_edited(tiny, tmp_path / "c", radiance(None)))
+    sv = load_survey(edited_survey(tiny, tmp_path / "c", radiance(None)))
     assert sv.swaths[0].radiance_unit == "W m-2 sr-1 nm-1"
     assert sv.swaths[0].irradiance_csv == csv
-    sv = load_survey(_edited(tiny, tmp_path / "d", radiance("\u00b5W/cm2/sr/nm")))
+    sv = load_survey(edited_survey(tiny, tmp_path / "d", radiance("\u00b5W/cm2/sr/nm")))
     assert sv.swaths[0].radiance_unit == "uW cm-2 sr-1 nm-1"
     with pytest.raises(InputError, match=r"swath 'swath-1': radiance_unit 'counts' is not "
                                          r"supported; use one of"):
-        load_survey(_edited(tiny, tmp_path / "e", radiance("counts")))
+        load_survey(edited_survey(tiny, tmp_path / "e", radiance("counts")))
 
 
 # --------------------------------------------------------------------------------------------
@@ -310,7 +289,7 @@ def twins(tiny, tmp_path_factory):
 
     runs = {}
     for kind, edit in (("reflectance", swath_reference), ("radiance", radiance)):
-        path = _edited(tiny, base / kind, edit)
+        path = edited_survey(tiny, base / kind, edit)
         out = base / f"{kind}-results"
         runs[kind] = {"summary": pipeline.run_survey(path, out), "out": out, "survey": path}
     return runs
@@ -390,7 +369,7 @@ def test_run_refuses_a_bad_irradiance_csv(tiny, tmp_path, body, needle):
         doc["flight"][0]["swath"] = doc["flight"][0]["swath"][:1]
         doc["flight"][0]["swath"][0].update(quantity="radiance", irradiance={"csv": str(csv)})
 
-    survey = _edited(tiny, tmp_path / "s", edit)
+    survey = edited_survey(tiny, tmp_path / "s", edit)
     out = tmp_path / "results"
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):

@@ -23,6 +23,11 @@ from spectral_brdf.core.synthetic.generate import generate_survey
 
 DATA = Path(__file__).parent / "data"
 REL = 1e-12
+# Keys added since the baselines by features that report more without changing any number
+# the baseline holds (each names the change).
+ADDED_KEYS = {
+    "summary/point_cloud/points_outside_dsm",  # issue 11: outliers do not size the DSM
+}
 
 
 def comparable(summary: dict) -> dict:
@@ -52,7 +57,9 @@ def assert_identical(got, want, path="summary"):
                                        and not isinstance(want, bool)), \
         f"{path}: {type(got).__name__} != {type(want).__name__}"
     if isinstance(want, dict):
-        assert sorted(got) == sorted(want), f"{path}: keys {sorted(got)} != {sorted(want)}"
+        extra = sorted(k for k in got if k not in want and f"{path}/{k}" not in ADDED_KEYS)
+        assert not extra and all(k in got for k in want), \
+            f"{path}: keys {sorted(got)} != {sorted(want)}"
         for k in want:
             assert_identical(got[k], want[k], f"{path}/{k}")
     elif isinstance(want, list):

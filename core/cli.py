@@ -74,6 +74,22 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                     run_pipeline=not args.generate_only, realistic=args.realistic)
 
 
+def run_survey_cli(survey_path, out, overwrite: bool = False) -> int:
+    """``spectral-brdf run``: run, print the tables and the validation, return the status."""
+    def progress(fraction, message, _last=[-1.0]):
+        if fraction - _last[0] >= 0.1 or fraction >= 1.0:
+            _last[0] = fraction
+            print(f"[{fraction * 100:5.1f} %] {message}", file=sys.stderr)
+
+    from .pipeline import run_survey
+    from .results import print_tables
+
+    summary = run_survey(survey_path, out, overwrite=overwrite, progress=progress)
+    print_tables(summary)
+    print(f"results written to {Path(out).resolve()}")
+    return 0
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
 
     save_blend = (args.hooks or {}).get("save_blend")
@@ -196,19 +212,3 @@ def main(argv: list[str] | None = None, prog: str = "spectral-brdf", hooks: dict
 
 if __name__ == "__main__":
     sys.exit(main())
-
-
-def run_survey_cli(survey_path, out, overwrite: bool = False) -> int:
-    """``spectral-brdf run``: run, print the tables and the validation, return the status."""
-    def progress(fraction, message, _last=[-1.0]):
-        if fraction - _last[0] >= 0.1 or fraction >= 1.0:
-            _last[0] = fraction
-            print(f"[{fraction * 100:5.1f} %] {message}", file=sys.stderr)
-
-    from .pipeline import run_survey
-    from .results import print_tables
-
-    summary = run_survey(survey_path, out, overwrite=overwrite, progress=progress)
-    print_tables(summary)
-    print(f"results written to {Path(out).resolve()}")
-    return 0

@@ -17,6 +17,7 @@ from spectral_brdf.core.dsm import (
 from spectral_brdf.core.errors import InputError
 from spectral_brdf.core.io.georef import Affine
 from spectral_brdf.core.io.pointcloud import PointCloud, read_point_cloud
+from box_dsm import box_dsm as _box_dsm
 
 CLASSIFIED_LAS = "classified-lidar-las14/file_with_both_wkt_and_geotiff_vlrs.las"
 
@@ -189,14 +190,6 @@ def test_linear_fill_of_collinear_cells_falls_back_to_nearest():
     assert set(np.unique(linear).tolist()) == {1.0, 3.0, 5.0}
 
 
-def _box_dsm(cell=0.1, size=20.0, box=(8.0, 12.0, 8.0, 12.0), height=3.0):
-    n = int(size / cell)
-    x = (np.arange(n) + 0.5) * cell
-    xx, yy = np.meshgrid(x, x[::-1])
-    inside = (xx > box[0]) & (xx < box[1]) & (yy > box[2]) & (yy < box[3])
-    grid = np.where(inside, height, 0.0).astype(np.float32)
-    from spectral_brdf.core.io.georef import Affine
-    return grid, Affine(0.0, cell, 0.0, size, 0.0, -cell)
 
 
 def test_height_step_raster_marks_one_cell_around_walls():

@@ -12,6 +12,7 @@ from spectral_brdf.core.dsm import rasterize_dsm, sample_heights
 from spectral_brdf.core.io.georef import Affine
 from spectral_brdf.core.shadows import cast_shadow_mask, shadow_raster
 from spectral_brdf.core.solar import sun_vector
+from box_dsm import box_dsm as _box_dsm
 
 CELL_M = 0.25
 BOX = (25.0, 35.0, 25.0, 35.0)  # xmin, xmax, ymin, ymax
@@ -171,14 +172,6 @@ def test_shadows_from_a_rasterized_point_cloud_box():
     assert abs((t[mask] - 35.0).max() - expected_m) <= 0.5
 
 
-def _box_dsm(cell=0.1, size=20.0, box=(8.0, 12.0, 8.0, 12.0), height=3.0):
-    n = int(size / cell)
-    x = (np.arange(n) + 0.5) * cell
-    xx, yy = np.meshgrid(x, x[::-1])
-    inside = (xx > box[0]) & (xx < box[1]) & (yy > box[2]) & (yy < box[3])
-    grid = np.where(inside, height, 0.0).astype(np.float32)
-    from spectral_brdf.core.io.georef import Affine
-    return grid, Affine(0.0, cell, 0.0, size, 0.0, -cell)
 
 
 def _box_and_bumps(cell=0.1, size=20.0):

@@ -55,9 +55,16 @@ def test_every_accepted_key_is_documented(key):
         f"survey key '{key}' is accepted by load_survey but not documented in docs/SURVEY.md"
 
 
+def _dataclass_methods() -> str:
+    """survey.py's own methods that consumers call (``Sun.angles_deg`` reads the site keys):
+    the lines that read ``self.<field>``."""
+    text = Path(survey_mod.__file__).read_text()
+    return "\n".join(line for line in text.splitlines() if "self." in line)
+
+
 @pytest.mark.parametrize("key", sorted(_all_keys()))
 def test_every_accepted_key_is_read_by_the_code(key):
-    sources = _consumer_sources()
+    sources = _consumer_sources() + "\n" + _dataclass_methods()
     fields = FIELD_OF.get(key, (key,))
     assert any(re.search(rf"\.{re.escape(f)}\b", sources) for f in fields), \
         (f"survey key '{key}' (field {', '.join(fields)}) is validated by load_survey but no "

@@ -681,30 +681,30 @@ def _parse_brdf(ctx: _Ctx, value: Any) -> BrdfSettings:
     return BrdfSettings(**fields)
 
 
-def _parse_geometry(ctx: _Ctx, value: Any) -> GeometrySettings:
-    table = _table(ctx, value, "geometry")
-    ctx = ctx.sub("geometry")
-    _check_keys(ctx, table, _GEOMETRY_KEYS)
+def _positive_table(ctx: _Ctx, value: Any, section: str, units: dict[str, str], cls):
+    """A table of optional positive numbers (``[geometry]``, ``[limits]``): ``units`` maps each
+    allowed key to the words of its error message."""
+    table = _table(ctx, value, section)
+    ctx = ctx.sub(section)
+    _check_keys(ctx, table, tuple(units))
     fields: dict[str, Any] = {}
-    if "max_point_gap_m" in table:
-        gap = _number(ctx, "max_point_gap_m", table["max_point_gap_m"])
-        if not gap > 0.0:
-            raise ctx.error(f"max_point_gap_m {gap:g} must be a positive distance in metres")
-        fields["max_point_gap_m"] = gap
-    return GeometrySettings(**fields)
+    for key, unit in units.items():
+        if key in table:
+            number = _number(ctx, key, table[key])
+            if not number > 0.0:
+                raise ctx.error(f"{key} {number:g} must be a positive {unit}")
+            fields[key] = number
+    return cls(**fields)
+
+
+def _parse_geometry(ctx: _Ctx, value: Any) -> GeometrySettings:
+    return _positive_table(ctx, value, "geometry",
+                           dict.fromkeys(_GEOMETRY_KEYS, "distance in metres"), GeometrySettings)
 
 
 def _parse_limits(ctx: _Ctx, value: Any) -> Limits:
-    table = _table(ctx, value, "limits")
-    ctx = ctx.sub("limits")
-    _check_keys(ctx, table, _LIMITS_KEYS)
-    fields: dict[str, Any] = {}
-    if "memory_gb" in table:
-        gb = _number(ctx, "memory_gb", table["memory_gb"])
-        if not gb > 0.0:
-            raise ctx.error(f"memory_gb {gb:g} must be a positive number of gigabytes")
-        fields["memory_gb"] = gb
-    return Limits(**fields)
+    return _positive_table(ctx, value, "limits", dict.fromkeys(_LIMITS_KEYS, "number of gigabytes"),
+                           Limits)
 
 
 def _check_name_length(ctx: _Ctx, name: str, what: str) -> None:

@@ -29,6 +29,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .errors import InputError
+from .limits import DSM_MARGIN_M
 from .io.georef import Affine
 from .normals import world_points
 
@@ -60,9 +61,6 @@ def cloud_bounds(points) -> tuple[float, float, float, float]:
     return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
 
-# How far beyond the swath footprints the DSM reaches (kNN neighbourhoods, shadow casters and
-# the sky-view horizons, core/skyview.py, which look 40 m out).
-DSM_MARGIN_M = 100.0
 
 
 def dsm_window(xy, footprint, *, margin_m: float = DSM_MARGIN_M, quantile: float = 0.001):

@@ -28,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .dsm import DSM_MARGIN_M  # the DSM's reach beyond the swath footprints
 from .errors import InputError
 
 __all__ = ["physical_memory_bytes", "default_memory_budget_bytes", "memory_budget_bytes",
@@ -37,6 +36,9 @@ __all__ = ["physical_memory_bytes", "default_memory_budget_bytes", "memory_budge
            "check_sensor_above_surface", "swath_surface_heights", "check_run", "DEFAULT_MEMORY_FRACTION",
            "DSM_MARGIN_M", "BASE_BYTES"]
 
+# How far beyond the swath footprints the DSM reaches (core.dsm.dsm_window): kNN
+# neighbourhoods, shadow casters and the sky-view horizons (core/skyview.py look 40 m out).
+DSM_MARGIN_M = 100.0
 DEFAULT_MEMORY_FRACTION = 0.5  # of the physical memory, when [limits] memory_gb is not given
 BASE_BYTES = 250 * 1024**2  # interpreter, numpy, scipy, laspy, tifffile loaded (measured ~230 MB)
 GB = 1024**3

@@ -164,7 +164,7 @@ def test_errors_name_the_file_and_build_nothing(addon, shared_data, tmp_path):
         _import(tmp_path / "missing.laz")
     broken = tmp_path / "broken.laz"
     broken.write_bytes(b"not a las file at all")
-    with pytest.raises(RuntimeError, match=r"broken\.laz: not a readable LAS/LAZ file"):
+    with pytest.raises(RuntimeError, match=r"broken\.laz: not a LAS/LAZ file"):
         _import(broken)
     assert len(bpy.data.objects) == 0 and len(bpy.data.meshes) == 0
     assert not bpy.context.scene.spectral_brdf.origin_set

@@ -141,6 +141,6 @@ def test_wrong_file_types(addon, shared_data, tmp_path):
     tifffile.imwrite(photo, np.zeros((8, 8, 3), np.uint8))
     with pytest.raises(RuntimeError, match=r"photo\.tif: has no map info"):
         _import(photo)
-    with pytest.raises(RuntimeError, match=r"nothing\.hdr: file does not exist"):
+    with pytest.raises(RuntimeError, match=r"nothing\.hdr: cube file does not exist"):
         _import(tmp_path / "nothing.hdr")
     assert len(bpy.data.objects) == 0

@@ -31,7 +31,7 @@ import numpy as np
 from .errors import InputError
 
 __all__ = ["physical_memory_bytes", "default_memory_budget_bytes", "memory_budget_bytes",
-           "cloud_point_count", "estimate_run_memory", "check_budget", "estimate_scratch_bytes",
+           "cloud_point_count", "las_header_bounds", "estimate_run_memory", "check_budget", "estimate_scratch_bytes",
            "check_disk", "check_cloud_memory", "footprint_bounds", "count_outside",
            "check_sensor_above_surface", "swath_surface_heights", "check_run", "DEFAULT_MEMORY_FRACTION",
            "DSM_MARGIN_M", "BASE_BYTES"]
@@ -131,6 +131,23 @@ def cloud_point_count(path) -> tuple[int, int]:
                 return int(e.count), int(per)
         return 0, 0
     return size // 6, 3 * 8
+
+
+def las_header_bounds(path):
+    """World ``(xmin, ymin, xmax, ymax)`` from a LAS/LAZ public header, or None (another
+    format, a short or non-finite header): what bounds the DSM before the cloud is read."""
+    p = Path(path)
+    if p.suffix.lower() not in (".las", ".laz"):
+        return None
+    with open(p, "rb") as fh:
+        head = fh.read(227)
+    if len(head) < 227 or head[:4] != b"LASF":
+        return None
+    max_x, min_x, max_y, min_y = struct.unpack_from("<4d", head, 179)
+    box = (min_x, min_y, max_x, max_y)
+    if not all(math.isfinite(v) for v in box) or max_x < min_x or max_y < min_y:
+        return None
+    return box
 
 
 def check_cloud_memory(path, n_points: int, record_bytes: int, budget_bytes: int | None = None,
@@ -261,7 +278,8 @@ def _knn_threads() -> int:
 def estimate_run_memory(survey, cubes, n_points: int, *, record_bytes: int = 34,
                         bands_used: int | None = None, rows_per_chunk: int = 64,
                         dsm_cell_m: float | None = None,
-                        margin_m: float = DSM_MARGIN_M) -> dict[str, int]:
+                        margin_m: float = DSM_MARGIN_M,
+                        cloud_bounds=None) -> dict[str, int]:
     """Bytes of the largest arrays of a run, by item, from the survey and the headers.
 
     Parameters
@@ -281,6 +299,8 @@ def estimate_run_memory(survey, cubes, n_points: int, *, record_bytes: int = 34,
         point spacing of ``n_points`` over the footprints (an upper bound of the cells).
     margin_m : float
         DSM margin around the footprints (:func:`footprint_bounds`).
+    cloud_bounds : (xmin, ymin, xmax, ymax), optional
+        World box of the cloud (:func:`las_header_bounds`): the DSM is clipped to it.
 
     Returns
     -------
@@ -304,6 +324,9 @@ def estimate_run_memory(survey, cubes, n_points: int, *, record_bytes: int = 34,
     est["neighbour_index"] = n * _INDEX_BYTES_PER_POINT
 
     xmin, ymin, xmax, ymax = footprint_bounds(cube_list, margin_m)
+    if cloud_bounds is not None:  # the DSM never reaches beyond the cloud (dsm.dsm_window)
+        xmin, ymin = max(xmin, cloud_bounds[0]), max(ymin, cloud_bounds[1])
+        xmax, ymax = max(xmin, min(xmax, cloud_bounds[2])), max(ymin, min(ymax, cloud_bounds[3]))
     area = max((xmax - xmin) * (ymax - ymin), 1e-6)
     if dsm_cell_m is None:
         gsd = min(abs(v) for v in first.transform.pixel_size_m)
@@ -438,7 +461,8 @@ def check_run(survey, out_parent, *, rows_per_chunk: int = 64,
         check_cloud_memory(survey.point_cloud.path, n_points, record, budget)
         est = estimate_run_memory(survey, cubes, n_points, record_bytes=record,
                                   bands_used=bands_used, rows_per_chunk=rows_per_chunk,
-                                  dsm_cell_m=dsm_cell_m)
+                                  dsm_cell_m=dsm_cell_m,
+                                  cloud_bounds=las_header_bounds(survey.point_cloud.path))
         total = check_budget(est, budget, where)
         need = estimate_scratch_bytes(survey, cubes, bands_used)
         free = check_disk(out_parent, need, where)

@@ -361,3 +361,18 @@ def test_sunlit_pixels_are_segmentable_with_spectral_python_sam(real, truth):
         lit = ok & (geo[..., 5] == 1) & (geo[..., 2] < 80.0)
         oa = np.mean(pred[lit] == lab[lit])
         assert oa >= 0.98, (name, oa)
+
+
+def test_without_pvlib_the_realistic_demo_is_one_line(tmp_path, monkeypatch, capsys):
+    """pvlib is an optional extra (`synthetic`): without it `demo --realistic` says how to get
+    it, exit 2, and writes nothing."""
+    import sys
+
+    from spectral_brdf.core import cli
+
+    monkeypatch.setitem(sys.modules, "pvlib", None)      # `import pvlib` raises ImportError
+    out = tmp_path / "demo"
+    assert cli.main(["demo", str(out), "--realistic", "--size", "tiny"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "needs pvlib" in err[0] and "[synthetic]" in err[0]
+    assert not out.exists()

@@ -622,6 +622,9 @@ def generate_survey(outdir, config: SurveyConfig | None = None, progress=None) -
         If ``outdir`` is an existing file or cannot be written.
     """
     config = config or SurveyConfig.preset("demo")
+    if config.sky == "physical" or config.realistic:
+        from .sky import require_pvlib
+        require_pvlib()
     say = progress or (lambda msg: None)
     outdir = Path(outdir)
     if outdir.exists() and not outdir.is_dir():

@@ -25,7 +25,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import InputError
 from .materials import gaussian_resample
+
+
+def require_pvlib() -> None:
+    """The physical sky and the suns from the clock use pvlib (an optional extra of the console
+    install, not bundled in the Blender extension): one line saying how to get it."""
+    try:
+        import pvlib  # noqa: F401
+    except ImportError:
+        raise InputError(None, "the physical sky of the synthetic survey (demo --realistic) "
+                               "needs pvlib: pip install 'spectral-brdf-capture[synthetic]'"
+                         ) from None
 
 SKY_MODELS = ("mild", "physical", "none")
 # The irradiance spectrum is kept on this grid: every node of spectrl2's 122 wavelengths lies

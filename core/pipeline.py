@@ -608,6 +608,7 @@ def _swath_sky(survey: Survey, job: "_SwathJob", labels, sources, sky_geometry, 
     est = sky_mod.estimate_sky(acc, [m.name for m in survey.materials],
                                radiance=job.radiometry.is_radiance, options=options)
     if est is not None:
+        sky_mod.check_sky_fraction(est, f"{survey.path}: swath '{job.swath.name}'")
         return est
     counts = ", ".join(f"{m.name} {int(acc.shadow.count[k].sum())}"
                        for k, m in enumerate(survey.materials))

@@ -53,6 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from . import sam, skyview
+from .errors import InputError
 
 _PRIOR_TABLE = Path(__file__).resolve().parent / "data" / "sky" / "clear_sky_fraction.csv"
 
@@ -320,6 +321,26 @@ def estimate_sky(acc: SkyAccumulator, material_names, *, radiance: bool,
     reason = (f"measured from {int(use.sum())} material(s) seen in shadow and "
               f"{'on open horizontal ground' if any(horizontal_based) else 'sunlit'}")
     return SkyEstimate("estimate", reason, sigma, direct, fraction, correction, tuple(info))
+
+
+MAX_SKY_FRACTION = 0.5  # median over the bands; a clear sky gives 0.05-0.35 (SPECTRL2)
+
+
+def check_sky_fraction(estimate: SkyEstimate, where) -> None:
+    """Refuse a swath lit more by the sky than by the sun.
+
+    With a sky fraction ``s`` the direct sun is ``1 - s`` of the light, and the BRDF divides
+    by it: at ``s`` above :data:`MAX_SKY_FRACTION` (median over the bands: a hazy or overcast
+    flight, or shadows that were not shadows) the measured BRDF is mostly the error of the sky
+    term, so the run stops with one line instead of writing it.
+    """
+    if estimate.mode != "estimate":
+        return
+    median = float(np.median(estimate.sky_fraction))
+    if median > MAX_SKY_FRACTION:
+        raise InputError(where, f"the sky gives {100 * median:.0f} % of the light (median over "
+                                f"the bands; a clear sky gives 5-35 %): the sun's direct beam "
+                                "is too weak to measure a BRDF (a hazy or overcast flight?)")
 
 
 def label_shadowed(apparent, references, thresholds_rad, sky_shape,

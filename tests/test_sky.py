@@ -167,3 +167,30 @@ def test_the_pipeline_brdf_with_the_sky_term_equals_the_estimate_s(radiance):
     f = rad.brdf(values, sc["cos_i"], sky_apparent=est.term(sc["labels"], sc["view"]),
                  direct_share=est.direct_share)
     np.testing.assert_allclose(f, sc["rho"][sc["labels"] - 1] / math.pi, rtol=2e-4)
+
+
+def test_a_swath_lit_mostly_by_the_sky_is_refused():
+    from spectral_brdf.core.errors import InputError
+
+    sc = _scene(False)
+    acc = sky.SkyAccumulator(2, sc["wl"].size)
+    hazy = sc["s"] * 0 + 0.7                                  # 70 % of the light is sky
+    d, sigma = 1 - hazy, hazy
+    r = sc["rho"][sc["labels"] - 1]
+    sunlit = r * (d[None, :] * sc["c"][:, None] + sigma[None, :] * sc["view"][:, None])
+    acc.add_sunlit(sc["labels"], sunlit, sc["c"], sc["view"], sc["horizontal"])
+    acc.add_shadowed(sc["labels"], r * sigma * sc["shadow_view"][:, None], sc["shadow_view"])
+    est = sky.estimate_sky(acc, ["a", "b"], radiance=False)
+    np.testing.assert_allclose(est.sky_fraction, 0.7, rtol=1e-6)
+    with pytest.raises(InputError, match=r"swath 'x': the sky gives 70 % of the light"):
+        sky.check_sky_fraction(est, "swath 'x'")
+    clear = sky.estimate_sky(_clear_acc(), ["a", "b"], radiance=False)
+    sky.check_sky_fraction(clear, "swath 'x'")                # 6-25 %: accepted
+
+
+def _clear_acc():
+    sc = _scene(False)
+    acc = sky.SkyAccumulator(2, sc["wl"].size)
+    acc.add_sunlit(sc["labels"], sc["sunlit"], sc["c"], sc["view"], sc["horizontal"])
+    acc.add_shadowed(sc["labels"], sc["shadowed"], sc["shadow_view"])
+    return acc

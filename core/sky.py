@@ -210,23 +210,31 @@ class SkyEstimate:
     """The sky of one swath and the correction it implies (see the module docstring).
 
     ``mode`` is ``"estimate"`` or ``"none"`` (then ``sigma`` and ``correction`` are 0, ``d``
-    is 1 and :meth:`brdf` is the naive ``A cos theta_sun / (pi cos i)``).
+    is 1 and :meth:`brdf` is the naive ``A cos theta_sun / (pi cos i)``). ``radiance``: the
+    swath's ``A`` is normalised by the direct sun alone (``d = 1``).
     """
 
     mode: str
     reason: str
-    sigma: np.ndarray            # (B,)
-    direct_share: np.ndarray     # (B,) d
-    sky_fraction: np.ndarray     # (B,) s = E_s / E_tot
+    sigma: np.ndarray            # (B,) the sky in units of A
     correction: np.ndarray       # (M, B) C per material (A units per unit sky view)
+    radiance: bool = False
     materials: tuple = field(default_factory=tuple)  # per material: dict for summary.json
+
+    @property
+    def direct_share(self) -> np.ndarray:
+        """``d`` (B,): the direct sun's share of the calibration irradiance."""
+        return np.ones_like(self.sigma) if self.radiance else 1.0 - self.sigma
+
+    @property
+    def sky_fraction(self) -> np.ndarray:
+        """``s = E_s / E_tot`` (B,)."""
+        return self.sigma / (1.0 + self.sigma) if self.radiance else self.sigma.copy()
 
     @classmethod
     def none(cls, n_materials: int, n_bands: int, reason: str) -> "SkyEstimate":
-        z = np.zeros(n_bands)
-        return cls("none", reason, z, np.ones(n_bands), z.copy(),
-                   np.zeros((n_materials, n_bands)),
-                   tuple({"correction": "none"} for _ in range(n_materials)))
+        return cls("none", reason, np.zeros(n_bands), np.zeros((n_materials, n_bands)),
+                   materials=tuple({"correction": "none"} for _ in range(n_materials)))
 
     def term(self, labels, view) -> np.ndarray:
         """The sky's part ``V C[label]`` (N, B) of samples, in apparent-reflectance units."""
@@ -300,8 +308,6 @@ def estimate_sky(acc: SkyAccumulator, material_names, *, radiance: bool,
     use = np.array(horizontal_based) if any(horizontal_based) else np.ones(len(per_sigma), bool)
     w = np.array(weights)[use]
     sigma = (np.array(per_sigma)[use] * w[:, None]).sum(axis=0) / w.sum()
-    direct = np.ones_like(sigma) if radiance else 1.0 - sigma
-    fraction = sigma / (1.0 + sigma) if radiance else sigma.copy()
 
     correction = np.zeros((acc.n_materials, acc.n_bands))
     info = []
@@ -320,7 +326,7 @@ def estimate_sky(acc: SkyAccumulator, material_names, *, radiance: bool,
         info.append(entry)
     reason = (f"measured from {int(use.sum())} material(s) seen in shadow and "
               f"{'on open horizontal ground' if any(horizontal_based) else 'sunlit'}")
-    return SkyEstimate("estimate", reason, sigma, direct, fraction, correction, tuple(info))
+    return SkyEstimate("estimate", reason, sigma, correction, radiance, tuple(info))
 
 
 MAX_SKY_FRACTION = 0.5  # median over the bands; a clear sky gives 0.05-0.35 (SPECTRL2)

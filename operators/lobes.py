@@ -67,17 +67,22 @@ def _link(tree, a, b):
     tree.links.new(a, b)
 
 
+def _feed(tree, socket, value) -> None:
+    """Link ``value`` into ``socket`` if it is a socket, else set it; None leaves it."""
+    if value is None:
+        return
+    if isinstance(value, bpy.types.NodeSocket):
+        _link(tree, value, socket)
+    else:
+        socket.default_value = value
+
+
 def _math(tree, op, a, b=None, loc=(0, 0)):
     n = tree.nodes.new("ShaderNodeMath")
     n.operation = op
     n.location = loc
     for k, v in enumerate((a, b)):
-        if v is None:
-            continue
-        if isinstance(v, bpy.types.NodeSocket):
-            _link(tree, v, n.inputs[k])
-        else:
-            n.inputs[k].default_value = v
+        _feed(tree, n.inputs[k], v)
     return n.outputs[0]
 
 
@@ -86,13 +91,8 @@ def _switch(tree, kind, switch, false, true, loc=(0, 0)):
     n.input_type = kind
     n.location = loc
     _link(tree, switch, n.inputs["Switch"])
-    for name, v in (("False", false), ("True", true)):
-        if v is None:
-            continue
-        if isinstance(v, bpy.types.NodeSocket):
-            _link(tree, v, n.inputs[name])
-        else:
-            n.inputs[name].default_value = v
+    _feed(tree, n.inputs["False"], false)
+    _feed(tree, n.inputs["True"], true)
     return n.outputs[0]
 
 

@@ -80,12 +80,19 @@ def _scene(radiance: bool, n=4000, seed=1):
                 shadow_view=shadow_view, horizontal=(tilt == 0))
 
 
+def _accumulate(sc, shadowed: bool = True) -> "sky.SkyAccumulator":
+    """The scene's sunlit pixels (and its shadowed ones) in a SkyAccumulator."""
+    acc = sky.SkyAccumulator(2, sc["wl"].size)
+    acc.add_sunlit(sc["labels"], sc["sunlit"], sc["c"], sc["view"], sc["horizontal"])
+    if shadowed:
+        acc.add_shadowed(sc["labels"], sc["shadowed"], sc["shadow_view"])
+    return acc
+
+
 @pytest.mark.parametrize("radiance", [False, True])
 def test_estimate_recovers_the_sky_fraction_and_removes_the_sky(radiance):
     sc = _scene(radiance)
-    acc = sky.SkyAccumulator(2, sc["wl"].size)
-    acc.add_sunlit(sc["labels"], sc["sunlit"], sc["c"], sc["view"], sc["horizontal"])
-    acc.add_shadowed(sc["labels"], sc["shadowed"], sc["shadow_view"])
+    acc = _accumulate(sc)
     est = sky.estimate_sky(acc, ["a", "b"], radiance=radiance)
     assert est.mode == "estimate"
     np.testing.assert_allclose(est.sky_fraction, sc["s"], rtol=1e-6)
@@ -106,8 +113,7 @@ def test_estimate_recovers_the_sky_fraction_and_removes_the_sky(radiance):
 
 def test_outlier_pixels_do_not_move_the_shadow_mean():
     sc = _scene(False)
-    acc = sky.SkyAccumulator(2, sc["wl"].size)
-    acc.add_sunlit(sc["labels"], sc["sunlit"], sc["c"], sc["view"], sc["horizontal"])
+    acc = _accumulate(sc, shadowed=False)
     polluted = sc["shadowed"].copy()
     polluted[:200] = sc["sunlit"][:200] / sc["shadow_view"][:200, None]  # sunlit, misplaced
     acc.add_shadowed(sc["labels"], polluted, sc["shadow_view"])
@@ -117,15 +123,13 @@ def test_outlier_pixels_do_not_move_the_shadow_mean():
 
 def test_no_shadow_means_no_estimate():
     sc = _scene(False)
-    acc = sky.SkyAccumulator(2, sc["wl"].size)
-    acc.add_sunlit(sc["labels"], sc["sunlit"], sc["c"], sc["view"], sc["horizontal"])
+    acc = _accumulate(sc, shadowed=False)
     assert sky.estimate_sky(acc, ["a", "b"], radiance=False) is None
 
 
 def test_material_without_shadow_gets_sky_times_albedo():
     sc = _scene(False)
-    acc = sky.SkyAccumulator(2, sc["wl"].size)
-    acc.add_sunlit(sc["labels"], sc["sunlit"], sc["c"], sc["view"], sc["horizontal"])
+    acc = _accumulate(sc, shadowed=False)
     only_a = sc["labels"] == 1
     acc.add_shadowed(sc["labels"][only_a], sc["shadowed"][only_a], sc["shadow_view"][only_a])
     est = sky.estimate_sky(acc, ["a", "b"], radiance=False)
@@ -152,9 +156,7 @@ def test_the_pipeline_brdf_with_the_sky_term_equals_the_estimate_s(radiance):
     from spectral_brdf.core.radiance import SwathRadiometry
 
     sc = _scene(radiance)
-    acc = sky.SkyAccumulator(2, sc["wl"].size)
-    acc.add_sunlit(sc["labels"], sc["sunlit"], sc["c"], sc["view"], sc["horizontal"])
-    acc.add_shadowed(sc["labels"], sc["shadowed"], sc["shadow_view"])
+    acc = _accumulate(sc)
     est = sky.estimate_sky(acc, ["a", "b"], radiance=radiance)
     e = np.linspace(1.2, 1.9, sc["wl"].size)                      # W m-2 nm-1, direct normal
     if radiance:
@@ -184,13 +186,5 @@ def test_a_swath_lit_mostly_by_the_sky_is_refused():
     np.testing.assert_allclose(est.sky_fraction, 0.7, rtol=1e-6)
     with pytest.raises(InputError, match=r"swath 'x': the sky gives 70 % of the light"):
         sky.check_sky_fraction(est, "swath 'x'")
-    clear = sky.estimate_sky(_clear_acc(), ["a", "b"], radiance=False)
+    clear = sky.estimate_sky(_accumulate(_scene(False)), ["a", "b"], radiance=False)
     sky.check_sky_fraction(clear, "swath 'x'")                # 6-25 %: accepted
-
-
-def _clear_acc():
-    sc = _scene(False)
-    acc = sky.SkyAccumulator(2, sc["wl"].size)
-    acc.add_sunlit(sc["labels"], sc["sunlit"], sc["c"], sc["view"], sc["horizontal"])
-    acc.add_shadowed(sc["labels"], sc["shadowed"], sc["shadow_view"])
-    return acc

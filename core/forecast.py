@@ -343,6 +343,17 @@ class ForecastReducer:
             self.kept_normals.append(np.asarray(normals32)[keep])
             self.kept_views.append(np.asarray(views32)[keep])
 
+    def merge(self, other: "ForecastReducer") -> "ForecastReducer":
+        """Fold another reducer of the same grid and plan into this one and return ``self``.
+
+        The occupation is the union of both; of ``other``'s kept samples only those that
+        occupy a cell this one has not are kept (exact: the forecast depends only on the
+        occupation)."""
+        normals32, views32 = other.samples()
+        if normals32.shape[0]:
+            self.add(normals32, views32)
+        return self
+
     def samples(self) -> tuple[np.ndarray, np.ndarray]:
         if not self.kept_normals:
             return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)

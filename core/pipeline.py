@@ -30,7 +30,9 @@ disk-backed :class:`.binning.SampleStore` for the trimmed statistics.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import math
 import shutil
 import time
@@ -41,10 +43,10 @@ from typing import Callable
 import numpy as np
 
 from . import bands as bands_mod
-from . import binning, dsm, forecast, frames, gaps, geometry, normals, radiance, references, sam
+from . import binning, dsm, forecast, gaps, geometry, normals, radiance, references, sam
 from . import sensor, shadows, skyview, solar
 from . import sky as sky_mod
-from . import folders, limits, statistics, validation
+from . import folders, limits, statistics, validation, work
 from . import truth as truth_mod
 from .errors import InputError
 from .io.cube import open_cube
@@ -52,10 +54,7 @@ from .io.pointcloud import read_point_cloud
 from .io.survey import SensorTrajectory, Survey, load_survey
 from .results import ResultsWriter, report_markdown
 
-# Reasons a segmented sample does not reach the BRDF grid (summary.json `discarded`), in the
-# order they are tested: each sample is counted under the first one it fails.
-DISCARD_REASONS = ("no_point_cloud", "shadow", "height_step", "rough_geometry", "grazing_sun",
-                   "facing_away", "outside_grid", "nan")
+DISCARD_REASONS = work.DISCARD_REASONS
 
 
 class Cancelled(Exception):
@@ -107,6 +106,10 @@ class PipelineOptions:
         A sample whose DSM cell and its 8 neighbours differ by more than this stands at a
         wall: its height (and so its neighbourhood) may be the other surface's; discarded as
         ``height_step`` (:func:`height_step_raster`). None disables the test.
+    block_rows : int
+        Swath rows per unit of work (:mod:`.work`): what a scheduler hands to a worker, and
+        the order partial results are merged in. Any value gives the same counts; sums agree
+        to rounding (about 1e-15).
     support_checks : bool
         Gaps in the point cloud (:mod:`.gaps`, docs/GEOMETRY.md): samples farther than the gap
         distance from every point and samples with a one-sided kNN neighbourhood are
@@ -129,6 +132,7 @@ class PipelineOptions:
     refine_accept_variation: float = 1e-3
     height_step_m: float | None = 0.5
     support_checks: bool = True
+    block_rows: int = 512
 
 
 ProgressFn = Callable[[float, str], None]
@@ -469,94 +473,129 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                          with_naive=truth is not None and sky_mode != "none")
     n_classes = len(survey.materials) + 1
     confusion = np.zeros((n_classes, n_classes), dtype=np.int64)
-    cos_grazing = math.cos(math.radians(opt.grazing_limit_deg))
-    flights_out, swaths_out = [], []
-    n_total_rows = sum(j.cube.lines for j in jobs)
-    rows_done = 0
-    shadow_cache: dict = {}
-
+    flights_out, shadow_cache = [], {}
+    swath_work = []
     for job in jobs:
-        swath, flight, cube = job.swath, job.flight, job.cube
+        flight = job.flight
         el, az = suns[survey.flights.index(flight)]
         w_i = solar.sun_vector(el, az)
-        cos_sun = float(w_i[2])
         if flight.name not in shadow_cache:
             flights_out.append({"name": flight.name, "sun_elevation_deg": el,
                                 "sun_azimuth_deg": az, "sun_vector_enu": [float(v) for v in w_i]})
-            base0 = rows_done / n_total_rows
             raw = shadows.shadow_raster(
                 shadow_dsm, dsm_transform, w_i, 0.0,
-                poll=lambda f: report(0.05 + 0.8 * base0, f"{flight.name}: casting shadows "
-                                                          f"({100 * f:.0f} %)"))
+                poll=lambda f, _n=flight.name: report(0.04, f"{_n}: casting shadows "
+                                                            f"({100 * f:.0f} %)"))
             margin_cells = opt.shadow_margin_m / cell
             shadow_cache[flight.name] = (shadows.dilate_disc(raw, margin_cells),
                                          ~shadows.dilate_disc(~raw, margin_cells + 1.0)
                                          if sky_mode != "none" else None)
         shadow_grid, shadow_core = shadow_cache[flight.name]
-        where = f"{survey.path}: swath '{swath.name}'"
-        base = rows_done / n_total_rows
-        share = cube.lines / n_total_rows
-        report(0.05 + 0.8 * base, f"{swath.name}: segmenting")
-        seg, _, _ = segment_swath(
-            survey, swath, cube, sources, rows_per_chunk=opt.rows_per_chunk,
-            progress=lambda r, n: report(0.05 + 0.8 * (base + 0.3 * share * r / n),
-                                         f"{swath.name}: segmenting"),
-            bands=bands, radiometry=job.radiometry)
-        writer.write_label_raster(swath.name, seg.labels, transform=cube.transform,
+        sky_geometry = sky_shape = None
+        if sky_mode != "none":
+            sky_geometry = sky_mod.SkyGeometry(
+                dsm_transform=dsm_transform, origin=origin, shadow=shadow_grid,
+                shadow_core=shadow_core, horizon=horizon, normals=dsm_up, step=step_grid,
+                w_i=w_i)
+            sun_zenith_deg = math.degrees(math.acos(float(np.clip(w_i[2], -1.0, 1.0))))
+            sky_shape = sky_mod.prior_sky_fraction(job.wavelengths_nm, sun_zenith_deg)
+        swath_work.append(work.SwathWork(
+            index=len(swath_work), name=job.swath.name, cube_path=Path(job.cube.path),
+            lines=job.cube.lines, samples=job.cube.samples, transform=job.cube.transform,
+            band_idx=job.band_idx, radiometry=job.radiometry, sensor_spec=job.swath.sensor,
+            trajectory_local=None if job.trajectory is None else job.trajectory - origin,
+            w_i=w_i, shadow_grid=shadow_grid, sky_geometry=sky_geometry, sky_shape=sky_shape,
+            where=f"{survey.path}: swath '{job.swath.name}'"))
+    refs = references.references_on_bands(survey, sources, wavelengths_used, jobs[0].fwhm_nm)
+    thresholds = [m.threshold_rad for m in survey.materials]
+    ctx = work.RunContext(
+        swaths=tuple(swath_work), origin=origin, index=index, dsm_grid=dsm_grid,
+        dsm_transform=dsm_transform, step_grid=step_grid, rules=rules, support=support,
+        horizon=horizon, options=opt, grid=grid,
+        classifier=sam.SamClassifier.build(
+            refs, thresholds, wavelengths_used.size, source=f"{survey.path}: references",
+            material_names=[m.name for m in survey.materials]),
+        references=refs, thresholds_rad=np.asarray(thresholds, float),
+        sky_options=sky_mod.SkyOptions(min_shadow_pixels=survey.radiometry.min_shadow_pixels),
+        materials=tuple(survey.materials), n_bands=int(wavelengths_used.size), plan=tuple(plan),
+        truth=truth, with_naive=truth is not None and sky_mode != "none",
+        scratch=scratch, cos_grazing=math.cos(math.radians(opt.grazing_limit_deg)),
+        sample_hook=sample_hook)
+
+    labels = [np.zeros((sw.lines, sw.samples), dtype=np.uint8) for sw in ctx.swaths]
+    masked = [0] * len(ctx.swaths)
+    skies = [sky_mod.SkyEstimate.none(len(survey.materials), sw.band_idx.size,
+                                      "[radiometry] sky = \"none\"") for sw in ctx.swaths]
+    total_rows = sum(sw.lines for sw in ctx.swaths)
+    passes = 2 if sky_mode != "none" else 1
+    done_rows = [0]
+
+    def run_pass(phase: str, blocks, on_result, what: str, pass_no: int) -> None:
+        def chunk_done(rows: int) -> None:  # in-process: progress and cancel per chunk
+            done_rows[0] += rows
+            report(0.05 + 0.8 * (pass_no + done_rows[0] / total_rows) / passes, what)
+
+        _merge_in_order(executor.imap(functools.partial(work.run_block, on_chunk=chunk_done)
+                                      if executor.in_process else work.run_block,
+                                      blocks, shared),
+                        len(blocks), on_result,
+                        progress=None if executor.in_process else chunk_done)
+
+    def take_labels(res: work.BlockResult) -> None:
+        b = res.block
+        if b.labels is None:
+            labels[b.swath][b.row0:b.row1] = res.labels
+            masked[b.swath] += res.n_masked
+
+    with _open_executor(None, log=say) as executor:
+        shared = executor.share(ctx)
+        if sky_mode != "none":
+            sky_accs = [sky_mod.SkyAccumulator(len(survey.materials), sw.band_idx.size)
+                        for sw in ctx.swaths]
+
+            def sky_result(res: work.BlockResult) -> None:
+                take_labels(res)
+                sky_accs[res.block.swath].merge(res.sky)
+
+            run_pass("sky", work.plan_blocks(ctx, "sky", opt.block_rows), sky_result,
+                     "labels and the sky", 0)
+            for job, sw in zip(jobs, ctx.swaths):
+                skies[sw.index] = _swath_sky(survey, job, sky_accs[sw.index])
+            del sky_accs
+            blocks = work.plan_blocks(ctx, "samples", opt.block_rows, labels=labels,
+                                      skies=skies)
+        else:
+            blocks = work.plan_blocks(ctx, "samples", opt.block_rows)
+        done_rows[0] = 0
+
+        def sample_result(res: work.BlockResult) -> None:
+            nonlocal confusion
+            take_labels(res)
+            confusion += res.confusion
+            for st, part in zip(states, res.states):
+                _merge_state(st, part)
+
+        run_pass("samples", blocks, sample_result, "BRDF samples", passes - 1)
+
+    swaths_out = []
+    for job, sw in zip(jobs, ctx.swaths):
+        writer.write_label_raster(sw.name, labels[sw.index], transform=job.cube.transform,
                                   class_names=[m.name for m in survey.materials],
                                   class_colors=[m.display_color for m in survey.materials]
                                   if all(m.display_color for m in survey.materials) else None)
-        for st, c in zip(states, seg.counts):
+        counts = np.bincount(labels[sw.index].ravel(),
+                             minlength=n_classes)[1:n_classes].astype(np.int64)
+        for st, c in zip(states, counts):
             st.segmented += int(c)
-        sky_est = sky_mod.SkyEstimate.none(len(survey.materials), job.band_idx.size,
-                                           "[radiometry] sky = \"none\"")
-        if sky_mode != "none":
-            sky_est = _swath_sky(survey, job, seg.labels, sources, sky_mod.SkyGeometry(
-                dsm_transform=dsm_transform, origin=origin, shadow=shadow_grid,
-                shadow_core=shadow_core, horizon=horizon, normals=dsm_up, step=step_grid,
-                w_i=w_i), opt, lambda r, n: report(0.05 + 0.8 * (base + 0.1 * share * r / n),
-                                                   f"{swath.name}: measuring the sky"))
-        truth_sw = truth.open_swath(swath.name, (cube.lines, cube.samples)) \
-            if truth is not None else None
-        ctx = _ChunkContext(
-            cube=cube, origin=origin, index=index, dsm_grid=dsm_grid, dsm_transform=dsm_transform,
-            shadow_grid=shadow_grid, step_grid=step_grid, rules=rules, options=opt,
-            support=support, w_i=w_i,
-            cos_sun=cos_sun, cos_grazing=cos_grazing, sensor_spec=swath.sensor,
-            trajectory=None if job.trajectory is None else job.trajectory - origin,
-            grid=grid, truth=truth, band_idx=job.band_idx, where=where, swath_name=swath.name,
-            sample_hook=sample_hook, radiometry=job.radiometry, sky=sky_est,
-            horizon=horizon)
-        for row0, block in cube.iter_row_chunks(opt.rows_per_chunk, bands=job.band_idx):
-            rows = block.shape[0]
-            lab = seg.labels[row0:row0 + rows]
-            truth_rows = None
-            if truth_sw is not None:
-                truth_rows = truth_sw.rows(row0, row0 + rows, opt.planar_window_px)
-                t_labels, geom = truth_rows[0], truth_rows[2]
-                # scored over the truly sunlit pixels (theta_i < 80 deg: the grid's range)
-                # whose true class is a survey material
-                with np.errstate(invalid="ignore"):
-                    sunlit = ((geom[..., 5] > 0.5) & (geom[..., 2] < 80.0) & (t_labels >= 0)
-                              & (t_labels < n_classes))
-                confusion += np.bincount(
-                    t_labels[sunlit] * n_classes + lab[sunlit].astype(np.int64),
-                    minlength=n_classes * n_classes).reshape(n_classes, n_classes)
-            rr, cc = np.nonzero(lab)
-            if rr.size:
-                _process_chunk(ctx, states, rr, cc, row0, lab[rr, cc].astype(np.int64),
-                               block[rr, cc], truth_rows)
-            report(0.05 + 0.8 * (base + share * (0.3 + 0.7 * (row0 + rows) / cube.lines)),
-                   f"{swath.name}: BRDF samples")
-        rows_done += cube.lines
-        swaths_out.append({"name": swath.name, "flight": flight.name, "lines": cube.lines,
-                           "samples": cube.samples, **job.radiometry.to_dict(),
-                           "bands_used": int(job.band_idx.size),
-                           "masked_pixels": int(seg.n_masked),
-                           "unlabelled_pixels": int(seg.n_unlabelled),
-                           "segmented": [int(c) for c in seg.counts],
-                           "sky": sky_est.to_dict(job.wavelengths_nm)})
-        del seg
+        swaths_out.append({"name": sw.name, "flight": job.flight.name, "lines": sw.lines,
+                           "samples": sw.samples, **job.radiometry.to_dict(),
+                           "bands_used": int(sw.band_idx.size),
+                           "masked_pixels": int(masked[sw.index]),
+                           "unlabelled_pixels": int(sw.lines * sw.samples - masked[sw.index]
+                                                    - counts.sum()),
+                           "segmented": [int(c) for c in counts],
+                           "sky": skies[sw.index].to_dict(job.wavelengths_nm)})
+        labels[sw.index] = None
 
     report(0.86, "statistics")
     materials_out = []
@@ -588,23 +627,15 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     return summary, states
 
 
-def _swath_sky(survey: Survey, job: "_SwathJob", labels, sources, sky_geometry, opt,
-               progress) -> "sky_mod.SkyEstimate":
-    """The sky of one swath (core/sky.py): measured, or none with the reason.
+def _swath_sky(survey: Survey, job: "_SwathJob", acc: "sky_mod.SkyAccumulator"
+               ) -> "sky_mod.SkyEstimate":
+    """The sky of one swath from its measurement (core/sky.py), or none with the reason.
 
     ``[radiometry] sky`` left out ("auto"): measured where the swath has enough shadowed pixels,
     else none (said in summary.json). ``sky = "estimate"`` and too few pixels: an InputError.
     """
     n_mat = len(survey.materials)
-    refs = references.references_on_bands(survey, sources, job.wavelengths_nm, job.fwhm_nm)
-    sun_zenith_deg = math.degrees(math.acos(float(np.clip(sky_geometry.w_i[2], -1.0, 1.0))))
     options = sky_mod.SkyOptions(min_shadow_pixels=survey.radiometry.min_shadow_pixels)
-    acc = sky_mod.measure_swath_sky(
-        job.cube, job.band_idx, labels, sky_geometry, refs,
-        [m.threshold_rad for m in survey.materials],
-        sky_mod.prior_sky_fraction(job.wavelengths_nm, sun_zenith_deg),
-        rows_per_chunk=opt.rows_per_chunk, options=options, progress=progress,
-        to_apparent=job.radiometry.reflectance if job.radiometry.is_radiance else None)
     est = sky_mod.estimate_sky(acc, [m.name for m in survey.materials],
                                radiance=job.radiometry.is_radiance, options=options)
     if est is not None:
@@ -619,6 +650,64 @@ def _swath_sky(survey: Survey, job: "_SwathJob", labels, sources, sky_geometry, 
                          f"'{job.swath.name}' has {reason}; set sky = \"none\" or lower "
                          "min_shadow_pixels")
     return sky_mod.SkyEstimate.none(n_mat, job.band_idx.size, reason)
+
+
+class _SerialExecutor:
+    """Runs the blocks one after the other in this process."""
+
+    in_process = True
+
+    def share(self, obj):
+        return obj
+
+    def imap(self, fn, items, shared):
+        for i, item in enumerate(items):
+            yield i, fn(shared, item)
+
+
+@contextlib.contextmanager
+def _open_executor(scheduler, log=None):
+    yield _SerialExecutor()
+
+
+def _merge_in_order(results, n: int, on_result, progress=None) -> None:
+    """Hand ``(index, BlockResult)`` pairs arriving in any order to ``on_result`` in index
+    order (the serial order: every scheduler merges the same partials the same way)."""
+    waiting, next_index = {}, 0
+    for i, res in results:
+        if progress is not None:
+            progress(res.block.row1 - res.block.row0)
+        waiting[i] = res
+        while next_index in waiting:
+            on_result(waiting.pop(next_index))
+            next_index += 1
+    if next_index != n:
+        raise RuntimeError(f"the scheduler returned {next_index} of {n} blocks")
+
+
+def _merge_state(into: "_MaterialState", part: "_MaterialState") -> None:
+    """Fold one block's partial reductions of a material into the run's (exact)."""
+    into.acc.merge(part.acc)
+    into.angle_acc.merge(part.angle_acc)
+    into.normal_counts += part.normal_counts
+    into.forecast.merge(part.forecast)
+    into.refined += part.refined
+    for k, v in part.discarded.items():
+        into.discarded[k] += v
+    for name in ("truth_acc", "untrue_acc", "naive_acc", "naive_untrue_acc"):
+        theirs = getattr(part, name)
+        if theirs is None:
+            continue
+        mine = getattr(into, name)
+        if mine is None:
+            setattr(into, name, theirs)
+        else:
+            mine.merge(theirs)
+    for name in ("normal_err_planar", "normal_err_all"):
+        if getattr(part, name) is not None:
+            getattr(into, name).merge(getattr(part, name))
+    into.store.extend(part.store)
+    shutil.rmtree(part.store.directory, ignore_errors=True)
 
 
 def _new_states(survey, grid, n_bands, scratch, with_truth, plan,
@@ -638,160 +727,6 @@ def _new_states(survey, grid, n_bands, scratch, with_truth, plan,
             normal_err_planar=validation.AngleHistogram() if with_truth else None,
             normal_err_all=validation.AngleHistogram() if with_truth else None))
     return out
-
-
-@dataclass(frozen=True, eq=False)
-class _ChunkContext:
-    """What every chunk of one swath needs (read-only)."""
-
-    cube: object
-    origin: np.ndarray
-    index: object
-    dsm_grid: np.ndarray
-    dsm_transform: object
-    shadow_grid: np.ndarray
-    step_grid: np.ndarray | None
-    rules: geometry.GeometryRules
-    options: PipelineOptions
-    support: gaps.CloudSupport
-    w_i: np.ndarray
-    cos_sun: float
-    cos_grazing: float
-    sensor_spec: object
-    trajectory: np.ndarray | None
-    grid: binning.BinGrid
-    truth: truth_mod.Truth | None
-    band_idx: np.ndarray
-    where: str
-    swath_name: str = ""
-    sample_hook: Callable | None = None
-    # how the values read become BRDF values (radiance or reflectance; core/radiance.py)
-    radiometry: radiance.SwathRadiometry | None = None
-    sky: sky_mod.SkyEstimate | None = None
-    horizon: np.ndarray | None = None
-
-
-def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance,
-                   truth_rows) -> None:
-    """Geometry, validity, local angles, BRDF values and binning for one chunk's samples.
-
-    ``reflectance`` holds the samples' values as read: reflectance, or radiance for a
-    radiance swath (``ctx.radiometry``)."""
-    opt, origin = ctx.options, ctx.origin
-    rows_abs = rr + row0
-    x, y = ctx.cube.transform.pixel_to_map(cc + 0.5, rows_abs + 0.5)
-    xy = np.column_stack([x - origin[0], y - origin[1]])
-    z = dsm.sample_heights(ctx.dsm_grid, xy, ctx.dsm_transform)
-    pos = np.column_stack([xy, z])
-    n_samples = rr.size
-    reason = np.full(n_samples, -1, dtype=np.int64)  # -1 = used
-
-    def mark(mask, name):
-        sel = (reason < 0) & mask
-        reason[sel] = DISCARD_REASONS.index(name)
-
-    mark(~np.isfinite(z), "no_point_cloud")
-    if ctx.options.support_checks:
-        mark(ctx.support.unsupported(xy), "no_point_cloud")
-    sr, sc = dsm.cell_of(ctx.dsm_transform, ctx.dsm_grid.shape, xy[:, 0], xy[:, 1])
-    mark(ctx.shadow_grid[sr, sc], "shadow")
-    if ctx.step_grid is not None:
-        mark(ctx.step_grid[sr, sc], "height_step")
-    n = np.full((n_samples, 3), np.nan, dtype=np.float64)
-    sv = np.full(n_samples, np.nan)
-    refined = np.zeros(n_samples, dtype=bool)
-    ok = np.nonzero(reason < 0)[0]
-    if ok.size:
-        n0, sv0, asym0 = normals.estimate_normals(ctx.index, pos[ok], k=ctx.rules.knn,
-                                                  return_quality=True, return_support=True)
-        if opt.refine_normals:
-            n[ok], sv[ok], refined[ok] = geometry.refine_normals(ctx.index, ctx.dsm_grid,
-                                                        ctx.dsm_transform, pos[ok], n0, sv0,
-                                                        ctx.rules)
-        else:
-            n[ok], sv[ok] = n0, sv0
-        # a neighbourhood on one side of the sample (the edge of a hole): no measured normal
-        n[ok[~(asym0 <= ctx.rules.max_asymmetry)]] = np.nan
-    mark(~np.isfinite(n).all(axis=1), "no_point_cloud")
-    mark(~(sv <= ctx.rules.rough_max), "rough_geometry")
-    cos_i = n @ ctx.w_i
-    mark(~(cos_i >= ctx.cos_grazing), "grazing_sun")
-
-    w_o = np.full((n_samples, 3), np.nan)
-    ok = reason < 0
-    if ok.any():
-        if ctx.trajectory is not None:
-            w_o[ok] = sensor.view_vectors_trajectory(pos[ok], rows_abs[ok], ctx.trajectory,
-                                                     source=ctx.where, check=False)
-        else:
-            spec = ctx.sensor_spec
-            start = np.asarray(spec.line_start_xy, float) - origin[:2]
-            end = np.asarray(spec.line_end_xy, float) - origin[:2]
-            w_o[ok] = sensor.view_vectors_flight_line(pos[ok], start, end,
-                                                      spec.altitude_m - origin[2],
-                                                      source=ctx.where, check=False)
-    cos_o = np.einsum("ij,ij->i", n, w_o)
-    mark(~(cos_o > 0), "facing_away")
-
-    ok = reason < 0
-    theta_i_deg = np.full(n_samples, np.nan)
-    theta_o_deg = np.full(n_samples, np.nan)
-    phi_o_deg = np.full(n_samples, np.nan)
-    if ok.any():
-        theta_i_deg[ok], theta_o_deg[ok], phi_o_deg[ok] = frames.local_angles(
-            np.broadcast_to(ctx.w_i, (int(ok.sum()), 3)), w_o[ok], n[ok])
-    cell = np.full(n_samples, -1, dtype=np.int64)
-    cell[ok] = ctx.grid.cell_index(theta_i_deg[ok], theta_o_deg[ok], phi_o_deg[ok])
-    mark(cell < 0, "outside_grid")
-    f = np.full(reflectance.shape, np.nan, dtype=np.float32)
-    f_naive = None
-    ok = reason < 0
-    if ok.any():
-        rad = ctx.radiometry or radiance.SwathRadiometry("reflectance", ctx.cos_sun)
-        if ctx.sky is None or ctx.sky.mode == "none":
-            f[ok] = rad.brdf(reflectance[ok], cos_i[ok])
-        else:
-            view = skyview.sky_view_factor(n[ok], ctx.horizon[:, sr[ok], sc[ok]].T)
-            f[ok] = rad.brdf(reflectance[ok], cos_i[ok],
-                             sky_apparent=ctx.sky.term(labels[ok], view),
-                             direct_share=ctx.sky.direct_share)
-            if ctx.truth is not None:
-                f_naive = np.full(reflectance.shape, np.nan, dtype=np.float32)
-                f_naive[ok] = rad.brdf(reflectance[ok], cos_i[ok])
-    mark(~np.isfinite(f).all(axis=1), "nan")
-    used = reason < 0
-    if ctx.sample_hook is not None and used.any():
-        ctx.sample_hook(ctx.swath_name, {
-            "row": rows_abs[used], "col": cc[used], "label": labels[used],
-            "theta_i_deg": theta_i_deg[used], "theta_o_deg": theta_o_deg[used],
-            "phi_o_deg": phi_o_deg[used],
-            "cell": cell[used], "normal": n[used], "w_o": w_o[used], "brdf": f[used]})
-
-    for st in states:
-        mine = labels == st.label
-        if not mine.any():
-            continue
-        counts = np.bincount(reason[mine] + 1, minlength=len(DISCARD_REASONS) + 1)
-        for k, name in enumerate(DISCARD_REASONS):
-            st.discarded[name] += int(counts[k + 1])
-        sel = np.nonzero(mine & used)[0]
-        if not sel.size:
-            continue
-        st.refined += int(np.count_nonzero(refined[sel]))
-        f_sel = f[sel]
-        st.acc.add(cell[sel], f_sel)
-        phi_rad = np.radians(phi_o_deg[sel])
-        st.angle_acc.add(cell[sel], np.column_stack([theta_i_deg[sel], theta_o_deg[sel],
-                                                     np.cos(phi_rad), np.sin(phi_rad)]))
-        st.store.append(cell[sel], f_sel)
-        st.normal_counts += statistics.normal_counts(theta_i_deg[sel], n[sel], ctx.grid)
-        st.forecast.add(n[sel].astype(np.float32), w_o[sel].astype(np.float32))
-        if st.naive_acc is not None and f_naive is not None:
-            st.naive_acc.add(cell[sel], f_naive[sel])
-        if truth_rows is not None:
-            truth_mod.truth_for_samples(st, ctx.truth, truth_rows, rr[sel], cc[sel], n[sel],
-                                        cell[sel], f_sel, ctx.band_idx,
-                                        None if f_naive is None else f_naive[sel])
 
 
 def _mean_angles_deg(angle_acc: binning.BrdfAccumulator) -> dict:

@@ -297,15 +297,12 @@ def classify(cube, refs, thresholds_rad, bands=None, rows_per_chunk=None, *,
     """
     src = source if source is not None else getattr(cube, "path", None)
     band_idx, nb = _band_selection(cube, bands, src)
-    unit64 = _unit_references(refs, nb, src, material_names)
-    m = unit64.shape[0]
-    thr = check_thresholds(thresholds_rad, m, source=src, material_names=material_names)
-    unit32 = unit64.astype(np.float32)
-    padded32 = _pad_rows(unit32)
+    classifier = SamClassifier.build(refs, thresholds_rad, nb, source=src,
+                                     material_names=material_names)
+    m = classifier.n_materials
     lines, samples = int(cube.lines), int(cube.samples)
     if rows_per_chunk is None:
         rows_per_chunk = default_rows_per_chunk(samples, nb)
-    thr32 = thr.astype(np.float32)  # compared with the float32 angle raster
     labels = np.zeros((lines, samples), dtype=np.uint8)
     best_angle = np.full((lines, samples), np.nan, dtype=np.float32)
     n_masked = 0
@@ -313,9 +310,7 @@ def classify(cube, refs, thresholds_rad, bands=None, rows_per_chunk=None, *,
         rows = block.shape[0]
         if transform is not None:
             block = transform(block)
-        best, angle, valid = _chunk_best(block, unit32, padded32)
-        label = best + np.uint8(1)
-        label *= angle <= thr32[best]  # False for NaN (masked)
+        label, angle, valid = classifier.label(block)
         labels[row0:row0 + rows] = label
         best_angle[row0:row0 + rows] = angle
         n_masked += int(valid.size - np.count_nonzero(valid))
@@ -324,7 +319,41 @@ def classify(cube, refs, thresholds_rad, bands=None, rows_per_chunk=None, *,
     counts = np.bincount(labels.ravel(), minlength=m + 1)[1:].astype(np.int64)
     n_unlabelled = lines * samples - n_masked - int(counts.sum())
     return SamResult(labels=labels, best_angle_rad=best_angle, counts=counts,
-                     n_masked=n_masked, thresholds_rad=thr, n_unlabelled=n_unlabelled)
+                     n_masked=n_masked, thresholds_rad=classifier.thresholds_rad,
+                     n_unlabelled=n_unlabelled)
+
+
+@dataclass(frozen=True, eq=False)
+class SamClassifier:
+    """The references and thresholds of :func:`classify`, ready to label one block at a time
+    (the pipeline's fused read pass labels each chunk it reads for the samples)."""
+
+    unit32: np.ndarray
+    padded32: np.ndarray
+    thresholds_rad: np.ndarray
+
+    @classmethod
+    def build(cls, refs, thresholds_rad, nb: int, *, source=None,
+              material_names=None) -> "SamClassifier":
+        """Checked unit references on ``nb`` bands (InputError as in :func:`classify`)."""
+        unit64 = _unit_references(refs, nb, source, material_names)
+        thr = check_thresholds(thresholds_rad, unit64.shape[0], source=source,
+                               material_names=material_names)
+        unit32 = unit64.astype(np.float32)
+        return cls(unit32, _pad_rows(unit32), thr)
+
+    @property
+    def n_materials(self) -> int:
+        return int(self.unit32.shape[0])
+
+    def label(self, block) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Labels (uint8, 0 = none), nearest angle (float32, NaN masked), validity of a
+        (rows, samples, nb) block."""
+        best, angle, valid = _chunk_best(block, self.unit32, self.padded32)
+        label = best + np.uint8(1)
+        # compared with the float32 angle raster; False for NaN (masked)
+        label *= angle <= self.thresholds_rad.astype(np.float32)[best]
+        return label, angle, valid
 
 
 def _valid_rows(pixels: np.ndarray) -> np.ndarray:

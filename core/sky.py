@@ -153,6 +153,11 @@ class _BinnedMean:
             self.extra += np.bincount(flat, weights=np.asarray(extra, float)[ok],
                                       minlength=n_flat).reshape(self.count.shape)
 
+    def merge(self, other: "_BinnedMean") -> None:
+        self.count += other.count
+        self.sum += other.sum
+        self.extra += other.extra
+
     def result(self, m: int, window: float):
         """``(n, mean (B,), mean extra)`` of material index ``m``; n = 0 when empty."""
         c = self.count[m]
@@ -181,6 +186,15 @@ class SkyAccumulator:
         self.sum_cc = np.zeros(n_materials)
         self.sum_cv = np.zeros(n_materials)
         self.sum_vv = np.zeros(n_materials)
+
+    def merge(self, other: "SkyAccumulator") -> "SkyAccumulator":
+        """Fold another part of the same swath into this one (sums add: exact up to
+        rounding) and return ``self``."""
+        self.shadow.merge(other.shadow)
+        self.horizontal.merge(other.horizontal)
+        for name in ("n_sunlit", "sum_ac", "sum_av", "sum_cc", "sum_cv", "sum_vv"):
+            getattr(self, name).__iadd__(getattr(other, name))
+        return self
 
     def add_shadowed(self, labels, apparent, view) -> None:
         """Shadowed pixels: 1-based material labels (0 = none), A (N, B), V (N,)."""
@@ -413,42 +427,52 @@ def measure_swath_sky(cube, band_idx, labels, geometry: SkyGeometry, references,
 
     ``labels`` is the swath's SAM label raster (sunlit pixels keep it); shadowed pixels are
     labelled by :func:`label_shadowed` with ``sky_shape``. ``to_apparent(block)`` turns a
-    block into apparent reflectance (None for reflectance swaths).
+    block into apparent reflectance (None for reflectance swaths). The pipeline calls
+    :func:`add_sky_chunk` on the chunks of its own read pass instead.
     """
-    opt = options
-    refs = np.asarray(references, float)
-    acc = SkyAccumulator(refs.shape[0], len(band_idx))
-    cos_sun = float(geometry.w_i[2])
-    cos_h = math.cos(math.radians(opt.horizontal_deg))
+    acc = SkyAccumulator(np.asarray(references).shape[0], len(band_idx))
     for row0, block in cube.iter_row_chunks(rows_per_chunk, bands=band_idx):
         if to_apparent is not None:
             block = to_apparent(block)
-        rows, cols = block.shape[:2]
-        rr, cc = np.mgrid[row0:row0 + rows, 0:cols]
-        x, y = cube.transform.pixel_to_map(cc.ravel() + 0.5, rr.ravel() + 0.5)
-        r, c, inside = geometry.cells(x - geometry.origin[0], y - geometry.origin[1])
-        n = geometry.normals[r, c].astype(np.float64)
-        ok = inside & np.isfinite(n).all(axis=1)
-        if geometry.step is not None:
-            ok &= ~geometry.step[r, c]
-        cos_i = n @ geometry.w_i
-        lab = labels[row0:row0 + rows].reshape(-1).astype(np.int64)
-        a = block.reshape(-1, block.shape[2])
-        sunlit = ok & ~geometry.shadow[r, c] & (cos_i >= opt.min_cos_i) & (lab > 0)
-        shadowed = ok & (geometry.shadow_core[r, c] | (cos_i <= -opt.min_cos_i))
-        pick = np.nonzero(sunlit | shadowed)[0]
-        if pick.size:
-            v = geometry.view_factor(r[pick], c[pick], n[pick])
-            good = v >= opt.min_view_factor
-            pick, v = pick[good], v[good]
-            sun_sel = sunlit[pick]
-            i_sun, i_sh = pick[sun_sel], pick[~sun_sel]
-            horizontal = (n[i_sun, 2] >= cos_h) & (v[sun_sel] >= opt.open_view_factor)
-            acc.add_sunlit(lab[i_sun], a[i_sun], cos_i[i_sun] / cos_sun, v[sun_sel],
-                           horizontal)
-            if i_sh.size:
-                sh_labels = label_shadowed(a[i_sh], refs, thresholds_rad, sky_shape)
-                acc.add_shadowed(sh_labels, a[i_sh], v[~sun_sel])
+        add_sky_chunk(acc, cube.transform, row0, block, labels[row0:row0 + block.shape[0]],
+                      geometry, references, thresholds_rad, sky_shape, options)
         if progress is not None:
-            progress(row0 + rows, cube.lines)
+            progress(row0 + block.shape[0], cube.lines)
     return acc
+
+
+def add_sky_chunk(acc: SkyAccumulator, swath_transform, row0: int, apparent, labels_rows,
+                  geometry: SkyGeometry, references, thresholds_rad, sky_shape,
+                  options: SkyOptions = SkyOptions()) -> None:
+    """Add one chunk of a swath to ``acc``: rows ``row0:row0 + len(apparent)``, the chunk as
+    apparent reflectance (rows, samples, B) and its SAM labels (rows, samples)."""
+    opt = options
+    refs = np.asarray(references, float)
+    cos_sun = float(geometry.w_i[2])
+    cos_h = math.cos(math.radians(opt.horizontal_deg))
+    rows, cols = apparent.shape[:2]
+    rr, cc = np.mgrid[row0:row0 + rows, 0:cols]
+    x, y = swath_transform.pixel_to_map(cc.ravel() + 0.5, rr.ravel() + 0.5)
+    r, c, inside = geometry.cells(x - geometry.origin[0], y - geometry.origin[1])
+    n = geometry.normals[r, c].astype(np.float64)
+    ok = inside & np.isfinite(n).all(axis=1)
+    if geometry.step is not None:
+        ok &= ~geometry.step[r, c]
+    cos_i = n @ geometry.w_i
+    lab = np.asarray(labels_rows).reshape(-1).astype(np.int64)
+    a = apparent.reshape(-1, apparent.shape[2])
+    sunlit = ok & ~geometry.shadow[r, c] & (cos_i >= opt.min_cos_i) & (lab > 0)
+    shadowed = ok & (geometry.shadow_core[r, c] | (cos_i <= -opt.min_cos_i))
+    pick = np.nonzero(sunlit | shadowed)[0]
+    if not pick.size:
+        return
+    v = geometry.view_factor(r[pick], c[pick], n[pick])
+    good = v >= opt.min_view_factor
+    pick, v = pick[good], v[good]
+    sun_sel = sunlit[pick]
+    i_sun, i_sh = pick[sun_sel], pick[~sun_sel]
+    horizontal = (n[i_sun, 2] >= cos_h) & (v[sun_sel] >= opt.open_view_factor)
+    acc.add_sunlit(lab[i_sun], a[i_sun], cos_i[i_sun] / cos_sun, v[sun_sel], horizontal)
+    if i_sh.size:
+        sh_labels = label_shadowed(a[i_sh], refs, thresholds_rad, sky_shape)
+        acc.add_shadowed(sh_labels, a[i_sh], v[~sun_sel])

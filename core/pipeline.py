@@ -51,6 +51,7 @@ from .io.cube import open_cube
 from .io.pointcloud import read_point_cloud
 from .io.survey import SensorTrajectory, Survey, load_survey
 from .results import ResultsWriter, report_markdown
+from .scene import SceneContext
 
 # Reasons a segmented sample does not reach the BRDF grid (summary.json `discarded`), in the
 # order they are tested: each sample is counted under the first one it fails.
@@ -394,12 +395,30 @@ def _preflight(survey: Survey, cubes: dict,
     return suns, jobs, bands
 
 
-def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOptions, report,
-         say, sample_hook=None) -> tuple[dict, list]:
+def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
+                  preflight=None) -> SceneContext:
+    """The cloud baseline of a run: everything the pipeline derives from the point cloud once.
+
+    Reads the cloud, builds its neighbour index, the DSM over the swaths' footprint, the gap
+    rules, the normal-quality rules, the height-step raster and (``[radiometry] sky`` not
+    "none") the sky-view rasters. The cast shadows, one per sun, are :func:`flight_shadows`.
+
+    Parameters
+    ----------
+    survey : Survey
+    options : PipelineOptions
+    report : callable(fraction, message), progress (and cancellation) of the run
+    say : callable(str), the log
+    preflight : callable(cubes, cloud_bounds_world), optional
+        Called once the cloud is read and the swaths opened, before the heavy work: the run's
+        checks that need the data opened (:func:`_preflight`).
+
+    Returns
+    -------
+    SceneContext
+    """
+    opt = options
     brdf = survey.brdf
-    # issue 11: truth schema, memory budget and disk space, decided before any heavy work
-    limits.check_run(survey, writer.path.parent, rows_per_chunk=opt.rows_per_chunk,
-                     dsm_cell_m=opt.dsm_cell_m)
     report(0.0, "reading the point cloud")
     cloud = read_point_cloud(survey.point_cloud.path, origin="auto")
     origin = np.asarray(cloud.origin, dtype=np.float64)
@@ -407,22 +426,17 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         raise InputError(cloud.path, f"has {cloud.count} points, fewer than knn = {brdf.knn}")
     cloud_lo, cloud_hi = cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
     cubes = {s.name: open_cube(s.path) for s in survey.swaths}
-    suns, jobs, bands = _preflight(survey, cubes, (cloud_lo[0] + origin[0],
-                                                   cloud_lo[1] + origin[1],
-                                                   cloud_hi[0] + origin[0],
-                                                   cloud_hi[1] + origin[1]))
-    sources = references.reference_sources(survey, cubes, bands,
-                                           {j.swath.name: j.radiometry for j in jobs})
-    truth = truth_mod.Truth.load(survey.truth.path) if survey.truth is not None else None
-    grid = binning.BinGrid(tuple(brdf.theta_i_edges_deg), brdf.theta_o_bins, brdf.phi_o_bins)
-    wavelengths_used = jobs[0].wavelengths_nm
+    if preflight is not None:
+        preflight(cubes, (cloud_lo[0] + origin[0], cloud_lo[1] + origin[1],
+                          cloud_hi[0] + origin[0], cloud_hi[1] + origin[1]))
+    swath_cubes = [cubes[s.name] for s in survey.swaths]
 
     report(0.01, "indexing the point cloud")
     index = normals.build_neighbour_index(cloud.xyz)
-    gsd = min(abs(v) for v in jobs[0].cube.transform.pixel_size_m)
+    gsd = min(abs(v) for v in swath_cubes[0].transform.pixel_size_m)
     # The DSM covers the cloud near the swaths: far outliers do not size it (they are counted
     # in summary.json; dsm.dsm_window).
-    fp = limits.footprint_bounds([j.cube for j in jobs], 0.0)
+    fp = limits.footprint_bounds(swath_cubes, 0.0)
     dsm_bounds = dsm.dsm_window(cloud.xyz, (fp[0] - origin[0], fp[1] - origin[1],
                                             fp[2] - origin[0], fp[3] - origin[1]))
     points_outside = 0 if dsm_bounds is None else limits.count_outside(cloud.xyz, dsm_bounds)
@@ -436,11 +450,6 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     dsm_grid, dsm_transform = dsm.rasterize_dsm(
         cloud.xyz, cell, max_fill_distance_m=support.max_gap_m if checks else None,
         bounds=dsm_bounds)
-    for job in jobs:  # a sensor below the surface it looks at (e.g. altitude above ground)
-        limits.check_sensor_above_surface(
-            job.trajectory[:, 2] if job.trajectory is not None else job.swath.sensor.altitude_m,
-            limits.swath_surface_heights(dsm_grid, dsm_transform, job.cube, origin),
-            f"{survey.path}: swath '{job.swath.name}'")
     shadow_dsm = gaps.shadow_surface(dsm_grid) if checks else dsm_grid
     rules = geometry.geometry_rules(
         index, cloud.count, area, brdf.knn, refine_accept_variation=opt.refine_accept_variation,
@@ -462,6 +471,62 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         report(0.03, "sky view of the surface model")
         horizon = skyview.horizon_elevations(shadow_dsm, cell)
         dsm_up = skyview.dsm_normals(dsm_grid, cell)
+    return SceneContext(
+        cloud=cloud, origin=origin, cloud_lo=cloud_lo, cloud_hi=cloud_hi, cubes=cubes,
+        index=index, support=support, checks=checks, dsm_bounds=dsm_bounds,
+        points_outside=int(points_outside), area=float(area), cell=float(cell),
+        dsm_grid=dsm_grid, dsm_transform=dsm_transform, shadow_dsm=shadow_dsm, rules=rules,
+        step_grid=step_grid, sky_mode=sky_mode, horizon=horizon, dsm_up=dsm_up)
+
+
+def flight_shadows(scene: SceneContext, w_i, options: PipelineOptions, sky_mode: str,
+                   poll=None) -> tuple[np.ndarray, np.ndarray | None]:
+    """The cast shadows of one sun ``w_i`` on the scene's DSM grid.
+
+    Returns
+    -------
+    shadow_grid : (rows, cols) bool, the ray test's shadow dilated by
+        ``options.shadow_margin_m`` (the samples discarded as ``shadow``)
+    shadow_core : (rows, cols) bool or None, the cells shadowed a full cell beyond that margin
+        from any sunlit cell (the sky measurement's shadowed pixels); None when ``sky_mode``
+        is "none"
+    """
+    raw = shadows.shadow_raster(scene.shadow_dsm, scene.dsm_transform, w_i, 0.0, poll=poll)
+    margin_cells = options.shadow_margin_m / scene.cell
+    return (shadows.dilate_disc(raw, margin_cells),
+            ~shadows.dilate_disc(~raw, margin_cells + 1.0) if sky_mode != "none" else None)
+
+
+def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOptions, report,
+         say, sample_hook=None) -> tuple[dict, list]:
+    brdf = survey.brdf
+    # issue 11: truth schema, memory budget and disk space, decided before any heavy work
+    limits.check_run(survey, writer.path.parent, rows_per_chunk=opt.rows_per_chunk,
+                     dsm_cell_m=opt.dsm_cell_m)
+    prep: dict = {}
+
+    def preflight(cubes, cloud_bounds_world):
+        prep["suns"], prep["jobs"], prep["bands"] = _preflight(survey, cubes, cloud_bounds_world)
+        prep["sources"] = references.reference_sources(
+            survey, cubes, prep["bands"], {j.swath.name: j.radiometry for j in prep["jobs"]})
+        prep["truth"] = (truth_mod.Truth.load(survey.truth.path)
+                         if survey.truth is not None else None)
+
+    scene = prepare_scene(survey, opt, report, say, preflight=preflight)
+    suns, jobs, bands = prep["suns"], prep["jobs"], prep["bands"]
+    sources, truth = prep["sources"], prep["truth"]
+    grid = binning.BinGrid(tuple(brdf.theta_i_edges_deg), brdf.theta_o_bins, brdf.phi_o_bins)
+    wavelengths_used = jobs[0].wavelengths_nm
+    cloud, origin, index, support = scene.cloud, scene.origin, scene.index, scene.support
+    dsm_grid, dsm_transform, cell = scene.dsm_grid, scene.dsm_transform, scene.cell
+    rules, step_grid, checks = scene.rules, scene.step_grid, scene.checks
+    points_outside, horizon, dsm_up = scene.points_outside, scene.horizon, scene.dsm_up
+    sky_mode = scene.sky_mode
+    for job in jobs:  # a sensor below the surface it looks at (e.g. altitude above ground)
+        limits.check_sensor_above_surface(
+            job.trajectory[:, 2] if job.trajectory is not None else job.swath.sensor.altitude_m,
+            limits.swath_surface_heights(dsm_grid, dsm_transform, job.cube, origin),
+            f"{survey.path}: swath '{job.swath.name}'")
 
     plan = forecast.plan_flights_for_sun(survey.flights[0].sun,
                                          n_flights=max(opt.forecast_flights))
@@ -484,14 +549,10 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             flights_out.append({"name": flight.name, "sun_elevation_deg": el,
                                 "sun_azimuth_deg": az, "sun_vector_enu": [float(v) for v in w_i]})
             base0 = rows_done / n_total_rows
-            raw = shadows.shadow_raster(
-                shadow_dsm, dsm_transform, w_i, 0.0,
+            shadow_cache[flight.name] = flight_shadows(
+                scene, w_i, opt, sky_mode,
                 poll=lambda f: report(0.05 + 0.8 * base0, f"{flight.name}: casting shadows "
                                                           f"({100 * f:.0f} %)"))
-            margin_cells = opt.shadow_margin_m / cell
-            shadow_cache[flight.name] = (shadows.dilate_disc(raw, margin_cells),
-                                         ~shadows.dilate_disc(~raw, margin_cells + 1.0)
-                                         if sky_mode != "none" else None)
         shadow_grid, shadow_core = shadow_cache[flight.name]
         where = f"{survey.path}: swath '{swath.name}'"
         base = rows_done / n_total_rows

@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 from .errors import InputError
 from .limits import DSM_MARGIN_M
 from .io.georef import Affine
-from .normals import world_points
+from .normals import column_bounds, world_points
 
 __all__ = [
     "DSM_MARGIN_M",
@@ -56,8 +56,7 @@ def cloud_bounds(points) -> tuple[float, float, float, float]:
         xy, _ = world_points(points)
     else:
         xy = np.asarray(points, dtype=np.float64)
-    lo = xy[:, :2].min(axis=0)
-    hi = xy[:, :2].max(axis=0)
+    lo, hi = column_bounds(xy[:, :2])
     return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
 
@@ -79,8 +78,10 @@ def dsm_window(xy, footprint, *, margin_m: float = DSM_MARGIN_M, quantile: float
     exactly as a run of all of them).
     """
     xy = np.asarray(xy)[:, :2]
-    lo, hi = xy.min(axis=0), xy.max(axis=0)
-    q_lo, q_hi = np.quantile(xy, [quantile, 1.0 - quantile], axis=0)
+    lo, hi = column_bounds(xy)
+    # column by column: the values of np.quantile(xy, ..., axis=0), without its (N, 2) copy
+    q = np.array([np.quantile(xy[:, i], [quantile, 1.0 - quantile]) for i in range(2)]).T
+    q_lo, q_hi = q[0], q[1]
     f_lo = np.asarray(footprint[:2], float) - margin_m
     f_hi = np.asarray(footprint[2:], float) + margin_m
     w_lo = np.maximum(lo, np.maximum(q_lo - margin_m, f_lo))
@@ -89,10 +90,13 @@ def dsm_window(xy, footprint, *, margin_m: float = DSM_MARGIN_M, quantile: float
         return None
     # the box of the points kept: the raster of a cloud with a stray point added is the
     # raster of the cloud without it
-    inside = np.all((xy >= w_lo) & (xy <= w_hi), axis=1)
+    x, y = xy[:, 0], xy[:, 1]
+    inside = (x >= w_lo[0]) & (x <= w_hi[0])
+    inside &= y >= w_lo[1]
+    inside &= y <= w_hi[1]
     if not inside.any():
         return float(w_lo[0]), float(w_lo[1]), float(w_hi[0]), float(w_hi[1])
-    k_lo, k_hi = xy[inside].min(axis=0), xy[inside].max(axis=0)
+    k_lo, k_hi = column_bounds(xy[inside])
     return float(k_lo[0]), float(k_lo[1]), float(k_hi[0]), float(k_hi[1])
 
 
@@ -183,16 +187,40 @@ def rasterize_dsm(
     dsm = flat.reshape(rows, cols)
     if fill != "none" and empty.any():
         empty2 = empty.reshape(rows, cols)
-        dsm = _fill_holes(dsm, empty2, fill)
+        nearest = None
+        if fill == "nearest" or (max_fill_distance_m is not None and not empty2.all()):
+            # one feature transform: the nearest non-empty cell of every empty cell, for the
+            # fill and for the distance
+            nearest = ndimage.distance_transform_edt(empty2, return_distances=False,
+                                                     return_indices=True)
+        dsm = _fill_holes(dsm, empty2, fill, nearest if fill == "nearest" else None)
         if max_fill_distance_m is not None and not empty2.all():
-            far = ndimage.distance_transform_edt(empty2, sampling=cell_m) > max_fill_distance_m
+            far = _feature_distance(nearest, cell_m) > max_fill_distance_m
             dsm[far] = np.nan
     if return_count:
         return dsm, transform, count.reshape(rows, cols).astype(np.int32)
     return dsm, transform
 
 
-def _fill_holes(dsm: np.ndarray, empty: np.ndarray, fill: str) -> np.ndarray:
+def _feature_distance(nearest, cell_m: float) -> np.ndarray:
+    """Distance (m) from each cell centre to the cell ``nearest`` = (rows, cols) index arrays
+    points to: the arithmetic of ``ndimage.distance_transform_edt(..., sampling=cell_m)``
+    (offsets times the sampling, squared, summed, square root) on one feature transform."""
+    ir, ic = nearest
+    rows, cols = ir.shape
+    d = (ir - np.arange(rows, dtype=ir.dtype)[:, None]).astype(np.float64)
+    d *= cell_m
+    d *= d
+    dc = (ic - np.arange(cols, dtype=ic.dtype)[None, :]).astype(np.float64)
+    dc *= cell_m
+    dc *= dc
+    d += dc
+    return np.sqrt(d, out=d)
+
+
+def _fill_holes(dsm: np.ndarray, empty: np.ndarray, fill: str, nearest=None) -> np.ndarray:
+    """``nearest``: the feature transform of ``empty`` (the indices of
+    ``ndimage.distance_transform_edt``), if already known."""
     out = dsm.copy()
     if fill == "linear" and (~empty).sum() >= 3:
         from scipy.interpolate import LinearNDInterpolator
@@ -208,7 +236,10 @@ def _fill_holes(dsm: np.ndarray, empty: np.ndarray, fill: str) -> np.ndarray:
             out[hr, hc] = interp(np.column_stack([hr, hc]))
             empty = np.isnan(out)  # outside the convex hull: nearest below
     if empty.any():
-        ir, ic = ndimage.distance_transform_edt(empty, return_distances=False, return_indices=True)
+        if nearest is None or fill != "nearest":
+            nearest = ndimage.distance_transform_edt(empty, return_distances=False,
+                                                     return_indices=True)
+        ir, ic = nearest
         out[empty] = out[ir[empty], ic[empty]]
     return out
 
@@ -430,8 +461,13 @@ def height_step_raster(dsm_grid, step_m: float) -> np.ndarray:
     cell holding one roof point), and its normal from the roof; the pixels of such a cell and
     of its eight neighbours are not trusted (``height_step``).
     """
-    grid = np.where(np.isfinite(dsm_grid), dsm_grid, np.nan).astype(np.float64)
-    hi = ndimage.maximum_filter(np.where(np.isnan(grid), -np.inf, grid), size=3, mode="nearest")
-    lo = ndimage.minimum_filter(np.where(np.isnan(grid), np.inf, grid), size=3, mode="nearest")
+    grid = np.asarray(dsm_grid)
+    if grid.dtype not in (np.float32, np.float64):
+        grid = grid.astype(np.float64)
+    # The extremes in the raster's own precision (a maximum is exact in any), the span in
+    # float64.
+    finite = np.isfinite(grid)
+    hi = ndimage.maximum_filter(np.where(finite, grid, -np.inf), size=3, mode="nearest")
+    lo = ndimage.minimum_filter(np.where(finite, grid, np.inf), size=3, mode="nearest")
     with np.errstate(invalid="ignore"):
-        return (hi - lo) > float(step_m)
+        return (hi.astype(np.float64) - lo) > float(step_m)

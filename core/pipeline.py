@@ -34,6 +34,7 @@ import dataclasses
 import math
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -419,20 +420,55 @@ def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
     """
     opt = options
     brdf = survey.brdf
+    timings: dict = {}
+    clock = [time.perf_counter()]
+
+    def lap(name):
+        now = time.perf_counter()
+        timings[name] = round(now - clock[0], 4)
+        clock[0] = now
+
     report(0.0, "reading the point cloud")
-    cloud = read_point_cloud(survey.point_cloud.path, origin="auto")
+    cloud = read_point_cloud(survey.point_cloud.path, origin="auto", attributes=False)
     origin = np.asarray(cloud.origin, dtype=np.float64)
     if cloud.count < brdf.knn:
         raise InputError(cloud.path, f"has {cloud.count} points, fewer than knn = {brdf.knn}")
-    cloud_lo, cloud_hi = cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
+    cloud_lo, cloud_hi = normals.column_bounds(cloud.xyz)
+    lap("read_cloud")
     cubes = {s.name: open_cube(s.path) for s in survey.swaths}
     if preflight is not None:
         preflight(cubes, (cloud_lo[0] + origin[0], cloud_lo[1] + origin[1],
                           cloud_hi[0] + origin[0], cloud_hi[1] + origin[1]))
     swath_cubes = [cubes[s.name] for s in survey.swaths]
+    lap("preflight")
 
     report(0.01, "indexing the point cloud")
-    index = normals.build_neighbour_index(cloud.xyz)
+    # The k-d tree builds and most numpy work release the GIL: the neighbour index (3-D tree)
+    # and the gap support (2-D tree, point spacing) are built on two threads while this one
+    # windows and grids the DSM. The results do not depend on the threads.
+    pool = ThreadPoolExecutor(2)
+    try:
+        return _scene_steps(survey, opt, report, say, pool, cloud, origin, cloud_lo, cloud_hi,
+                            cubes, swath_cubes, timings, lap)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _timed(timings: dict, name: str, fn, *args, **kwargs):
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    timings[name] = round(time.perf_counter() - t0, 4)
+    return out
+
+
+def _scene_steps(survey, opt, report, say, pool, cloud, origin, cloud_lo, cloud_hi, cubes,
+                 swath_cubes, timings, lap) -> SceneContext:
+    """:func:`prepare_scene` after the cloud is read and the swaths opened."""
+    brdf = survey.brdf
+    index_job = pool.submit(_timed, timings, "neighbour_index (thread)",
+                            normals.build_neighbour_index, cloud.xyz)
+    support_job = pool.submit(_timed, timings, "support (thread)", gaps.CloudSupport,
+                              cloud.xyz, survey.geometry.max_point_gap_m, path=cloud.path)
     gsd = min(abs(v) for v in swath_cubes[0].transform.pixel_size_m)
     # The DSM covers the cloud near the swaths: far outliers do not size it (they are counted
     # in summary.json; dsm.dsm_window).
@@ -444,21 +480,29 @@ def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
     area = max((hi[0] - lo[0]) * (hi[1] - lo[1]), 1e-6)
     spacing = math.sqrt(area / max(cloud.count - points_outside, 1))
     cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
+    lap("dsm_window")
     report(0.02, "building the surface model")
-    support = gaps.CloudSupport(cloud.xyz, survey.geometry.max_point_gap_m, path=cloud.path)
+    support = support_job.result()
+    lap("wait_support")
     checks = bool(opt.support_checks)
     dsm_grid, dsm_transform = dsm.rasterize_dsm(
         cloud.xyz, cell, max_fill_distance_m=support.max_gap_m if checks else None,
         bounds=dsm_bounds)
+    lap("rasterize_dsm")
     shadow_dsm = gaps.shadow_surface(dsm_grid) if checks else dsm_grid
+    lap("shadow_surface")
+    step_grid = (None if opt.height_step_m is None
+                 else dsm.height_step_raster(dsm_grid, opt.height_step_m))
+    lap("height_step")
+    index = index_job.result()
+    lap("wait_index")
     rules = geometry.geometry_rules(
         index, cloud.count, area, brdf.knn, refine_accept_variation=opt.refine_accept_variation,
         refine_shift_m=opt.refine_shift_m, rough_variation=opt.rough_variation,
         refine_ratio=opt.refine_ratio)
     if not checks:
         rules = dataclasses.replace(rules, max_asymmetry=2.0)  # above any asymmetry (<= 1)
-    step_grid = (None if opt.height_step_m is None
-                 else dsm.height_step_raster(dsm_grid, opt.height_step_m))
+    lap("geometry_rules")
     say(f"point cloud: {cloud.count} points, DSM {dsm_grid.shape[0]} x {dsm_grid.shape[1]} "
         f"cells of {cell:g} m, kNN radius {rules.knn_radius_m:.3f} m, surface variation floor "
         f"{rules.variation_floor:.2e}, point spacing {support.spacing.median_m:.3f} m "
@@ -471,12 +515,14 @@ def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
         report(0.03, "sky view of the surface model")
         horizon = skyview.horizon_elevations(shadow_dsm, cell)
         dsm_up = skyview.dsm_normals(dsm_grid, cell)
+        lap("sky_view")
     return SceneContext(
         cloud=cloud, origin=origin, cloud_lo=cloud_lo, cloud_hi=cloud_hi, cubes=cubes,
         index=index, support=support, checks=checks, dsm_bounds=dsm_bounds,
         points_outside=int(points_outside), area=float(area), cell=float(cell),
         dsm_grid=dsm_grid, dsm_transform=dsm_transform, shadow_dsm=shadow_dsm, rules=rules,
-        step_grid=step_grid, sky_mode=sky_mode, horizon=horizon, dsm_up=dsm_up)
+        step_grid=step_grid, sky_mode=sky_mode, horizon=horizon, dsm_up=dsm_up,
+        timings_s=timings)
 
 
 def flight_shadows(scene: SceneContext, w_i, options: PipelineOptions, sky_mode: str,

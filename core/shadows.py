@@ -32,6 +32,7 @@ along sun-parallel lines with a suffix maximum), which is what the pipeline runs
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from scipy import ndimage
@@ -42,6 +43,7 @@ from .io.georef import Affine
 __all__ = ["cast_shadow_mask"]
 
 _BLOCK_ELEMENTS = 1 << 20  # samples x steps evaluated at once (bounds memory to ~50 MB)
+_THREADS = 2  # blocks of the shadow_raster sweep evaluated at once
 
 
 def cast_shadow_mask(
@@ -263,6 +265,7 @@ def _shadow_sweep(dsm_grid, cell_m, sun, horizontal, tolerance_m, poll,
     length = np.maximum(k_hi - k_lo + 1, 0)
     offset = np.concatenate([[0], np.cumsum(length)])
     suffix = np.full(int(offset[-1]), -np.inf, dtype=np.float32)
+    blocks = []
     j = 0
     while j < n_lines:
         # a block of lines as one padded rectangle
@@ -278,6 +281,11 @@ def _shadow_sweep(dsm_grid, cell_m, sun, horizontal, tolerance_m, poll,
                 break
             k0, k1 = nk0, nk1
             j1 += 1
+        blocks.append((j, j1, k0, k1))
+        j = j1
+
+    def sweep(block):
+        j, j1, k0, k1 = block
         if k1 >= k0:
             s = ds * np.arange(k0, k1 + 1, dtype=np.float64)
             pc = s[None, :] * a[0] + t_line[j:j1, None] * b[0]
@@ -288,13 +296,13 @@ def _shadow_sweep(dsm_grid, cell_m, sun, horizontal, tolerance_m, poll,
             for i in range(j, j1):
                 if length[i]:
                     suffix[offset[i]:offset[i + 1]] = m[i - j, k_lo[i] - k0:k_hi[i] - k0 + 1]
-        if poll is not None:
-            poll(0.5 * j1 / n_lines)
-        j = j1
+        return 0.5 * j1 / n_lines
+
     out = np.zeros((rows, cols), dtype=bool)
     block = max(1, max_block // max(cols, 1))
     cc = np.arange(cols) + 0.5
-    for r0 in range(0, rows, block):
+
+    def cast(r0):
         r1 = min(rows, r0 + block)
         rr = (np.arange(r0, r1) + 0.5)[:, None]
         sp = cc[None, :] * a[0] + rr * a[1]
@@ -307,6 +315,17 @@ def _shadow_sweep(dsm_grid, cell_m, sun, horizontal, tolerance_m, poll,
         z = dsm_grid[r0:r1].astype(np.float64)
         with np.errstate(invalid="ignore"):
             out[r0:r1] = best > z - sp * rise + tolerance_m
-        if poll is not None:
-            poll(0.5 + 0.5 * r1 / rows)
+        return 0.5 + 0.5 * r1 / rows
+
+    # Two threads (numpy releases the GIL in the array work): the blocks write disjoint parts
+    # of ``suffix`` and ``out``, so the raster does not depend on the threads; ``poll`` is
+    # called from this thread, in block order.
+    pool = ThreadPoolExecutor(_THREADS)
+    try:
+        for fn, jobs in ((sweep, blocks), (cast, range(0, rows, block))):
+            for done in pool.map(fn, jobs):
+                if poll is not None:
+                    poll(done)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     return out

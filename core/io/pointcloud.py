@@ -120,11 +120,14 @@ def _finish(path: Path, xyz_world: np.ndarray, origin, **kw) -> PointCloud:
         raise InputError(path, "point cloud has no points")
     if not np.isfinite(xyz_world).all():
         raise InputError(path, "point cloud has non-finite coordinates")
-    big = float(np.abs(xyz_world).max())
+    lo = np.array([xyz_world[:, i].min() for i in range(3)])  # column by column: 8x faster
+    hi = np.array([xyz_world[:, i].max() for i in range(3)])
+    big = float(max(-lo.min(), hi.max()))  # = max |coordinate|
     if big > MAX_COORDINATE_M:
         raise InputError(path, f"a coordinate is {big:.3g}: beyond {MAX_COORDINATE_M:.0e}, not a "
                                "map coordinate in metres or feet (damaged file or wrong scale?)")
-    o = _resolve_origin(xyz_world, origin)
+    o = np.floor(lo) if isinstance(origin, str) and origin == "auto" else _resolve_origin(
+        xyz_world, origin)
     if np.any(o != 0):
         xyz_world -= o  # the array is ours (a fresh copy from the reader)
     return PointCloud(xyz=xyz_world, origin=o, path=path, **kw)
@@ -152,7 +155,7 @@ def _columns(fields, dtype) -> np.ndarray:
     return out
 
 
-def read_point_cloud(path, origin=None) -> PointCloud:
+def read_point_cloud(path, origin=None, *, attributes: bool = True) -> PointCloud:
     """Read a LAS, LAZ, PLY or XYZ/CSV/TXT point cloud.
 
     Parameters
@@ -161,6 +164,10 @@ def read_point_cloud(path, origin=None) -> PointCloud:
     origin : None, "auto" or 3 numbers
         None keeps world coordinates (origin 0); "auto" uses the floor of the minimum
         (to 1 m) of each axis; 3 numbers are used as given. ``xyz = world - origin``.
+    attributes : bool
+        False: positions only (``rgb``, ``classification`` and ``normals`` None). A LAZ of
+        point format 6-10 then decompresses only its x, y and z layers (lazrs' selective
+        decompression: the pipeline's read, ~25 % faster); positions are the same either way.
 
     Returns
     -------
@@ -177,12 +184,19 @@ def read_point_cloud(path, origin=None) -> PointCloud:
         las_header_check(p)  # counts against the file size
         _check_memory(p)  # a LAZ's points against the memory
     if suffix in LAS_SUFFIXES:
-        return _read_las(p, origin)
+        return _read_las(p, origin, attributes)
     if suffix in PLY_SUFFIXES:
-        return _read_ply(p, origin)
+        return _positions_only(_read_ply(p, origin), attributes)
     if suffix in TEXT_POINT_CLOUD_SUFFIXES:
-        return _read_text(p, origin)
+        return _positions_only(_read_text(p, origin), attributes)
     raise InputError(p, f"unknown point cloud suffix {p.suffix!r} (LAS, LAZ, PLY, XYZ, CSV, TXT)")
+
+
+def _positions_only(cloud: PointCloud, attributes: bool) -> PointCloud:
+    if attributes:
+        return cloud
+    return PointCloud(xyz=cloud.xyz, origin=cloud.origin, path=cloud.path,
+                      metadata=cloud.metadata)
 
 
 def _check_memory(p: Path) -> None:
@@ -207,12 +221,14 @@ def _rgb_16bit(r, g, b) -> tuple[np.ndarray, str]:
     return rgb, "16-bit (/65535)"
 
 
-def _read_las(p: Path, origin) -> PointCloud:
+def _read_las(p: Path, origin, attributes: bool = True) -> PointCloud:
     import laspy
 
+    selection = (laspy.DecompressionSelection.all() if attributes
+                 else laspy.DecompressionSelection.base().decompress_z())
     try:
         with library_errors(p, "LAS/LAZ file", parsing=True):
-            las = laspy.read(str(p))
+            las = laspy.read(str(p), decompression_selection=selection)
     except ValueError as exc:
         raise InputError(p, f"not a readable LAS/LAZ file ({exc})") from None
     h = las.header
@@ -223,13 +239,19 @@ def _read_las(p: Path, origin) -> PointCloud:
         raise InputError(p, f"LAS header scales {scales.tolist()} / offsets {offsets.tolist()} "
                             "are not finite non-zero numbers (damaged header)")
     with np.errstate(over="ignore", invalid="ignore"):  # checked by _finish: one line
-        xyz = _columns([las.x, las.y, las.z], np.float64)
+        # laspy's own scaling (X * scale + offset), written straight into the columns
+        xyz = np.empty((len(las.points), 3), dtype=np.float64)
+        for i, name in enumerate("XYZ"):
+            np.multiply(np.asarray(las[name]), scales[i], out=xyz[:, i])
+            xyz[:, i] += offsets[i]
     dims = set(las.point_format.dimension_names)
     meta = {"format": "LAZ" if p.suffix.lower() == ".laz" else "LAS",
             "version": str(h.version), "point_format": int(h.point_format.id),
             "scales": np.asarray(h.scales).tolist(), "offsets": np.asarray(h.offsets).tolist(),
             "fields": sorted(dims)}
     rgb = None
+    if not attributes:
+        return _finish(p, xyz, origin, metadata=meta)
     if {"red", "green", "blue"} <= dims:
         rgb, meta["rgb_rule"] = _rgb_16bit(las.red, las.green, las.blue)
     cls = np.asarray(las.classification, dtype=np.uint8) if "classification" in dims else None

@@ -9,8 +9,10 @@ file being line by line), over the *same* point cloud, so the runs differ only i
 length. Every measurement runs in its own subprocess and reports its peak resident memory
 (``ru_maxrss``):
 
-* ``cloud``: the baseline every run pays whatever the swath length: read the cloud, build the
-  neighbour index, the DSM, the normal-quality rules and the shadow raster;
+* ``cloud``: the baseline every run pays whatever the swath length, exactly the pipeline's:
+  ``pipeline.prepare_scene`` (read the cloud, the neighbour index, the gap support, the DSM,
+  the normal-quality rules, the height-step and sky-view rasters) and ``flight_shadows`` for
+  every flight; it also reports the seconds of each step (``steps_s``) and the CPU seconds;
 * ``read``: stream every swath once through ``iter_row_chunks`` (the I/O floor);
 * ``pipeline``: ``run_survey`` on the survey (no ground truth: the real-data path), or with
   ``--truth`` the synthetic survey's validation too.
@@ -107,28 +109,25 @@ def _peak_mb() -> float:
 
 
 def _child(mode: str, survey_path: str, out: str) -> dict:
-    import math
-
-    from spectral_brdf.core import dsm, geometry, normals, pipeline, shadows, solar
+    from spectral_brdf.core import pipeline, solar
     from spectral_brdf.core.io.cube import open_cube
-    from spectral_brdf.core.io.pointcloud import read_point_cloud
     from spectral_brdf.core.io.survey import load_survey
 
     survey = load_survey(survey_path)
     t0 = time.perf_counter()
     info: dict = {"mode": mode}
     if mode == "cloud":
-        cloud = read_point_cloud(survey.point_cloud.path, origin="auto")
-        index = normals.build_neighbour_index(cloud.xyz)
-        lo, hi = cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
-        area = (hi[0] - lo[0]) * (hi[1] - lo[1])
-        cell = float(min(max(2.0 * math.sqrt(area / cloud.count), 0.05), 0.1))
-        grid, transform = dsm.rasterize_dsm(cloud.xyz, cell)
-        geometry.geometry_rules(index, cloud.count, area, survey.brdf.knn)
-        sun = survey.flights[0].sun
-        shadows.shadow_raster(grid, transform, solar.sun_vector(sun.elevation_deg,
-                                                                  sun.azimuth_deg), 0.2)
-        info.update(points=int(cloud.count), dsm_cells=int(grid.size))
+        cpu0 = time.process_time()
+        opt = pipeline.PipelineOptions()
+        scene = pipeline.prepare_scene(survey, opt, lambda f, m: None, lambda m: None)
+        steps = dict(scene.timings_s or {})
+        for flight in survey.flights:
+            t = time.perf_counter()
+            el, az = flight.sun.angles_deg()
+            pipeline.flight_shadows(scene, solar.sun_vector(el, az), opt, scene.sky_mode)
+            steps[f"shadows {flight.name}"] = round(time.perf_counter() - t, 4)
+        info.update(points=int(scene.cloud.count), dsm_cells=int(scene.dsm_grid.size),
+                    steps_s=steps, cpu_s=round(time.process_time() - cpu0, 3))
     elif mode == "read":
         n = 0
         for s in survey.swaths:

@@ -271,12 +271,10 @@ def _build_grid(xyz: np.ndarray, origin: np.ndarray, scale_m: float, k: int, bou
     key *= nz
     key += cells[2]
     del cells
-    n = key.shape[0]
-    if nx * ny * nz < 2**62 // max(n, 1):
-        # Points of a voxel in the caller's order (a stable sort) by a key made unique.
-        order = np.argsort(key * n + np.arange(n))
-    else:
-        order = np.argsort(key, kind="stable")
+    # Points of a voxel in the caller's order: a stable sort (timsort, fast on a cloud stored
+    # in scan order; half the time of a quicksort of the keys made unique by the point index,
+    # the same permutation).
+    order = np.argsort(key, kind="stable")
     key = key[order]
     starts = np.flatnonzero(np.diff(key)) + 1
     keys = key[np.concatenate([[0], starts])]

@@ -202,3 +202,45 @@ def test_height_step_raster_marks_one_cell_around_walls():
                                                                           border_value=1)
     np.testing.assert_array_equal(step, wall)
     assert not height_step_raster(grid, 5.0).any()
+
+
+def test_gap_limited_fill_equals_scipy_distance_transform():
+    """rasterize_dsm's one feature transform gives the fill of ``distance_transform_edt``'s
+    indices and the gap distance of ``distance_transform_edt(sampling=cell)``, cell for cell."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(5)
+    n = 40000
+    xyz = np.column_stack([rng.uniform(0, 30, n), rng.uniform(0, 20, n), rng.normal(0, 1, n)])
+    # holes of several sizes: a disc, a strip, and sparse points
+    keep = (np.hypot(xyz[:, 0] - 10, xyz[:, 1] - 10) > 3.0) & ~((xyz[:, 0] > 20) & (xyz[:, 0] < 21.3))
+    keep &= ~((xyz[:, 1] > 15) & (rng.uniform(size=n) < 0.97))
+    xyz = xyz[keep]
+    cell, gap = 0.2, 0.7
+    got, transform = rasterize_dsm(xyz, cell, bounds=(0.0, 0.0, 30.0, 20.0),
+                                   max_fill_distance_m=gap)
+    bare, _ = rasterize_dsm(xyz, cell, bounds=(0.0, 0.0, 30.0, 20.0), fill="none")
+    empty = np.isnan(bare)
+    assert 0.05 < empty.mean() < 0.5
+    ir, ic = ndimage.distance_transform_edt(empty, return_distances=False, return_indices=True)
+    want = bare.copy()
+    want[empty] = bare[ir[empty], ic[empty]]
+    want[ndimage.distance_transform_edt(empty, sampling=cell) > gap] = np.nan
+    assert np.isnan(got).any() and np.array_equal(got, want, equal_nan=True)
+
+
+def test_height_step_raster_equals_the_float64_filters():
+    from scipy import ndimage
+
+    rng = np.random.default_rng(6)
+    grid = (rng.normal(0, 0.3, (60, 50)) + 5 * (rng.uniform(size=(60, 50)) < 0.05)).astype(np.float32)
+    grid[rng.uniform(size=grid.shape) < 0.1] = np.nan
+    grid[0, :] = np.inf
+    g = np.where(np.isfinite(grid), grid, np.nan).astype(np.float64)
+    hi = ndimage.maximum_filter(np.where(np.isnan(g), -np.inf, g), size=3, mode="nearest")
+    lo = ndimage.minimum_filter(np.where(np.isnan(g), np.inf, g), size=3, mode="nearest")
+    with np.errstate(invalid="ignore"):
+        want = (hi - lo) > 0.5
+    for dsm in (grid, grid.astype(np.float64)):
+        got = height_step_raster(dsm, 0.5)
+        assert got.any() and np.array_equal(got, want)

@@ -181,3 +181,27 @@ def test_empty_and_missing(tmp_path):
     (tmp_path / "x.obj").write_text("v 0 0 0\n")
     with pytest.raises(InputError, match="unknown point cloud suffix"):
         read_point_cloud(tmp_path / "x.obj")
+
+
+@pytest.mark.parametrize("suffix", [".laz", ".las", ".ply"])
+def test_positions_only_read_gives_the_same_positions(tmp_path, suffix):
+    """``attributes=False`` (the pipeline's read; a LAZ of point format 6-10 then decompresses
+    only its x, y, z layers): bit-identical positions and origin, no attributes."""
+    rng = np.random.default_rng(3)
+    n = 5000
+    world = np.column_stack([601000.0 + rng.uniform(0, 80, n), 4571000.0 + rng.uniform(0, 60, n),
+                             440.0 + rng.uniform(0, 12, n)])
+    cloud = PointCloud(xyz=world, rgb=rng.uniform(0, 1, (n, 3)).astype(np.float32),
+                       classification=rng.integers(1, 7, n).astype(np.uint8))
+    path = tmp_path / f"c{suffix}"
+    (write_ply if suffix == ".ply" else write_las)(path, cloud)
+    full = read_point_cloud(path, origin="auto")
+    bare = read_point_cloud(path, origin="auto", attributes=False)
+    assert full.rgb is not None
+    assert bare.rgb is None and bare.classification is None and bare.normals is None
+    assert np.array_equal(bare.xyz, full.xyz) and np.array_equal(bare.origin, full.origin)
+    assert np.array_equal(bare.origin, np.floor(world.min(axis=0)))
+    if suffix != ".ply":  # laspy's own scaling, X * scale + offset
+        las = laspy.read(str(path))
+        assert full.metadata["point_format"] == 7
+        assert np.array_equal(bare.xyz, np.column_stack([las.x, las.y, las.z]) - bare.origin)

@@ -481,3 +481,38 @@ def test_existing_results_need_overwrite(tiny, tmp_path):
     status, _, err = _run_cli(tiny / "survey.toml", out)
     assert status == 2 and "already exists" in err
     assert _leftovers(out) == ["keep.txt"]
+
+
+def test_prepare_scene_is_the_runs_cloud_baseline(tiny, tiny_run):
+    """prepare_scene and flight_shadows (what bench_pipeline.py's cloud child times) build the
+    DSM, rules and gap support the run reports, and the shadows its samples are tested on."""
+    from spectral_brdf.core import shadows, solar
+    from spectral_brdf.core.io.survey import load_survey
+    from spectral_brdf.core.normals import column_bounds
+
+    survey = load_survey(tiny / "survey.toml")
+    opt = pipeline.PipelineOptions()
+    seen, steps = [], []
+    scene = pipeline.prepare_scene(survey, opt, lambda f, m: steps.append(m), lambda m: None,
+                                   preflight=lambda cubes, bounds: seen.append((steps[:],
+                                                                                set(cubes))))
+    summary = tiny_run["summary"]
+    # the preflight runs once the cloud is read and the swaths opened, before the index
+    assert seen == [(["reading the point cloud"], {s.name for s in survey.swaths})]
+    assert summary["point_cloud"]["dsm_cell_m"] == scene.cell
+    assert summary["point_cloud"]["points_outside_dsm"] == scene.points_outside
+    assert summary["point_cloud"]["points"] == scene.cloud.count
+    for key, value in {**scene.rules.to_dict(), **scene.support.to_dict()}.items():
+        assert summary["geometry"][key] == value, key
+    lo, hi = column_bounds(scene.cloud.xyz)
+    assert np.array_equal(lo, scene.cloud.xyz.min(axis=0)) and np.array_equal(
+        hi, scene.cloud.xyz.max(axis=0)) and np.array_equal(lo, scene.cloud_lo)
+    assert scene.cloud.rgb is None  # the pipeline reads positions only
+    el, az = survey.flights[0].sun.angles_deg()
+    w_i = solar.sun_vector(el, az)
+    grid, core = pipeline.flight_shadows(scene, w_i, opt, "auto")
+    raw = shadows.shadow_raster(scene.shadow_dsm, scene.dsm_transform, w_i)
+    margin = opt.shadow_margin_m / scene.cell
+    assert raw.any() and np.array_equal(grid, shadows.dilate_disc(raw, margin))
+    assert np.array_equal(core, ~shadows.dilate_disc(~raw, margin + 1.0))
+    assert core.any() and pipeline.flight_shadows(scene, w_i, opt, "none")[1] is None

@@ -239,3 +239,23 @@ def test_shadow_margin_is_a_disc_dilation():
     analytic &= grid == 0
     assert np.mean(wide[analytic]) > 0.999
     assert np.mean(base[analytic]) < 0.99
+
+
+def test_sweep_blocks_on_threads_give_the_serial_raster(monkeypatch):
+    """The sweep's blocks run on two threads: the same raster as one thread, for blocks small
+    enough that each phase has many; ``poll`` is called in block order up to 1."""
+    from spectral_brdf.core import shadows
+
+    grid, transform = _box_and_bumps()
+    for el, az in ((54.62, 137.51), (30.0, 45.0), (25.0, 300.0)):
+        sun = sun_vector(el, az)
+        runs = {}
+        for threads in (1, 2):
+            monkeypatch.setattr(shadows, "_THREADS", threads)
+            polls = []
+            u = sun / np.linalg.norm(sun)
+            runs[threads] = shadows._shadow_sweep(grid, float(transform.dx_col), u,
+                                                  float(np.hypot(u[0], u[1])), 0.1,
+                                                  polls.append, max_block=2048)
+            assert len(polls) > 20 and polls == sorted(polls) and polls[-1] == 1.0
+        assert runs[1].mean() > 0.02 and np.array_equal(runs[1], runs[2])

@@ -269,15 +269,36 @@ def bilinear_at_pixel(dsm: np.ndarray, col, row) -> np.ndarray:
     Cell values sit at cell centres (c + 0.5, r + 0.5); between the outermost centres and the
     raster border the edge cells are replicated. NaN cells propagate.
     """
+    dsm = np.asarray(dsm)
     rows, cols = dsm.shape
-    col = np.asarray(col, dtype=np.float64)
-    row = np.asarray(row, dtype=np.float64)
-    r0, r1, c0, c1, fu, fv = _bilinear_weights(dsm.shape, col, row)
-    z = (dsm[r0, c0] * (1 - fu) + dsm[r0, c1] * fu) * (1 - fv) + (
-        dsm[r1, c0] * (1 - fu) + dsm[r1, c1] * fu
+    col, row = np.broadcast_arrays(np.asarray(col, dtype=np.float64),
+                                   np.asarray(row, dtype=np.float64))
+    shape = col.shape
+    col, row = col.ravel(), row.ravel()
+    # The arithmetic of _bilinear_weights with flat gathers and in-place clipping (the shadow
+    # sweep's inner loop): the same numbers, in about half the time.
+    u = col - 0.5
+    v = row - 0.5
+    c0 = np.floor(u)
+    r0 = np.floor(v)
+    fu = u - c0
+    fv = v - r0
+    c0 = c0.astype(np.int64)
+    r0 = r0.astype(np.int64)
+    c1 = c0 + 1
+    r1 = r0 + 1
+    for a, top in ((c0, cols - 1), (c1, cols - 1), (r0, rows - 1), (r1, rows - 1)):
+        np.maximum(a, 0, out=a)
+        np.minimum(a, top, out=a)
+    r0 *= cols
+    r1 *= cols
+    flat = dsm.ravel()
+    gu = 1 - fu
+    z = (flat.take(r0 + c0) * gu + flat.take(r0 + c1) * fu) * (1 - fv) + (
+        flat.take(r1 + c0) * gu + flat.take(r1 + c1) * fu
     ) * fv
     outside = ~((col >= 0) & (col <= cols) & (row >= 0) & (row <= rows))
-    return np.where(outside, np.nan, z)
+    return np.where(outside, np.nan, z).reshape(shape)
 
 
 def sample_dsm(dsm, transform, x, y, *, edge_step_m: float | None = 1.0):

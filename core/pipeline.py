@@ -446,63 +446,48 @@ def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
     # The k-d tree builds and most numpy work release the GIL: the neighbour index (3-D tree)
     # and the gap support (2-D tree, point spacing) are built on two threads while this one
     # windows and grids the DSM. The results do not depend on the threads.
-    pool = ThreadPoolExecutor(2)
-    try:
-        return _scene_steps(survey, opt, report, say, pool, cloud, origin, cloud_lo, cloud_hi,
-                            cubes, swath_cubes, timings, lap)
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _timed(timings: dict, name: str, fn, *args, **kwargs):
-    t0 = time.perf_counter()
-    out = fn(*args, **kwargs)
-    timings[name] = round(time.perf_counter() - t0, 4)
-    return out
-
-
-def _scene_steps(survey, opt, report, say, pool, cloud, origin, cloud_lo, cloud_hi, cubes,
-                 swath_cubes, timings, lap) -> SceneContext:
-    """:func:`prepare_scene` after the cloud is read and the swaths opened."""
-    brdf = survey.brdf
-    index_job = pool.submit(_timed, timings, "neighbour_index (thread)",
-                            normals.build_neighbour_index, cloud.xyz)
-    support_job = pool.submit(_timed, timings, "support (thread)", gaps.CloudSupport,
-                              cloud.xyz, survey.geometry.max_point_gap_m, path=cloud.path)
-    gsd = min(abs(v) for v in swath_cubes[0].transform.pixel_size_m)
-    # The DSM covers the cloud near the swaths: far outliers do not size it (they are counted
-    # in summary.json; dsm.dsm_window).
-    fp = limits.footprint_bounds(swath_cubes, 0.0)
-    dsm_bounds = dsm.dsm_window(cloud.xyz, (fp[0] - origin[0], fp[1] - origin[1],
-                                            fp[2] - origin[0], fp[3] - origin[1]))
-    points_outside = 0 if dsm_bounds is None else limits.count_outside(cloud.xyz, dsm_bounds)
-    lo, hi = (cloud_lo, cloud_hi) if dsm_bounds is None else (dsm_bounds[:2], dsm_bounds[2:])
-    area = max((hi[0] - lo[0]) * (hi[1] - lo[1]), 1e-6)
-    spacing = math.sqrt(area / max(cloud.count - points_outside, 1))
-    cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
-    lap("dsm_window")
-    report(0.02, "building the surface model")
-    support = support_job.result()
-    lap("wait_support")
-    checks = bool(opt.support_checks)
-    dsm_grid, dsm_transform = dsm.rasterize_dsm(
-        cloud.xyz, cell, max_fill_distance_m=support.max_gap_m if checks else None,
-        bounds=dsm_bounds)
-    lap("rasterize_dsm")
-    shadow_dsm = gaps.shadow_surface(dsm_grid) if checks else dsm_grid
-    lap("shadow_surface")
-    step_grid = (None if opt.height_step_m is None
-                 else dsm.height_step_raster(dsm_grid, opt.height_step_m))
-    lap("height_step")
-    index = index_job.result()
-    lap("wait_index")
-    rules = geometry.geometry_rules(
-        index, cloud.count, area, brdf.knn, refine_accept_variation=opt.refine_accept_variation,
-        refine_shift_m=opt.refine_shift_m, rough_variation=opt.rough_variation,
-        refine_ratio=opt.refine_ratio)
-    if not checks:
-        rules = dataclasses.replace(rules, max_asymmetry=2.0)  # above any asymmetry (<= 1)
-    lap("geometry_rules")
+    with ThreadPoolExecutor(2) as pool:
+        index_job = pool.submit(_timed, timings, "neighbour_index (thread)",
+                                normals.build_neighbour_index, cloud.xyz)
+        support_job = pool.submit(_timed, timings, "support (thread)", gaps.CloudSupport,
+                                  cloud.xyz, survey.geometry.max_point_gap_m, path=cloud.path)
+        gsd = min(abs(v) for v in swath_cubes[0].transform.pixel_size_m)
+        # The DSM covers the cloud near the swaths: far outliers do not size it (they are
+        # counted in summary.json; dsm.dsm_window).
+        fp = limits.footprint_bounds(swath_cubes, 0.0)
+        dsm_bounds = dsm.dsm_window(cloud.xyz, (fp[0] - origin[0], fp[1] - origin[1],
+                                                fp[2] - origin[0], fp[3] - origin[1]))
+        points_outside = (0 if dsm_bounds is None
+                          else limits.count_outside(cloud.xyz, dsm_bounds))
+        lo, hi = ((cloud_lo, cloud_hi) if dsm_bounds is None
+                  else (dsm_bounds[:2], dsm_bounds[2:]))
+        area = max((hi[0] - lo[0]) * (hi[1] - lo[1]), 1e-6)
+        spacing = math.sqrt(area / max(cloud.count - points_outside, 1))
+        cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
+        lap("dsm_window")
+        report(0.02, "building the surface model")
+        support = support_job.result()
+        lap("wait_support")
+        checks = bool(opt.support_checks)
+        dsm_grid, dsm_transform = dsm.rasterize_dsm(
+            cloud.xyz, cell, max_fill_distance_m=support.max_gap_m if checks else None,
+            bounds=dsm_bounds)
+        lap("rasterize_dsm")
+        shadow_dsm = gaps.shadow_surface(dsm_grid) if checks else dsm_grid
+        lap("shadow_surface")
+        step_grid = (None if opt.height_step_m is None
+                     else dsm.height_step_raster(dsm_grid, opt.height_step_m))
+        lap("height_step")
+        index = index_job.result()
+        lap("wait_index")
+        rules = geometry.geometry_rules(
+            index, cloud.count, area, brdf.knn,
+            refine_accept_variation=opt.refine_accept_variation,
+            refine_shift_m=opt.refine_shift_m, rough_variation=opt.rough_variation,
+            refine_ratio=opt.refine_ratio)
+        if not checks:
+            rules = dataclasses.replace(rules, max_asymmetry=2.0)  # above any asymmetry (<= 1)
+        lap("geometry_rules")
     say(f"point cloud: {cloud.count} points, DSM {dsm_grid.shape[0]} x {dsm_grid.shape[1]} "
         f"cells of {cell:g} m, kNN radius {rules.knn_radius_m:.3f} m, surface variation floor "
         f"{rules.variation_floor:.2e}, point spacing {support.spacing.median_m:.3f} m "
@@ -523,6 +508,14 @@ def _scene_steps(survey, opt, report, say, pool, cloud, origin, cloud_lo, cloud_
         dsm_grid=dsm_grid, dsm_transform=dsm_transform, shadow_dsm=shadow_dsm, rules=rules,
         step_grid=step_grid, sky_mode=sky_mode, horizon=horizon, dsm_up=dsm_up,
         timings_s=timings)
+
+
+def _timed(timings: dict, name: str, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``, its seconds stored in ``timings[name]``."""
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    timings[name] = round(time.perf_counter() - t0, 4)
+    return out
 
 
 def flight_shadows(scene: SceneContext, w_i, options: PipelineOptions, sky_mode: str,

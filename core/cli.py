@@ -74,8 +74,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                     run_pipeline=not args.generate_only, realistic=args.realistic)
 
 
-def run_survey_cli(survey_path, out, overwrite: bool = False) -> int:
-    """``spectral-brdf run``: run, print the tables and the validation, return the status."""
+def run_survey_cli(survey_path, out, overwrite: bool = False, scheduler=None) -> int:
+    """``spectral-brdf run``: run, print the tables and the validation, return the status.
+
+    ``scheduler`` is a :class:`.scheduler.SchedulerSpec` (None: serial).
+    """
     def progress(fraction, message, _last=[-1.0]):
         if fraction - _last[0] >= 0.1 or fraction >= 1.0:
             _last[0] = fraction
@@ -84,19 +87,23 @@ def run_survey_cli(survey_path, out, overwrite: bool = False) -> int:
     from .pipeline import run_survey
     from .results import print_tables
 
-    summary = run_survey(survey_path, out, overwrite=overwrite, progress=progress)
+    summary = run_survey(survey_path, out, overwrite=overwrite, progress=progress,
+                         scheduler=scheduler)
     print_tables(summary)
     print(f"results written to {Path(out).resolve()}")
     return 0
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from .scheduler import parse_scheduler
 
+    scheduler = parse_scheduler(args.scheduler)  # before anything else: a typo costs nothing
     save_blend = (args.hooks or {}).get("save_blend")
     if args.blend and save_blend is None:
         raise InputError(args.blend, "--blend needs Blender: run it as 'blender --background "
                          "--command spectral_brdf run SURVEY --out DIR --blend FILE'")
-    status = run_survey_cli(args.survey, args.out, overwrite=args.overwrite)
+    status = run_survey_cli(args.survey, args.out, overwrite=args.overwrite,
+                            scheduler=scheduler)
     if status == EXIT_OK and args.blend:
         save_blend(args.survey, args.out, args.blend)
         print(f"scene saved to {args.blend}")
@@ -143,6 +150,10 @@ def build_parser(prog: str = "spectral-brdf") -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing results folder")
     p.add_argument("--blend", metavar="FILE",
                    help="also save a .blend with the imported survey and results (Blender only)")
+    p.add_argument("--scheduler", default="serial", metavar="SPEC",
+                   help="where the blocks of rows are computed: serial (default), threads[:N], "
+                        "processes[:N] (dask LocalCluster) or tcp://host:port (a running dask "
+                        "scheduler whose workers see the same files); docs/PIPELINE.md")
     p.set_defaults(handler=_cmd_run)
 
     p = sub.add_parser("export", help="export the measured BRDFs of a results folder "

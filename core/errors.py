@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The one exception type for a user's mistake."""
+"""The exception type for a user's mistake, and the one for a run the user cancelled."""
 
 from __future__ import annotations
 
@@ -27,3 +27,16 @@ class InputError(Exception):
 
     def __str__(self) -> str:
         return self.problem if self.path is None else f"{self.path}: {self.problem}"
+
+    def __reduce__(self):
+        # Pickled by its two fields (a dask worker sends a task's InputError back to the driver;
+        # the default would call ``InputError(message)`` and fail for want of ``problem``).
+        return (type(self), (self.path, self.problem))
+
+
+class Cancelled(Exception):
+    """The user asked to stop (a ``cancel()`` callback returned True); nothing is written.
+
+    Raised by :func:`.scheduler.Executor.imap` and by the pipeline (``core.pipeline`` re-exports
+    it), so one ``except Cancelled`` covers both.
+    """

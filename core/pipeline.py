@@ -293,7 +293,7 @@ def segment_survey(survey: Survey | str | Path, *, progress: ProgressFn | None =
 def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
                progress: ProgressFn | None = None, cancel: Callable[[], bool] | None = None,
                options: PipelineOptions = PipelineOptions(), log=None,
-               accumulators_out=None, sample_hook=None) -> dict:
+               accumulators_out=None, sample_hook=None, scheduler=None) -> dict:
     """Run the whole pipeline on a survey and write its results folder atomically.
 
     Parameters
@@ -318,12 +318,21 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
         ``row``, ``col`` (swath pixel), ``label``, ``theta_i_deg``, ``theta_o_deg``,
         ``phi_o_deg``, ``cell`` (flat grid index), ``normal``, ``w_o`` (world, ENU) and
         ``brdf`` (N, B) 1/sr. For inspection and tests; the arrays are the caller's to keep.
+    scheduler : SchedulerSpec or str, optional
+        Where the blocks of rows are computed (:func:`.scheduler.parse_scheduler`; None:
+        ``serial``). Accepted and checked; the run itself is still serial for now.
 
     Returns
     -------
     dict
         The summary written to ``summary.json``.
     """
+    from .scheduler import SchedulerSpec, parse_scheduler
+
+    if scheduler is None:
+        scheduler = SchedulerSpec()
+    elif not isinstance(scheduler, SchedulerSpec):
+        scheduler = parse_scheduler(scheduler, source="scheduler")
     if not isinstance(survey, Survey):
         survey = load_survey(survey)
     say = log or (lambda msg: None)

@@ -95,9 +95,10 @@ def run_survey_cli(survey_path, out, overwrite: bool = False, scheduler=None) ->
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .scheduler import parse_scheduler
+    from .scheduler import check_available, parse_scheduler
 
     scheduler = parse_scheduler(args.scheduler)  # before anything else: a typo costs nothing
+    check_available(scheduler)  # processes / tcp:// without dask: one line, now
     save_blend = (args.hooks or {}).get("save_blend")
     if args.blend and save_blend is None:
         raise InputError(args.blend, "--blend needs Blender: run it as 'blender --background "

@@ -137,13 +137,11 @@ def parse_scheduler(spec: str, source: str = "--scheduler") -> SchedulerSpec:
     return SchedulerSpec(name, workers=int(count))
 
 
-def dask_distributed_available() -> bool:
-    """True when ``dask.distributed`` imports (the ``processes`` and ``tcp://`` schedulers)."""
-    try:
-        _import_distributed(SchedulerSpec("processes"))
-    except SchedulerError:
-        return False
-    return True
+def check_available(spec: SchedulerSpec) -> None:
+    """Raise :class:`SchedulerError` (one line) if ``spec`` needs dask.distributed and it does
+    not import; a cheap check to make before any work (``processes`` and ``tcp://`` only)."""
+    if spec.needs_dask:
+        _import_distributed(spec)
 
 
 def _import_distributed(spec: SchedulerSpec):

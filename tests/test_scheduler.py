@@ -256,6 +256,32 @@ def test_cancel_stops_the_run(spec, data, request):
     np.testing.assert_array_equal(total["sum"], expected(data)["sum"])
 
 
+def _worker_processes():
+    import psutil
+
+    return {p for p in psutil.Process().children(recursive=True)
+            if "spawn_main" in " ".join(p.cmdline())}
+
+
+def test_ctrl_c_shuts_the_local_cluster_down(data):
+    import psutil
+
+    before = _worker_processes()
+    started = []
+
+    def ctrl_c_after_the_first_result():
+        started.append(_worker_processes() - before)
+        if len(started) > 1:
+            raise KeyboardInterrupt
+        return False
+
+    with pytest.raises(KeyboardInterrupt):
+        run_toy("processes:2", data, cancel=ctrl_c_after_the_first_result)
+    assert len(started[0]) == 2  # the two worker processes of processes:2 were running
+    gone, alive = psutil.wait_procs(started[0], timeout=30)
+    assert alive == [] and _worker_processes() - before == set()
+
+
 def test_no_answer_from_a_tcp_scheduler_is_one_line():
     with socket.socket() as sock:  # a port nobody listens on
         sock.bind(("127.0.0.1", 0))
@@ -270,11 +296,18 @@ def test_no_answer_from_a_tcp_scheduler_is_one_line():
 # --------------------------------------------------------------------------------------------
 # Without dask (the Blender extension does not bundle it)
 
-def test_without_dask_threads_run_and_dask_schedulers_say_what_to_install(data, monkeypatch):
+@pytest.fixture
+def without_dask(monkeypatch):
+    """dask and dask.distributed as if not installed (the Blender extension's case)."""
     for name in [m for m in sys.modules if m == "dask" or m.startswith(("dask.", "distributed"))]:
         monkeypatch.delitem(sys.modules, name)
     monkeypatch.setitem(sys.modules, "dask", None)  # `import dask` now raises ImportError
     monkeypatch.setitem(sys.modules, "distributed", None)
+
+
+def test_without_dask_threads_run_and_dask_schedulers_say_what_to_install(data, without_dask):
+    with pytest.raises(ImportError):
+        import distributed  # noqa: F401
     total, _, _ = run_toy("threads:2", data)
     np.testing.assert_array_equal(total["sum"], expected(data)["sum"])
     for spec in ("processes:2", "tcp://127.0.0.1:8786"):
@@ -316,6 +349,17 @@ def test_cli_refuses_a_bad_scheduler_before_reading_the_survey(tmp_path, capsys)
     assert err.startswith("spectral-brdf: error: --scheduler: 'threads:0': the number of "
                           "threads must be a positive whole number") and "\n" not in err
     assert not (tmp_path / "r").exists()
+
+
+def test_cli_without_dask_says_what_to_install_before_reading_the_survey(tmp_path, capsys,
+                                                                          without_dask):
+    status = cli.main(["run", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "r"),
+                       "--scheduler", "processes:2"])
+    assert status == 2
+    assert capsys.readouterr().err == (
+        "spectral-brdf: error: --scheduler: processes:2 needs dask.distributed, which is not "
+        "installed: install the console extra (pip install 'spectral-brdf-capture[console]') "
+        "or use --scheduler threads\n")
 
 
 @pytest.mark.parametrize("argv, want", [

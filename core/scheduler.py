@@ -186,11 +186,12 @@ class Executor:
 
     def imap(self, fn: Callable[[Any, Any], Any], items: Iterable[Any], shared: Any, *,
              retries: int = 2, cancel: Callable[[], bool] | None = None,
-             describe: Callable[[int, Any], str] | None = None) -> Iterator[tuple[int, Any]]:
+             describe: Callable[[int, Any], str] | None = None,
+             ordered: bool = False) -> Iterator[tuple[int, Any]]:
         """Run ``fn(shared, item)`` for every item; yield ``(index, result)`` as tasks finish.
 
-        Results arrive in completion order (``serial``: in order), each as soon as its task
-        finishes, so the caller can merge it, free it and report progress
+        Results arrive in completion order (``serial``, or ``ordered=True``: in order), each as
+        soon as its task finishes, so the caller can merge it, free it and report progress
         (``index`` counts from 0 in the order of ``items``). ``items`` is read lazily and at
         most ``2 x workers`` tasks are in flight, so memory stays flat for long swaths.
 
@@ -210,6 +211,11 @@ class Executor:
             finished and raises :class:`~.errors.Cancelled`.
         describe : callable(index, item) -> str, optional
             Names an item in messages (default ``"block <index>"``).
+        ordered : bool
+            Yield in the order of ``items`` instead: a result that finishes early is held
+            back (held results count in the ``2 x workers`` window, so memory stays bounded).
+            For merges whose rounding depends on the order (float sums), to get the same bits
+            under every scheduler.
 
         Raises
         ------
@@ -226,12 +232,36 @@ class Executor:
     def _name(self, describe, index, item) -> str:
         return describe(index, item) if describe is not None else f"block {index}"
 
+    def _room(self, pending, held) -> int:
+        """How many more items to submit now: the window minus running and held-back tasks."""
+        return max(0, IN_FLIGHT_PER_WORKER * self.workers - len(pending) - len(held))
+
+
+class _Reorder:
+    """Passes ``(index, result)`` on, or (``ordered``) holds it back until its turn."""
+
+    def __init__(self, ordered: bool):
+        self.ordered, self.next, self.held = ordered, 0, {}
+
+    def __len__(self) -> int:
+        return len(self.held)
+
+    def push(self, index: int, result: Any) -> Iterator[tuple[int, Any]]:
+        if not self.ordered:
+            yield index, result
+            return
+        self.held[index] = result
+        while self.next in self.held:
+            yield self.next, self.held.pop(self.next)
+            self.next += 1
+
 
 class _SerialExecutor(Executor):
     def __init__(self, spec: SchedulerSpec):
         self.spec, self.workers = spec, 1
 
-    def imap(self, fn, items, shared, *, retries=2, cancel=None, describe=None):
+    def imap(self, fn, items, shared, *, retries=2, cancel=None, describe=None,
+             ordered=False):
         for index, item in enumerate(items):
             _check_cancel(cancel)
             yield index, fn(shared, item)
@@ -241,13 +271,15 @@ class _ThreadExecutor(Executor):
     def __init__(self, spec: SchedulerSpec, pool: cf.ThreadPoolExecutor, workers: int):
         self.spec, self._pool, self.workers = spec, pool, workers
 
-    def imap(self, fn, items, shared, *, retries=2, cancel=None, describe=None):
+    def imap(self, fn, items, shared, *, retries=2, cancel=None, describe=None,
+             ordered=False):
         todo = enumerate(items)
         pending: dict[cf.Future, int] = {}
+        out = _Reorder(ordered)
         try:
             while True:
                 _check_cancel(cancel)
-                for index, item in islice(todo, IN_FLIGHT_PER_WORKER * self.workers - len(pending)):
+                for index, item in islice(todo, self._room(pending, out)):
                     pending[self._pool.submit(fn, shared, item)] = index
                 if not pending:
                     return
@@ -256,7 +288,7 @@ class _ThreadExecutor(Executor):
                     index = pending.pop(future)
                     result = future.result()
                     _check_cancel(cancel)
-                    yield index, result
+                    yield from out.push(index, result)
         finally:
             # On an error, a cancel or an abandoned iterator: drop what has not started and let
             # the running tasks finish, so none still reads the caller's files afterwards.
@@ -305,7 +337,8 @@ class _DaskExecutor(Executor):
             future = self._current[key] = self._scatter(self._objects[key])
         return future
 
-    def imap(self, fn, items, shared, *, retries=2, cancel=None, describe=None):
+    def imap(self, fn, items, shared, *, retries=2, cancel=None, describe=None,
+             ordered=False):
         from distributed import as_completed
         from distributed.client import FutureCancelledError
         from distributed.scheduler import KilledWorker
@@ -317,6 +350,7 @@ class _DaskExecutor(Executor):
         deaths: dict[int, int] = {}
         attempts: dict[int, int] = {}
         finished = as_completed(loop=client.loop)
+        out = _Reorder(ordered)
 
         def submit(index, item):
             future = client.submit(fn, self._live_shared(shared), item, pure=False)
@@ -338,7 +372,7 @@ class _DaskExecutor(Executor):
         try:
             while True:
                 _check_cancel(cancel)
-                for index, item in islice(todo, IN_FLIGHT_PER_WORKER * self.workers - len(pending)):
+                for index, item in islice(todo, self._room(pending, out)):
                     submit(index, item)
                 if not pending:
                     return
@@ -363,7 +397,7 @@ class _DaskExecutor(Executor):
                         submit(index, item)
                         continue
                     _check_cancel(cancel)
-                    yield index, result
+                    yield from out.push(index, result)
         finally:
             if pending:
                 with contextlib.suppress(Exception):

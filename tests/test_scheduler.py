@@ -177,15 +177,52 @@ def test_input_error_survives_pickling():
 def test_same_answer_under_every_scheduler(spec, data, request):
     if spec == "external":
         spec = request.getfixturevalue("external_scheduler")
-    total, seen, lines = run_toy(spec, data)
+    lines = []
+    with open_executor(spec, log=lines.append) as ex:
+        shared = ex.share({"data": data})
+        total, seen = merge(ex.imap(block_sums, blocks(), shared))
+        ordered = list(ex.imap(block_sums, blocks(), shared, ordered=True))
     want = expected(data)
     for key in want:
         np.testing.assert_array_equal(total[key], want[key])
     assert sorted(seen) == list(range(N_BLOCKS))  # every block exactly once
     if spec == "serial":
         assert seen == list(range(N_BLOCKS))  # in order
+    # ordered=True: in the order of the items, each the block's own partial
+    assert [index for index, _ in ordered] == list(range(N_BLOCKS))
+    for (index, part), block in zip(ordered, blocks()):
+        np.testing.assert_array_equal(part["sum"], data[block[0]:block[1]].sum(axis=0))
     if spec.startswith(("processes", "tcp")):
         assert lines and lines[0].startswith("scheduler: ")
+
+
+def slow_first(shared, block):
+    """Block 0 finishes only after three later blocks have (threads only)."""
+    if block[0] == 0:
+        for _ in range(3000):
+            if len(shared["done"]) >= 3:
+                break
+            threading.Event().wait(0.01)
+        shared["pulled_when_0_ends"] = len(shared["pulled"])
+    else:
+        shared["done"].append(block[0])
+    return block[0]
+
+
+def test_ordered_holds_early_results_back_within_the_window():
+    shared = {"done": [], "pulled": []}
+
+    def items():
+        for start in range(0, 12 * BLOCK, BLOCK):
+            shared["pulled"].append(start)
+            yield (start, start + BLOCK)
+
+    with open_executor("threads:2") as ex:
+        out = list(ex.imap(slow_first, items(), shared, ordered=True))
+    assert out == [(i, i * BLOCK) for i in range(12)]
+    assert shared["done"][:3] == [BLOCK, 2 * BLOCK, 3 * BLOCK]  # 1-3 finished before 0
+    # Held-back results count in the window of 2 x 2: nothing more was read meanwhile.
+    assert shared["pulled_when_0_ends"] == 4
 
 
 def test_imap_reads_items_lazily_with_bounded_tasks_in_flight():

@@ -362,9 +362,10 @@ class _DaskExecutor(Executor):
             attempts[index] = attempts.get(index, 0) + 1
             name = self._name(describe, index, item)
             if attempts[index] > retries:
-                raise SchedulerError("scheduler", f"a worker died {deaths[index]} times on "
-                                     f"{name}: it crashed or ran out of memory; try fewer "
-                                     "workers or --scheduler threads") from None
+                times = "once" if deaths[index] == 1 else f"{deaths[index]} times"
+                raise SchedulerError("scheduler", f"a worker died {times} on {name}: it "
+                                     "crashed or ran out of memory; try fewer workers or "
+                                     "--scheduler threads") from None
             self._log(f"scheduler: a worker died on {name}; running it again "
                       f"({attempts[index]} of {retries})")
             submit(index, item)

@@ -259,12 +259,14 @@ def test_input_error_in_a_task_reaches_the_caller_unchanged(spec, data, request)
 
 def test_a_worker_that_dies_once_is_replaced_and_the_block_run_again(data, tmp_path):
     flag = tmp_path / "died"
-    total, seen, lines = run_toy("processes:2", data, fn=die_once, items=blocks(str(flag)))
+    total, seen, lines = run_toy("processes:2", data, fn=die_once, items=blocks(str(flag)),
+                                 describe=lambda index, block: f"rows {block[0]}-{block[1]}")
     assert flag.exists()  # the worker really died once
     for key, want in expected(data).items():
         np.testing.assert_array_equal(total[key], want)
     assert sorted(seen) == list(range(N_BLOCKS))
-    assert "scheduler: a worker died on block 1; running it again (1 of 2)" in lines
+    assert f"scheduler: a worker died on rows {BLOCK}-{2 * BLOCK}; running it again (1 of 2)" \
+        in lines
 
 
 def test_a_worker_that_keeps_dying_is_one_line(data):

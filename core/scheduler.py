@@ -146,8 +146,7 @@ def check_available(spec: SchedulerSpec) -> None:
 
 def _import_distributed(spec: SchedulerSpec):
     try:
-        import dask  # noqa: F401
-        import distributed
+        import distributed  # imports dask
     except ImportError:
         raise SchedulerError("--scheduler", f"{spec} {_INSTALL_HINT}") from None
     return distributed

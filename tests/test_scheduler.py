@@ -10,6 +10,7 @@ so that the workers can unpickle them.
 
 from __future__ import annotations
 
+import importlib
 import logging
 import os
 import pickle
@@ -321,6 +322,20 @@ def test_ctrl_c_shuts_the_local_cluster_down(data):
     assert alive == [] and _worker_processes() - before == set()
 
 
+def test_a_tcp_scheduler_without_workers_is_one_line():
+    import distributed
+
+    with distributed.LocalCluster(n_workers=0, processes=False, protocol="tcp",
+                                  dashboard_address=None,
+                                  scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                                  silence_logs=logging.CRITICAL) as cluster:
+        address = cluster.scheduler_address
+        with pytest.raises(SchedulerError) as err:
+            with open_executor(address, connect_timeout_s=0.5):
+                pass
+    assert str(err.value) == f"{address}: the dask scheduler has no workers (waited 0.5 s)"
+
+
 def test_no_answer_from_a_tcp_scheduler_is_one_line():
     with socket.socket() as sock:  # a port nobody listens on
         sock.bind(("127.0.0.1", 0))
@@ -346,7 +361,7 @@ def without_dask(monkeypatch):
 
 def test_without_dask_threads_run_and_dask_schedulers_say_what_to_install(data, without_dask):
     with pytest.raises(ImportError):
-        import distributed  # noqa: F401
+        importlib.import_module("distributed")
     total, _, _ = run_toy("threads:2", data)
     np.testing.assert_array_equal(total["sum"], expected(data)["sum"])
     for spec in ("processes:2", "tcp://127.0.0.1:8786"):

@@ -30,7 +30,6 @@ disk-backed :class:`.binning.SampleStore` for the trimmed statistics.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import math
@@ -49,6 +48,8 @@ from . import sensor, shadows, skyview, solar
 from . import sky as sky_mod
 from . import folders, limits, statistics, validation, work
 from . import truth as truth_mod
+from . import errors
+from . import scheduler as scheduler_mod
 from .errors import InputError
 from .io.cube import open_cube
 from .io.pointcloud import read_point_cloud
@@ -59,8 +60,7 @@ from .scene import SceneContext
 DISCARD_REASONS = work.DISCARD_REASONS
 
 
-class Cancelled(Exception):
-    """Raised inside :func:`run_survey` when ``cancel()`` returns True; nothing is written."""
+Cancelled = errors.Cancelled  # raised when ``cancel()`` returns True; nothing is written
 
 
 @dataclass(frozen=True)
@@ -326,19 +326,21 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
         ``brdf`` (N, B) 1/sr. For inspection and tests; the arrays are the caller's to keep.
     scheduler : SchedulerSpec or str, optional
         Where the blocks of rows are computed (:func:`.scheduler.parse_scheduler`; None:
-        ``serial``). Accepted and checked; the run itself is still serial for now.
+        ``serial``). Every scheduler gives the serial run's numbers (docs/PIPELINE.md, "Work
+        unit"); ``sample_hook`` needs an in-process one (serial or threads).
 
     Returns
     -------
     dict
         The summary written to ``summary.json``.
     """
-    from .scheduler import SchedulerSpec, parse_scheduler
-
     if scheduler is None:
-        scheduler = SchedulerSpec()
-    elif not isinstance(scheduler, SchedulerSpec):
-        scheduler = parse_scheduler(scheduler, source="scheduler")
+        scheduler = scheduler_mod.SchedulerSpec()
+    elif not isinstance(scheduler, scheduler_mod.SchedulerSpec):
+        scheduler = scheduler_mod.parse_scheduler(scheduler, source="scheduler")
+    if sample_hook is not None and scheduler.kind not in ("serial", "threads"):
+        raise ValueError("sample_hook needs an in-process scheduler (serial or threads)")
+    scheduler_mod.check_available(scheduler)
     if not isinstance(survey, Survey):
         survey = load_survey(survey)
     say = log or (lambda msg: None)
@@ -354,7 +356,8 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
     writer.open()
     scratch = folders.make_scratch(writer.path.parent, folders.SAMPLES_PREFIX)  # with a lock
     try:
-        summary, states = _run(survey, writer, scratch, options, report, say, sample_hook)
+        summary, states = _run(survey, writer, scratch, options, report, say, sample_hook,
+                               scheduler, cancel)
         summary["timing_s"] = round(time.perf_counter() - t_start, 3)
         writer.write_summary(summary)
         writer.write_report(report_markdown(summary))
@@ -550,7 +553,7 @@ def flight_shadows(scene: SceneContext, w_i, options: PipelineOptions, sky_mode:
 
 
 def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOptions, report,
-         say, sample_hook=None) -> tuple[dict, list]:
+         say, sample_hook=None, scheduler=None, cancel=None) -> tuple[dict, list]:
     brdf = survey.brdf
     # issue 11: truth schema, memory budget and disk space, decided before any heavy work
     limits.check_run(survey, writer.path.parent, rows_per_chunk=opt.rows_per_chunk,
@@ -639,16 +642,28 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     passes = 2 if sky_mode != "none" else 1
     done_rows = [0]
 
-    def run_pass(phase: str, blocks, on_result, what: str, pass_no: int) -> None:
-        def chunk_done(rows: int) -> None:  # in-process: progress and cancel per chunk
+    def run_pass(blocks, on_result, what: str, pass_no: int) -> None:
+        """Every block through the scheduler, merged in block order (the serial order)."""
+        def rows_done(rows: int) -> None:
             done_rows[0] += rows
             report(0.05 + 0.8 * (pass_no + done_rows[0] / total_rows) / passes, what)
 
-        _merge_in_order(executor.imap(functools.partial(work.run_block, on_chunk=chunk_done)
-                                      if executor.in_process else work.run_block,
-                                      blocks, shared),
-                        len(blocks), on_result,
-                        progress=None if executor.in_process else chunk_done)
+        in_process = executor.spec.kind in ("serial", "threads")
+        # in-process: progress and cancellation after every chunk; else after every block
+        task = functools.partial(work.run_block, on_chunk=rows_done) if in_process \
+            else work.run_block
+        merged = 0
+        for _, res in executor.imap(task, blocks, shared, ordered=True,
+                                    cancel=cancel, describe=describe):
+            if not in_process:
+                rows_done(res.block.row1 - res.block.row0)
+            on_result(res)
+            merged += 1
+        if merged != len(blocks):
+            raise RuntimeError(f"the scheduler returned {merged} of {len(blocks)} blocks")
+
+    def describe(_index, block) -> str:
+        return (f"swath '{ctx.swaths[block.swath].name}' rows {block.row0}-{block.row1}")
 
     def take_labels(res: work.BlockResult) -> None:
         b = res.block
@@ -656,7 +671,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             labels[b.swath][b.row0:b.row1] = res.labels
             masked[b.swath] += res.n_masked
 
-    with _open_executor(None, log=say) as executor:
+    with scheduler_mod.open_executor(scheduler, log=say) as executor:
         shared = executor.share(ctx)
         if sky_mode != "none":
             sky_accs = [sky_mod.SkyAccumulator(len(survey.materials), sw.band_idx.size)
@@ -666,7 +681,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                 take_labels(res)
                 sky_accs[res.block.swath].merge(res.sky)
 
-            run_pass("sky", work.plan_blocks(ctx, "sky", opt.block_rows), sky_result,
+            run_pass(work.plan_blocks(ctx, "sky", opt.block_rows), sky_result,
                      "labels and the sky", 0)
             for job, sw in zip(jobs, ctx.swaths):
                 skies[sw.index] = _swath_sky(survey, job, sky_accs[sw.index])
@@ -684,7 +699,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             for st, part in zip(states, res.states):
                 _merge_state(st, part)
 
-        run_pass("samples", blocks, sample_result, "BRDF samples", passes - 1)
+        run_pass(blocks, sample_result, "BRDF samples", passes - 1)
 
     swaths_out = []
     for job, sw in zip(jobs, ctx.swaths):
@@ -759,39 +774,6 @@ def _swath_sky(survey: Survey, job: "_SwathJob", acc: "sky_mod.SkyAccumulator"
                          f"'{job.swath.name}' has {reason}; set sky = \"none\" or lower "
                          "min_shadow_pixels")
     return sky_mod.SkyEstimate.none(n_mat, job.band_idx.size, reason)
-
-
-class _SerialExecutor:
-    """Runs the blocks one after the other in this process."""
-
-    in_process = True
-
-    def share(self, obj):
-        return obj
-
-    def imap(self, fn, items, shared):
-        for i, item in enumerate(items):
-            yield i, fn(shared, item)
-
-
-@contextlib.contextmanager
-def _open_executor(scheduler, log=None):
-    yield _SerialExecutor()
-
-
-def _merge_in_order(results, n: int, on_result, progress=None) -> None:
-    """Hand ``(index, BlockResult)`` pairs arriving in any order to ``on_result`` in index
-    order (the serial order: every scheduler merges the same partials the same way)."""
-    waiting, next_index = {}, 0
-    for i, res in results:
-        if progress is not None:
-            progress(res.block.row1 - res.block.row0)
-        waiting[i] = res
-        while next_index in waiting:
-            on_result(waiting.pop(next_index))
-            next_index += 1
-    if next_index != n:
-        raise RuntimeError(f"the scheduler returned {next_index} of {n} blocks")
 
 
 def _merge_state(into: "_MaterialState", part: "_MaterialState") -> None:

@@ -34,7 +34,7 @@ import dataclasses
 import math
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -44,18 +44,18 @@ from . import bands as bands_mod
 from . import binning, dsm, forecast, frames, gaps, geometry, normals, radiance, references, sam
 from . import sensor, shadows, skyview, solar
 from . import sky as sky_mod
-from . import folders, limits, statistics, validation
+from . import folders, limits, statistics
 from . import truth as truth_mod
 from .errors import InputError
 from .io.cube import open_cube
 from .io.pointcloud import read_point_cloud
 from .io.survey import SensorTrajectory, Survey, load_survey
 from .results import ResultsWriter, report_markdown
+from . import finish, partials
 
 # Reasons a segmented sample does not reach the BRDF grid (summary.json `discarded`), in the
-# order they are tested: each sample is counted under the first one it fails.
-DISCARD_REASONS = ("no_point_cloud", "shadow", "height_step", "rough_geometry", "grazing_sun",
-                   "facing_away", "outside_grid", "nan")
+# order they are tested: each sample is counted under the first one it fails (core/partials.py).
+DISCARD_REASONS = partials.DISCARD_REASONS
 
 
 class Cancelled(Exception):
@@ -146,33 +146,8 @@ ProgressFn = Callable[[float, str], None]
 # Per-material state
 
 
-@dataclass
-class _MaterialState:
-    name: str
-    label: int
-    slug: str
-    acc: binning.BrdfAccumulator
-    store: binning.SampleStore
-    normal_counts: np.ndarray
-    forecast: forecast.ForecastReducer | None = None
-    segmented: int = 0
-    refined: int = 0
-    discarded: dict = field(default_factory=lambda: {r: 0 for r in DISCARD_REASONS})
-    truth_acc: binning.BrdfAccumulator | None = None  # true BRDF of the validated samples
-    untrue_acc: binning.BrdfAccumulator | None = None  # measured BRDF of samples with no truth
-    # With a truth and a sky correction: the BRDF without it (the naive cosine correction), and
-    # the untrue samples' share of it, for the with/without comparison of the validation.
-    naive_acc: binning.BrdfAccumulator | None = None
-    naive_untrue_acc: binning.BrdfAccumulator | None = None
-    normal_err_planar: validation.AngleHistogram | None = None
-    normal_err_all: validation.AngleHistogram | None = None
-    # Per cell: mean theta_i, theta_o, cos phi_o, sin phi_o of the used samples (brdf.npz's
-    # mean-angle keys: fitting evaluates models there, not at the cell centre).
-    angle_acc: binning.BrdfAccumulator | None = None
-
-    @property
-    def used(self) -> int:
-        return int(self.acc.count.sum())
+# The per-material reductions live in core/partials.py (mergeable, saved in DIR/state/).
+_MaterialState = partials.MaterialPartial
 
 
 # --------------------------------------------------------------------------------------------
@@ -293,7 +268,7 @@ def segment_survey(survey: Survey | str | Path, *, progress: ProgressFn | None =
 def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
                progress: ProgressFn | None = None, cancel: Callable[[], bool] | None = None,
                options: PipelineOptions = PipelineOptions(), log=None,
-               accumulators_out=None, sample_hook=None) -> dict:
+               accumulators_out=None, sample_hook=None, keep_state: bool = True) -> dict:
     """Run the whole pipeline on a survey and write its results folder atomically.
 
     Parameters
@@ -318,6 +293,10 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
         ``row``, ``col`` (swath pixel), ``label``, ``theta_i_deg``, ``theta_o_deg``,
         ``phi_o_deg``, ``cell`` (flat grid index), ``normal``, ``w_o`` (world, ENU) and
         ``brdf`` (N, B) 1/sr. For inspection and tests; the arrays are the caller's to keep.
+    keep_state : bool
+        Save the run's reductions and sample store in ``DIR/state/`` (docs/RESULTS.md), so
+        that the folder can be merged with others (``spectral-brdf merge``). False
+        (``--lean``): no ``state/``; the folder cannot be merged.
 
     Returns
     -------
@@ -339,7 +318,13 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
     writer.open()
     scratch = folders.make_scratch(writer.path.parent, folders.SAMPLES_PREFIX)  # with a lock
     try:
-        summary, states = _run(survey, writer, scratch, options, report, say, sample_hook)
+        summary, partial, meta = _run(survey, writer, scratch, options, report, say,
+                                      sample_hook)
+        states = partial.materials
+        if keep_state:  # the stores' chunk files are moved from the scratch, not copied
+            partial.save(writer.path, meta)
+        summary["state"] = {"saved": bool(keep_state), "run_id": meta["run_id"],
+                            "bytes": partials.state_size_bytes(writer.path)}
         summary["timing_s"] = round(time.perf_counter() - t_start, 3)
         writer.write_summary(summary)
         writer.write_report(report_markdown(summary))
@@ -559,33 +544,22 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         del seg
 
     report(0.86, "statistics")
-    materials_out = []
-    for st in states:
-        materials_out.append(_finish_material(st, survey, grid, wavelengths_used, writer, opt,
-                                              plan=plan, truth=truth))
-        report(0.86 + 0.12 * len(materials_out) / len(states), f"{st.name}: written")
-
-    summary = {
-        "survey": {"name": survey.name, "path": str(survey.path), "crs": survey.crs},
-        "grid": {"theta_i_edges_deg": [float(e) for e in grid.theta_i_edges_deg],
-                 "theta_o_bins": grid.theta_o_bins, "phi_o_bins": grid.phi_o_bins},
-        "bands": {"count": int(wavelengths_used.size),
-                  "range_nm": [float(wavelengths_used[0]), float(wavelengths_used[-1])],
-                  "report_band_nm": float(brdf.report_band_nm), "dropped": bands.dropped},
-        "point_cloud": {"path": str(cloud.path), "points": int(cloud.count),
-                        "points_outside_dsm": int(points_outside),
-                        "origin": [float(v) for v in origin], "dsm_cell_m": cell},
-        "geometry": {**rules.to_dict(), **support.to_dict(), "support_checks": checks,
-                     "shadow_margin_m": float(opt.shadow_margin_m),
-                     "height_step_m": opt.height_step_m, "refine_normals": bool(opt.refine_normals),
-                     "normals_refined": int(sum(st.refined for st in states))},
-        "flights": flights_out,
-        "swaths": swaths_out,
-        "materials": materials_out,
-    }
-    if truth is not None:
-        summary["validation"] = truth_mod.overall_validation(states, confusion, survey, brdf)
-    return summary, states
+    meta = finish.run_meta(
+        survey, grid, wavelengths_used,
+        {"count": int(wavelengths_used.size),
+         "range_nm": [float(wavelengths_used[0]), float(wavelengths_used[-1])],
+         "report_band_nm": float(brdf.report_band_nm), "dropped": bands.dropped},
+        plan, opt, truth=truth is not None,
+        point_cloud={"path": str(cloud.path), "points": int(cloud.count),
+                     "points_outside_dsm": int(points_outside),
+                     "origin": [float(v) for v in origin], "dsm_cell_m": cell},
+        geometry={**rules.to_dict(), **support.to_dict(), "support_checks": checks,
+                  "shadow_margin_m": float(opt.shadow_margin_m),
+                  "height_step_m": opt.height_step_m, "refine_normals": bool(opt.refine_normals)},
+        flights=flights_out, swaths=swaths_out)
+    partial = partials.RunPartial(materials=states, confusion=confusion)
+    summary = finish.finish_run(meta, partial, writer, opt, scratch=scratch, report=report)
+    return summary, partial, meta
 
 
 def _swath_sky(survey: Survey, job: "_SwathJob", labels, sources, sky_geometry, opt,
@@ -621,23 +595,7 @@ def _swath_sky(survey: Survey, job: "_SwathJob", labels, sources, sky_geometry, 
     return sky_mod.SkyEstimate.none(n_mat, job.band_idx.size, reason)
 
 
-def _new_states(survey, grid, n_bands, scratch, with_truth, plan,
-                with_naive: bool = False) -> list[_MaterialState]:
-    out = []
-    for m in survey.materials:
-        out.append(_MaterialState(
-            name=m.name, label=m.label, slug=m.slug,
-            acc=binning.BrdfAccumulator(grid, n_bands),
-            # 8192 buffered spectra per material (6.6 MB at 200 bands) before a chunk file
-            store=binning.SampleStore(scratch / m.slug, n_bands, chunk_rows=8192),
-            normal_counts=np.zeros(grid.shape, dtype=np.int64),
-            angle_acc=binning.BrdfAccumulator(grid, 4),
-            forecast=forecast.ForecastReducer(grid, plan),
-            truth_acc=binning.BrdfAccumulator(grid, n_bands) if with_truth else None,
-            naive_acc=binning.BrdfAccumulator(grid, n_bands) if with_naive else None,
-            normal_err_planar=validation.AngleHistogram() if with_truth else None,
-            normal_err_all=validation.AngleHistogram() if with_truth else None))
-    return out
+_new_states = partials.new_material_partials
 
 
 @dataclass(frozen=True, eq=False)
@@ -794,46 +752,7 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
                                         None if f_naive is None else f_naive[sel])
 
 
-def _mean_angles_deg(angle_acc: binning.BrdfAccumulator) -> dict:
-    m = angle_acc.mean()
-    return {"theta_i_mean_deg": m[..., 0], "theta_o_mean_deg": m[..., 1],
-            "phi_o_mean_deg": np.degrees(np.arctan2(m[..., 3], m[..., 2])) % 360.0}
-
-
-def _finish_material(st: _MaterialState, survey, grid, wl, writer, opt, plan, truth) -> dict:
-    brdf = survey.brdf
-    st.store.flush()
-    count = st.acc.count
-    mean = st.acc.mean().astype(np.float32)
-    std = st.acc.std().astype(np.float32)
-    t_count, t_mean, t_std = binning.trimmed_stats_bounded(
-        st.store, grid, st.store.directory.parent / f"{st.slug}.trim",
-        trim_fraction=opt.trim_fraction)
-    writer.write_material_brdf(
-        st.slug, wl, grid.theta_i_edges_deg, grid.theta_o_edges_deg, grid.phi_o_edges_deg,
-        count, mean, std, trimmed_mean=t_mean, trimmed_std=t_std, trimmed_count=t_count,
-        trim_fraction=opt.trim_fraction, material_name=st.name,
-        mean_angles_deg=_mean_angles_deg(st.angle_acc))
-    writer.write_material_figures(st.slug, count, mean, wl, grid.theta_i_edges_deg,
-                                  report_band_nm=brdf.report_band_nm, material_name=st.name)
-    samples = {"segmented": st.segmented, "used": st.used, "discarded": dict(st.discarded)}
-    ms = statistics.material_summary(st.acc, trimmed=(t_count, t_mean, t_std),
-                                     normal_cell_counts=st.normal_counts, samples=samples,
-                                     min_samples=brdf.min_cell_samples)
-    fc = None
-    if st.used:
-        n_kept, wo_kept = st.forecast.samples()
-        fc = forecast.forecast_occupation(n_kept, wo_kept, plan, grid,
-                                          flight_counts=opt.forecast_flights)
-    entry = {"id": st.label, "name": st.name, "slug": st.slug}
-    entry.update(statistics.results_fields(ms, fc))
-    entry.setdefault("forecast_coverage_pct", {str(c): None for c in opt.forecast_flights})
-    entry["samples_refined"] = int(st.refined)
-    if fc is not None:
-        entry["forecast_flights"] = [f.to_dict() if hasattr(f, "to_dict") else f for f in plan]
-    if truth is not None:
-        entry["validation"] = truth_mod.material_validation(st, brdf)
-    return entry
+_mean_angles_deg = finish.mean_angles_deg
 
 
 # --------------------------------------------------------------------------------------------

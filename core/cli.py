@@ -74,7 +74,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                     run_pipeline=not args.generate_only, realistic=args.realistic)
 
 
-def run_survey_cli(survey_path, out, overwrite: bool = False) -> int:
+def run_survey_cli(survey_path, out, overwrite: bool = False, lean: bool = False) -> int:
     """``spectral-brdf run``: run, print the tables and the validation, return the status."""
     def progress(fraction, message, _last=[-1.0]):
         if fraction - _last[0] >= 0.1 or fraction >= 1.0:
@@ -84,7 +84,8 @@ def run_survey_cli(survey_path, out, overwrite: bool = False) -> int:
     from .pipeline import run_survey
     from .results import print_tables
 
-    summary = run_survey(survey_path, out, overwrite=overwrite, progress=progress)
+    summary = run_survey(survey_path, out, overwrite=overwrite, progress=progress,
+                         keep_state=not lean)
     print_tables(summary)
     print(f"results written to {Path(out).resolve()}")
     return 0
@@ -96,11 +97,27 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.blend and save_blend is None:
         raise InputError(args.blend, "--blend needs Blender: run it as 'blender --background "
                          "--command spectral_brdf run SURVEY --out DIR --blend FILE'")
-    status = run_survey_cli(args.survey, args.out, overwrite=args.overwrite)
+    status = run_survey_cli(args.survey, args.out, overwrite=args.overwrite, lean=args.lean)
     if status == EXIT_OK and args.blend:
         save_blend(args.survey, args.out, args.blend)
         print(f"scene saved to {args.blend}")
     return status
+
+
+def _cmd_merge(args: argparse.Namespace) -> int:
+    from .merge import merge_results, parse_material_map
+    from .results import print_tables
+
+    def progress(fraction, message, _last=[-1.0]):
+        if fraction - _last[0] >= 0.1 or fraction >= 1.0:
+            _last[0] = fraction
+            print(f"[{fraction * 100:5.1f} %] {message}", file=sys.stderr)
+
+    summary = merge_results(args.results, args.out, material_map=parse_material_map(args.material),
+                            overwrite=args.overwrite, progress=progress)
+    print_tables(summary)
+    print(f"{len(args.results)} results folders merged into {Path(args.out).resolve()}")
+    return EXIT_OK
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -143,7 +160,21 @@ def build_parser(prog: str = "spectral-brdf") -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing results folder")
     p.add_argument("--blend", metavar="FILE",
                    help="also save a .blend with the imported survey and results (Blender only)")
+    p.add_argument("--lean", action="store_true",
+                   help="do not keep the run's state/ (its reductions and every sample, ~4 x "
+                        "bands bytes a sample): smaller, but it cannot be merged")
     p.set_defaults(handler=_cmd_run)
+
+    p = sub.add_parser("merge", help="merge results folders of runs of one campaign into one "
+                                     "(docs/PIPELINE.md, 'Campaign merge')")
+    p.add_argument("results", nargs="+", metavar="RESULTS",
+                   help="results folders (with their state/), merged in this order")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="merged results folder (written atomically)")
+    p.add_argument("--material", action="append", default=[], metavar="OLD=NEW",
+                   help="merge a folder's material OLD under the name NEW (repeatable)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing results folder")
+    p.set_defaults(handler=_cmd_merge)
 
     p = sub.add_parser("export", help="export the measured BRDFs of a results folder "
                                       "(tekari, merl, mitsuba, materialx, usd; docs/EXPORT.md)")

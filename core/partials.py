@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -322,6 +323,8 @@ class RunPartial:
 def move_store(store: binning.SampleStore, directory) -> binning.SampleStore:
     """Move a store's chunk files into a new store in ``directory`` (renames, in order)."""
     store.flush()
+    if Path(directory).resolve() == store.directory.resolve():
+        return store  # already there (a merge writes its store in place)
     out = binning.SampleStore(directory, store.n_bands, chunk_rows=store.chunk_rows)
     if out.chunk_paths():
         raise ValueError(f"{directory} already holds a sample store")
@@ -337,23 +340,35 @@ def save_state(folder, meta: dict, partial: RunPartial) -> Path:
     return partial.save(folder, meta)
 
 
-def load_state(folder) -> tuple[dict, RunPartial]:
-    """``(meta, partial)`` of a results folder's ``state/``; InputError (one line, naming the
-    folder) when it has none or it is not readable. The stores are opened in place (read)."""
+def read_state(folder) -> dict:
+    """``state/state.json`` of a results folder (``format``, ``meta``, ``materials``: name,
+    label, slug, band count and counts of each), checked; InputError (one line, naming the
+    folder) when it has none or it is not readable. Reads no array."""
     folder = Path(folder)
-    state = folder / STATE_DIR
-    path = state / STATE_JSON
+    path = folder / STATE_DIR / STATE_JSON
     if not path.is_file():
         raise InputError(folder, "has no state/ (a run with --lean, or an older version): it "
                                  "cannot be merged; run the survey again without --lean")
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
         fmt = doc["format"]
-        meta, descs = doc["meta"], doc["materials"]
+        if not isinstance(doc["meta"], dict) or not isinstance(doc["materials"], list):
+            raise TypeError("meta or materials of the wrong type")
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(path, f"is not a readable run state ({exc})") from None
     if fmt != STATE_FORMAT:
         raise InputError(path, f"has state format {fmt!r}; this version reads {STATE_FORMAT!r}")
+    return doc
+
+
+def load_state(folder) -> tuple[dict, RunPartial]:
+    """``(meta, partial)`` of a results folder's ``state/`` (:func:`read_state`, then the
+    arrays); InputError naming the folder if it is missing or damaged. The stores are opened
+    in place, for reading."""
+    folder = Path(folder)
+    state = folder / STATE_DIR
+    doc = read_state(folder)
+    meta, descs = doc["meta"], doc["materials"]
     try:
         g = meta["grid"]
         grid = binning.BinGrid(tuple(g["theta_i_edges_deg"]), int(g["theta_o_bins"]),
@@ -370,7 +385,7 @@ def load_state(folder) -> tuple[dict, RunPartial]:
                 materials.append(MaterialPartial.from_arrays(d, arrays, grid, store, mdir))
     except InputError:
         raise
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as exc:
         raise InputError(state, f"is damaged ({type(exc).__name__}: {exc})") from None
     return meta, RunPartial(materials=materials, confusion=confusion)
 

@@ -14,6 +14,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -93,7 +94,15 @@ def test_results_layout_matches_docs(tiny_run):
             expected.add(f"materials/{slug(m)}/{f}")
     for s in ("swath-1", "swath-2"):
         expected |= {f"labels/{s}_labels.hdr", f"labels/{s}_labels.img"}
-    assert names == expected
+    # state/ (docs/RESULTS.md): the run's reductions and sample store, for spectral-brdf merge
+    expected |= {"state/state.json", "state/run.npz"}
+    for m in MATERIALS:
+        expected |= {f"state/materials/{slug(m)}/reductions.npz",
+                     f"state/materials/{slug(m)}/samples/store.json"}
+    chunks = {n for n in names - expected if n.startswith("state/materials/")}
+    assert chunks and all(re.fullmatch(r"state/materials/[a-z-]+/samples/chunk_\d{6}_"
+                                       r"(cells|values)\.npy", n) for n in chunks)
+    assert names - chunks == expected
     # nothing left beside the results folder: no partial folder, no sample scratch
     assert sorted(p.name for p in out.parent.iterdir()) == ["results", "results-acc"]
 

@@ -27,6 +27,7 @@ REL = 1e-12
 # the baseline holds (each names the change).
 ADDED_KEYS = {
     "summary/point_cloud/points_outside_dsm",  # issue 11: outliers do not size the DSM
+    "summary/state",  # issue 10: the run's mergeable state in DIR/state/ (run id, bytes)
 }
 
 

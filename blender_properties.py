@@ -136,6 +136,11 @@ class SPECTRAL_BRDF_PG_scene(bpy.types.PropertyGroup):
     # Results
     results_dir: StringProperty(name="Results", subtype="DIR_PATH",
                                 description="Folder of the last pipeline run")
+    add_to_results: BoolProperty(
+        name="Add to results", default=False,
+        description="Measure BRDFs adds the run to the scene's results folder (a campaign "
+                    "merge: counts add up, the statistics are those of every run together) "
+                    "instead of replacing it")
     summary_json: StringProperty(name="Summary", description="summary.json of the last run")
 
 

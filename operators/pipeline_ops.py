@@ -647,19 +647,57 @@ def attach_results(context, out_dir, survey=None, pack_images: bool = False) -> 
     return summary
 
 
-def brdf_job(context, directory: str = "", overwrite: bool = True, pack_images: bool = False):
-    """(Job, finish) of *compute_brdf*: ``run_survey`` into the results folder."""
+def brdf_job(context, directory: str = "", overwrite: bool = True, pack_images: bool = False,
+             add: bool = False):
+    """(Job, finish) of *compute_brdf*: ``run_survey`` into the results folder.
+
+    ``add`` (*Add to results*): the run goes into a temporary folder beside the results folder
+    (the scene's, when ``directory`` is empty) and is merged with it
+    (``core.merge.merge_results``), which then replaces it atomically; with no results
+    folder there yet, a plain run. A results folder without ``state/`` is refused at once.
+    """
     from ..core.pipeline import run_survey
 
     survey = scene_survey(context)
     if directory.startswith("//") and not bpy.data.filepath:
         raise InputError(directory, "a folder relative to the .blend needs a saved .blend; "
                          "save it first or choose an absolute folder")
-    out = bpy.path.abspath(directory) if directory else default_results_dir(survey.name)
+    props = scene_settings(context)
+    if directory:
+        out = bpy.path.abspath(directory)
+    elif add and props.results_dir:
+        out = bpy.path.abspath(props.results_dir)
+    else:
+        out = default_results_dir(survey.name)
     out = os.path.abspath(out)
+    add = bool(add) and os.path.isfile(os.path.join(out, "summary.json"))
+    if add:
+        from ..core.partials import read_state
+        from ..core.results import check_results_layout
+
+        check_results_layout(out)
+        read_state(out)  # a --lean folder cannot take a run: say so before running
 
     def work(progress, cancel):
-        return run_survey(survey, out, overwrite=overwrite, progress=progress, cancel=cancel)
+        if not add:
+            return run_survey(survey, out, overwrite=overwrite, progress=progress, cancel=cancel)
+        import shutil
+
+        from ..core.folders import make_scratch
+        from ..core.merge import merge_results
+
+        # ".<DIR>.partial-" scratch: removed by the next run if this process is killed
+        tmp = make_scratch(os.path.dirname(out), f".{os.path.basename(out)}.partial-add-")
+        try:
+            run_survey(survey, os.path.join(tmp, "run"), progress=lambda f, m: progress(
+                0.8 * f, m), cancel=cancel)
+            if cancel():
+                from ..core.pipeline import Cancelled
+                raise Cancelled("cancelled")
+            return merge_results([out, os.path.join(tmp, "run")], out, overwrite=True,
+                                 progress=lambda f, m: progress(0.8 + 0.2 * f, f"adding: {m}"))
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
 
     def finish(ctx, _summary):
         summary = attach_results(ctx, out, survey, pack_images=pack_images)
@@ -697,13 +735,19 @@ class SPECTRAL_BRDF_OT_compute_brdf(JobOperator, bpy.types.Operator):
     pack_images: bpy.props.BoolProperty(
         name="Pack images", default=False,
         description="Pack the figures into the .blend instead of linking the PNG files")
+    add_to_results: bpy.props.BoolProperty(
+        name="Add to results", default=False, options={"SKIP_SAVE"},
+        description="Add this run to the results folder (a campaign merge) instead of "
+                    "replacing it; also on when the scene's Add to results is")
 
     @classmethod
     def poll(cls, context):
         return poll_survey(cls, context) and cls.poll_idle()
 
     def make_job(self, context):
-        job, finish, out = brdf_job(context, self.directory, self.overwrite, self.pack_images)
+        add = self.add_to_results or scene_settings(context).add_to_results
+        job, finish, out = brdf_job(context, self.directory, self.overwrite, self.pack_images,
+                                    add=add)
 
         def done(ctx, summary):
             summary = finish(ctx, summary)

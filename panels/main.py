@@ -213,7 +213,9 @@ class SPECTRAL_BRDF_PT_brdf(_Sub, bpy.types.Panel):
         row.prop(props, "phi_o_bins")
         col.prop(props, "report_band_nm")
         col.prop(props, "sky")
-        layout.operator("spectral_brdf.compute_brdf", icon="PLAY")
+        row = layout.row(align=True)
+        row.operator("spectral_brdf.compute_brdf", icon="PLAY")
+        row.prop(props, "add_to_results", text="", icon="ADD")
         summary = scene_summary(context.scene)
         if not summary.get("materials"):
             if props.results_dir:

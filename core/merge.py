@@ -154,7 +154,7 @@ def merge_results(folders_in, out_dir, *, material_map: dict | None = None,
                                                          "folders")
     seen: dict = {}
     for p in paths:
-        check_results_layout(p)
+        check_results_layout(p, require_state=True)
         key = p.resolve()
         if key in seen:
             raise InputError(p, "is given twice; each run is merged once")

@@ -625,9 +625,12 @@ def read_material_brdf(path: str | os.PathLike) -> dict:
     raise InputError(p, "is neither a brdf.npz nor a brdf.exr")
 
 
-def check_results_layout(results_dir: str | os.PathLike) -> int:
+def check_results_layout(results_dir: str | os.PathLike, *, require_state: bool = False) -> int:
     """Return the layout version of a results folder, or raise InputError if it is not one
-    this version reads (no summary.json, no ``layout_version``, or another version)."""
+    this version reads (no summary.json, no ``layout_version``, or another version).
+
+    ``require_state``: also require a readable ``state/`` (docs/RESULTS.md, "state/"; what
+    ``spectral-brdf merge`` needs; absent after ``run --lean``)."""
     d = Path(os.fspath(results_dir))
     if not d.is_dir():
         raise InputError(d, "is not a folder (expected a results folder)")
@@ -650,6 +653,10 @@ def check_results_layout(results_dir: str | os.PathLike) -> int:
     if version > LAYOUT_VERSION:
         raise InputError(d, f"has results layout {version}, newer than layout {LAYOUT_VERSION}; "
                          "update spectral-brdf")
+    if require_state:
+        from .partials import read_state
+
+        read_state(d)
     return version
 
 

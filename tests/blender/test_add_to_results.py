@@ -72,3 +72,15 @@ def test_add_to_a_lean_folder_is_refused_before_running(imported, tmp_path, tmp_
         "merged; run the survey again without --lean")
     assert (out / "summary.json").read_bytes() == old
     assert sorted(p.name for p in tmp_path.iterdir()) == ["results"]
+
+
+def test_blender_command_line_has_merge(registration, tmp_path, tmp_path_factory, capsys):
+    """``blender --command spectral_brdf merge ...`` is the console script's merge."""
+    core = core_results_path(tmp_path_factory)
+    status = registration.cli_command(["merge", str(core), str(tmp_path / "nothing"),
+                                       "--out", str(tmp_path / "m")])
+    err = capsys.readouterr().err.strip()
+    assert status == 2
+    assert err == (f"blender --command spectral_brdf: error: {tmp_path / 'nothing'}: is not a "
+                   "folder (expected a results folder)")
+    assert not (tmp_path / "m").exists()

@@ -187,42 +187,38 @@ def merge_results(folders_in, out_dir, *, material_map: dict | None = None,
     writer.open()
     scratch = folders.make_scratch(writer.path.parent, folders.SAMPLES_PREFIX)
     try:
-        loaded = []
+        metas = [doc["meta"] for doc in docs]
+        # the forecast reducers' suns are the plan's: equal plans, equal suns
+        same_plans = all(m.get("forecast_plan") == first_meta.get("forecast_plan")
+                         for m in metas) and bool(first_meta.get("forecast_plan"))
+        with_truth = all(bool(m.get("truth")) for m in metas)
+        state_root = writer.path / partials.STATE_DIR / "materials"
+        total = None
+        # one folder in memory at a time (its accumulators; the stores stay on disk)
         for k, p in enumerate(paths):
-            report(0.02 + 0.1 * k / len(paths), f"{p.name}: reading the state")
-            meta, part = partials.load_state(p)
+            report(0.02 + 0.73 * k / len(paths), f"{p.name}: merging")
+            _, part = partials.load_state(p)
             for m in part.materials:
                 m.name = material_map.get(m.name, m.name)
-            loaded.append((p, meta, part))
-        first_part = loaded[0][2]
-        grid = finish.meta_grid(first_meta)
-        fc0 = [m.forecast for m in first_part.materials]
-        same_plans = all(
-            fc is not None and all(
-                other.material(m.name).forecast is not None
-                and partials.same_plan(fc, other.material(m.name).forecast)
-                for _, _, other in loaded[1:])
-            for m, fc in zip(first_part.materials, fc0))
-        with_truth = all(meta.get("truth") and part.has_truth for _, meta, part in loaded)
-        state_root = writer.path / partials.STATE_DIR / "materials"
-        merged = []
-        for m, fc in zip(first_part.materials, fc0):
-            slug = _slug(m.name)
-            merged.append(_empty_like(
-                m, m.name, slug, grid, state_root / slug / partials.SAMPLES_DIR,
-                fc.suns if same_plans else None, fc.min_cos_i if same_plans else None,
-                with_truth))
-        total = partials.RunPartial(materials=merged,
-                                    confusion=np.zeros_like(first_part.confusion))
-        for k, (p, meta, part) in enumerate(loaded):
-            report(0.15 + 0.6 * k / len(loaded), f"{p.name}: merging")
-            if not same_plans:
-                for m in part.materials:
+                if not same_plans:
                     m.forecast = None
-            if not with_truth:
-                for m in part.materials:
+                if not with_truth:
                     m.drop_truth()
+            if total is None:
+                grid = finish.meta_grid(first_meta)
+                merged = []
+                for m in part.materials:
+                    slug = _slug(m.name)
+                    fc = m.forecast
+                    merged.append(_empty_like(
+                        m, m.name, slug, grid, state_root / slug / partials.SAMPLES_DIR,
+                        fc.suns if fc is not None else None,
+                        fc.min_cos_i if fc is not None else None, with_truth))
+                total = partials.RunPartial(materials=merged,
+                                            confusion=np.zeros_like(part.confusion))
             total.merge(part)
+            del part
+        loaded = list(zip(paths, metas))
         meta = _merged_meta(loaded, with_truth, same_plans)
         meta["materials"] = [dict(d, name=m.name, slug=m.slug)
                              for d, m in zip(first_meta["materials"], merged)]
@@ -241,7 +237,7 @@ def merge_results(folders_in, out_dir, *, material_map: dict | None = None,
                         "differ, so Table 4 of the merge is undefined",
             "validation": "merged" if with_truth else
                           ("not merged: not every folder has a ground truth"
-                           if any(m.get("truth") for _, m, _ in loaded) else "no ground truth"),
+                           if any(m.get("truth") for m in metas) else "no ground truth"),
             "labels": labels,
         }
         summary["state"] = {"saved": True, "run_id": meta["run_id"],
@@ -259,18 +255,18 @@ def merge_results(folders_in, out_dir, *, material_map: dict | None = None,
 
 
 def _merged_meta(loaded, with_truth: bool, same_plans: bool) -> dict:
-    _, first, _ = loaded[0]
+    _, first = loaded[0]
     runs = []
-    for _, meta, _ in loaded:
+    for _, meta in loaded:
         runs.extend(meta.get("runs") or [meta["run_id"]])
     meta = dict(first)
     meta.update(
         run_id=uuid.uuid4().hex, runs=runs, truth=bool(with_truth),
         forecast_plan=list(first["forecast_plan"]) if same_plans else [],
-        flights=_dedupe([f for _, m, _ in loaded for f in m["flights"]]),
-        swaths=[s for _, m, _ in loaded for s in m["swaths"]],
+        flights=_dedupe([f for _, m in loaded for f in m["flights"]]),
+        swaths=[s for _, m in loaded for s in m["swaths"]],
         merged_from=[{"folder": str(p), "run_id": m["run_id"], "survey": m["survey"]}
-                     for p, m, _ in loaded])
+                     for p, m in loaded])
     return meta
 
 

@@ -326,3 +326,21 @@ def test_load_state_is_one_line_for_a_damaged_state(halves, tmp_path):
     with pytest.raises(InputError):
         merge_results([d, halves["b"]], tmp_path / "m")
     assert not (tmp_path / "m").exists()
+
+
+def test_different_forecast_plans_leave_table4_undefined(halves, tmp_path):
+    """Another survey day plans its forecast from another sun: the deciding samples of one
+    plan do not decide the other, so the merge says Table 4 is undefined (null), and merges
+    everything else."""
+    def plan(doc):
+        doc["meta"]["forecast_plan"][1]["azimuth_deg"] += 10.0
+    other = _copy_with_meta(halves["b"], tmp_path / "other-day", plan)
+    summary = merge_results([halves["a"], other], tmp_path / "m")
+    want = json.loads((halves["merged"] / "summary.json").read_text())
+    assert summary["merge"]["forecast"].startswith("not merged: the folders' forecast plans")
+    for g, w in zip(summary["materials"], want["materials"]):
+        assert g["forecast_coverage_pct"] == {"1": None, "2": None, "4": None}
+        assert "forecast_flights" not in g
+        assert g["samples_used"] == w["samples_used"]
+        assert g["coverage_pct"] == w["coverage_pct"]
+    _assert_json_close(json.loads(json.dumps(summary["validation"])), want["validation"])

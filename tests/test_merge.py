@@ -344,3 +344,34 @@ def test_different_forecast_plans_leave_table4_undefined(halves, tmp_path):
         assert g["samples_used"] == w["samples_used"]
         assert g["coverage_pct"] == w["coverage_pct"]
     _assert_json_close(json.loads(json.dumps(summary["validation"])), want["validation"])
+
+
+def test_materials_in_another_order_merge_by_name(halves, tmp_path):
+    """A survey listing the materials in another order: merged by name, its confusion matrix
+    permuted to the first survey's labels (RunPartial.merge; stores left empty here)."""
+    def load(folder, key):
+        part = partials.load_state(folder)[1]
+        for m in part.materials:
+            m.store = binning.SampleStore(tmp_path / key / m.slug, m.acc.n_bands)
+        return part
+
+    a, b = load(halves["a"], "a"), load(halves["b"], "b")
+    want = load(halves["a"], "w").merge(load(halves["b"], "v"))
+    # B as if its survey listed the materials reversed: label k -> K + 1 - k
+    k = len(b.materials)
+    perm = np.array([0] + [k + 1 - lab for lab in range(1, k + 1)])
+    conf = np.zeros_like(b.confusion)
+    conf[np.ix_(perm, perm)] = b.confusion
+    for m in b.materials:
+        m.label = int(perm[m.label])
+    b.materials.reverse()
+    b.confusion = conf
+    a.merge(b)
+    assert np.array_equal(a.confusion, want.confusion)
+    for x, y in zip(a.materials, want.materials):
+        assert x.name == y.name and x.label == y.label
+        assert np.array_equal(x.acc.count, y.acc.count)
+        assert np.array_equal(x.acc.mean_, y.acc.mean_)
+    with pytest.raises(ValueError, match="materials differ"):
+        b.materials[0].name = "slate"
+        a.merge(b)

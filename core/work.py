@@ -25,11 +25,8 @@ from . import sky as sky_mod
 from . import statistics
 from . import truth as truth_mod
 from .io.cube import open_cube
+from .partials import DISCARD_REASONS, new_material_partials
 
-# Reasons a segmented sample does not reach the BRDF grid (summary.json `discarded`), in the
-# order they are tested: each sample is counted under the first one it fails.
-DISCARD_REASONS = ("no_point_cloud", "shadow", "height_step", "rough_geometry", "grazing_sun",
-                   "facing_away", "outside_grid", "nan")
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,8 +135,6 @@ def run_block(ctx: RunContext, block: Block, on_chunk: Callable[[int], None] | N
 
     ``on_chunk(rows)`` is called after every chunk (in-process schedulers: progress and
     cancellation)."""
-    from .pipeline import _new_states  # the per-material partials
-
     sw = ctx.swaths[block.swath]
     opt = ctx.options
     rows_total = block.row1 - block.row0
@@ -152,7 +147,7 @@ def run_block(ctx: RunContext, block: Block, on_chunk: Callable[[int], None] | N
         sky_acc = sky_mod.SkyAccumulator(len(ctx.material_labels), sw.band_idx.size)
     else:
         scratch = ctx.scratch / f"block-{sw.index:04d}-{block.row0:09d}"
-        states = _new_states(ctx, ctx.grid, ctx.n_bands, scratch, ctx.truth is not None,
+        states = new_material_partials(ctx, ctx.grid, ctx.n_bands, scratch, ctx.truth is not None,
                              ctx.plan, with_naive=ctx.with_naive)
         confusion = np.zeros((n_classes, n_classes), dtype=np.int64)
         if ctx.truth is not None:

@@ -14,6 +14,7 @@ opened by path inside the task (workers read them from a shared path).
 
 from __future__ import annotations
 
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -146,7 +147,9 @@ def run_block(ctx: RunContext, block: Block, on_chunk: Callable[[int], None] | N
     if block.phase == "sky":
         sky_acc = sky_mod.SkyAccumulator(len(ctx.material_labels), sw.band_idx.size)
     else:
-        scratch = ctx.scratch / f"block-{sw.index:04d}-{block.row0:09d}"
+        # a folder of this attempt's own: a worker that died in the middle of a block may have
+        # left part of its shard in another (removed with the run's scratch folder)
+        scratch = ctx.scratch / f"block-{sw.index:04d}-{block.row0:09d}-{uuid.uuid4().hex[:12]}"
         states = new_material_partials(ctx, ctx.grid, ctx.n_bands, scratch, ctx.truth is not None,
                              ctx.plan, with_naive=ctx.with_naive)
         confusion = np.zeros((n_classes, n_classes), dtype=np.int64)

@@ -140,28 +140,47 @@ def refine_normals(index, dsm_grid, dsm_transform, positions, normals0, variatio
     z = dsm.sample_heights(dsm_grid, xy, dsm_transform)
     cand, cand_sv = normals.estimate_normals(index, np.column_stack([xy, z]), k=rules.knn,
                                              return_quality=True)
-    cand = cand.astype(np.float64)
-    cand_sv = cand_sv.astype(np.float64)
+    sv_c = np.concatenate([sv[todo], sv[todo]])
+    use, rows = choose_shifted(np.concatenate([pos[:, 2], pos[:, 2]]), offsets, z,
+                               cand.astype(np.float64), cand_sv.astype(np.float64), sv_c,
+                               rules, float(min(dsm_transform.pixel_size_m)))
+    n[todo[use]] = cand[rows]
+    sv[todo[use]] = cand_sv[rows]
+    refined[todo[use]] = True
+    return n, sv, refined
+
+
+def choose_shifted(z0, offsets, z, cand, cand_sv, sv_c, rules: GeometryRules, cell_m: float):
+    """The acceptance rules of :func:`refine_normals` for two shifted fits per sample.
+
+    Parameters
+    ----------
+    z0 : (2m,) the samples' heights, twice (toward the edge, then away from it)
+    offsets : (2m, 2) the horizontal shifts; z : (2m,) the DSM height at the shifted positions
+    cand : (2m, 3) float64 the shifted fits' normals, cand_sv : (2m,) their variation
+    sv_c : (2m,) the centred fit's variation, twice
+    rules : GeometryRules; cell_m : the DSM cell (the slope allowance of the "max" DSM)
+
+    Returns
+    -------
+    use : (m,) bool, a shifted fit replaces the centred one; rows : the rows of ``cand`` that
+    replace it, for the samples ``use`` selects (the one nearer the DSM of two that pass).
+    """
     with np.errstate(invalid="ignore", divide="ignore"):
         # height of the candidate's plane through the sample, at the shifted position
-        z_plane = np.concatenate([pos[:, 2], pos[:, 2]]) - (
-            cand[:, 0] * offsets[:, 0] + cand[:, 1] * offsets[:, 1]) / cand[:, 2]
+        z_plane = z0 - (cand[:, 0] * offsets[:, 0] + cand[:, 1] * offsets[:, 1]) / cand[:, 2]
         # The "max" DSM reads a slope high by up to one cell x tan(slope): a plane that fits
         # the sample's own surface may miss the DSM by that much.
-        tolerance = rules.refine_tolerance_m + float(min(dsm_transform.pixel_size_m)) * (
+        tolerance = rules.refine_tolerance_m + cell_m * (
             np.hypot(cand[:, 0], cand[:, 1]) / cand[:, 2])
-    sv_c = np.concatenate([sv[todo], sv[todo]])
     floor = rules.variation_floor
     ok = (np.isfinite(z) & (np.abs(z - z_plane) <= tolerance)
           & (cand_sv <= rules.refine_accept)
           & (cand_sv - floor <= rules.refine_ratio * (sv_c - floor)))
-    m = todo.size
+    m = z0.shape[0] // 2
     score = np.where(ok, np.abs(z - z_plane), np.inf).reshape(2, m)
     pick = np.argmin(score, axis=0)
     best = score[pick, np.arange(m)]
     use = np.isfinite(best)
     rows = pick[use] * m + np.nonzero(use)[0]
-    n[todo[use]] = cand[rows]
-    sv[todo[use]] = cand_sv[rows]
-    refined[todo[use]] = True
-    return n, sv, refined
+    return use, rows

@@ -41,6 +41,7 @@ from typing import Callable
 import numpy as np
 
 from . import bands as bands_mod
+from . import cell_normals as cell_normals_mod
 from . import binning, dsm, forecast, frames, gaps, geometry, normals, radiance, references, sam
 from . import sensor, shadows, skyview, solar
 from . import sky as sky_mod
@@ -113,6 +114,10 @@ class PipelineOptions:
         ``no_point_cloud``, the DSM does not bridge holes, holes occlude at their rim's
         height. False restores the old behaviour (geometry invented across holes), for
         comparisons only.
+    normals : str
+        ``"knn"``: a kNN-PCA normal per sample (:mod:`.normals`, :func:`.geometry.refine_normals`);
+        ``"cells"``: one normal per DSM cell from moment images, looked up by the samples
+        (:mod:`.cell_normals`, docs/GEOMETRY.md "Normals per DSM cell").
     """
 
     rows_per_chunk: int = 64
@@ -129,6 +134,7 @@ class PipelineOptions:
     refine_accept_variation: float = 1e-3
     height_step_m: float | None = 0.5
     support_checks: bool = True
+    normals: str = "knn"
 
 
 ProgressFn = Callable[[float, str], None]
@@ -448,6 +454,12 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         refine_ratio=opt.refine_ratio)
     if not checks:
         rules = dataclasses.replace(rules, max_asymmetry=2.0)  # above any asymmetry (<= 1)
+    cells = None
+    if opt.normals == "cells":  # one normal per DSM cell (core/cell_normals.py)
+        cells = cell_normals_mod.cell_normals(cloud.xyz, dsm_grid, dsm_transform, rules, index,
+                                              refine=opt.refine_normals)
+    elif opt.normals != "knn":
+        raise ValueError(f"PipelineOptions.normals must be 'knn' or 'cells', not {opt.normals!r}")
     step_grid = (None if opt.height_step_m is None
                  else dsm.height_step_raster(dsm_grid, opt.height_step_m))
     say(f"point cloud: {cloud.count} points, DSM {dsm_grid.shape[0]} x {dsm_grid.shape[1]} "
@@ -526,7 +538,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             trajectory=None if job.trajectory is None else job.trajectory - origin,
             grid=grid, truth=truth, band_idx=job.band_idx, where=where, swath_name=swath.name,
             sample_hook=sample_hook, radiometry=job.radiometry, sky=sky_est,
-            horizon=horizon)
+            horizon=horizon, cell_normals=cells)
         for row0, block in cube.iter_row_chunks(opt.rows_per_chunk, bands=job.band_idx):
             rows = block.shape[0]
             lab = seg.labels[row0:row0 + rows]
@@ -578,7 +590,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
         "geometry": {**rules.to_dict(), **support.to_dict(), "support_checks": checks,
                      "shadow_margin_m": float(opt.shadow_margin_m),
                      "height_step_m": opt.height_step_m, "refine_normals": bool(opt.refine_normals),
-                     "normals_refined": int(sum(st.refined for st in states))},
+                     "normals_refined": int(sum(st.refined for st in states)),
+                     "normals": opt.normals},
         "flights": flights_out,
         "swaths": swaths_out,
         "materials": materials_out,
@@ -669,6 +682,7 @@ class _ChunkContext:
     radiometry: radiance.SwathRadiometry | None = None
     sky: sky_mod.SkyEstimate | None = None
     horizon: np.ndarray | None = None
+    cell_normals: cell_normals_mod.CellNormals | None = None  # PipelineOptions.normals "cells"
 
 
 def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance,
@@ -701,7 +715,10 @@ def _process_chunk(ctx: _ChunkContext, states, rr, cc, row0, labels, reflectance
     sv = np.full(n_samples, np.nan)
     refined = np.zeros(n_samples, dtype=bool)
     ok = np.nonzero(reason < 0)[0]
-    if ok.size:
+    if ok.size and ctx.cell_normals is not None:  # normals = "cells": the sample's DSM cell
+        n[ok], sv[ok], asym0, refined[ok] = ctx.cell_normals.lookup(sr[ok], sc[ok])
+        n[ok[~(asym0 <= ctx.rules.max_asymmetry)]] = np.nan
+    elif ok.size:
         n0, sv0, asym0 = normals.estimate_normals(ctx.index, pos[ok], k=ctx.rules.knn,
                                                   return_quality=True, return_support=True)
         if opt.refine_normals:

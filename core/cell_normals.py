@@ -1,0 +1,345 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Normals once per DSM cell from moment images, shared by every sample that falls there.
+
+The per-sample normal (:func:`.normals.estimate_normals` + :func:`.geometry.refine_normals`)
+costs a kNN search per sample; here every DSM cell gets its normal in O(cells) numpy, and a
+sample takes the values of the cell it falls in (:func:`.dsm.cell_of`):
+
+1. **Top-surface points.** The cloud points a nadir sensor sees: those within
+   ``top_tolerance_m`` below the DSM ("max") height of their cell.
+2. **Moment images.** Per cell the sums of 1, x, y, z, xx, xy, xz, yy, yz, zz of those points
+   (``numpy.bincount``), the coordinates relative to the cell's own centre and DSM height
+   (small numbers, stored per point in float32).
+3. **Windows.** Box sums by summed-area tables (``cumsum``) over a square window whose area
+   matches the kNN disc, ``pi R^2`` with ``R = rules.knn_radius_m`` (so it holds ``k`` points
+   on average): a ``(2a + 1)^2``-cell box plus the ring to ``(2a + 3)^2`` at a fractional
+   weight. Tiles of at most 256 x 256 cells, the moments moved to the tile's own frame first,
+   so the tables' sums stay small and nothing cancels.
+4. **PCA.** Covariance ``E[p p^T] - E[p] E[p]^T`` of the window, the smallest eigenvector by
+   :func:`.normals.smallest_eigenvector_sym3`, oriented up; surface variation from the
+   eigenvalues; asymmetry (:func:`.normals._asymmetry`) from the window centroid's offset to
+   the cell centre at its DSM height, the query of the kNN path.
+5. **Refinement** where the window is rougher than ``rules.refine_trigger``: the two windows
+   shifted by ``rules.shift_m`` along the normal's horizontal tilt (bilinear interpolation of
+   the box-summed moments, i.e. the window moved by a fraction of a cell), accepted by the
+   rules of :func:`.geometry.refine_normals` (:func:`.geometry.choose_shifted`).
+
+A cell whose window holds fewer than ``min_points`` (``k / 2``) top-surface points (the cloud's
+outer edge, hole rims, sparse patches) takes the exact kNN path at its centre instead, so sparse
+places get a ``k``-point neighbourhood as before. docs/GEOMETRY.md, "Normals per DSM cell",
+compares both paths.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from . import dsm, geometry, normals
+
+__all__ = ["CellNormals", "cell_normals", "window_weights"]
+
+_TILE = 256  # cells per tile side (summed-area tables over at most this plus the halo)
+_STRIP_BYTES = 48 << 20  # the moment images of one strip of DSM rows
+_MAX_SLOPE_DEG = 60.0  # windows tilted more, or spanning more DSM height than such a plane
+_MIN_NZ = math.cos(math.radians(_MAX_SLOPE_DEG))  # (steps, walls), go to the kNN path
+
+
+@dataclass(frozen=True, eq=False)
+class CellNormals:
+    """Normal, surface variation, asymmetry and refinement flag of every DSM cell.
+
+    Attributes
+    ----------
+    normals : (rows, cols, 3) float32, oriented up; NaN where the DSM is NaN
+    variation : (rows, cols) float32, ``lambda0 / (lambda0 + lambda1 + lambda2)``
+    asymmetry : (rows, cols) float32, as :func:`.normals.estimate_normals`' ``return_support``
+    refined : (rows, cols) bool, the normal comes from a shifted window
+    knn_cells : number of cells computed by the kNN path (too few points in the window)
+    window : (inner half-width a in cells, ring weight t)
+    """
+
+    normals: np.ndarray
+    variation: np.ndarray
+    asymmetry: np.ndarray
+    refined: np.ndarray
+    knn_cells: int
+    window: tuple
+
+    def lookup(self, rows, cols):
+        """The values of cells ``(rows, cols)`` (:func:`.dsm.cell_of`): ``(normals (N, 3)
+        float64, variation (N,) float64, asymmetry (N,) float64, refined (N,) bool)``."""
+        return (self.normals[rows, cols].astype(np.float64),
+                self.variation[rows, cols].astype(np.float64),
+                self.asymmetry[rows, cols].astype(np.float64), self.refined[rows, cols])
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.normals.nbytes + self.variation.nbytes + self.asymmetry.nbytes
+                   + self.refined.nbytes)
+
+
+def window_weights(radius_m: float, cell_m: float) -> tuple[int, float]:
+    """``(a, t)``: a ``(2a + 1)^2`` box plus the ring to ``(2a + 3)^2`` at weight ``t`` in
+    (0, 1] has the area of a disc of ``radius_m`` (in cells: ``pi (R / cell)^2``)."""
+    target = math.pi * (float(radius_m) / float(cell_m)) ** 2
+    a = max(0, int(math.floor((math.sqrt(target) - 1.0) / 2.0)))
+    inner, outer = (2 * a + 1) ** 2, (2 * a + 3) ** 2
+    t = (target - inner) / (outer - inner)
+    if t <= 0.0:  # the window is at most one cell
+        return a, 0.0
+    return a, float(min(t, 1.0))
+
+
+def _box(table, a, h_out, w_out, off):
+    """Box sums of half-width ``a`` centred on rows/cols ``off .. off + h_out/w_out`` of the
+    array whose summed-area table (zero first row and column) is ``table`` (..., H+1, W+1)."""
+    r0, r1 = off - a, off + a + 1
+    return (table[..., r1:r1 + h_out, r1:r1 + w_out] - table[..., r0:r0 + h_out, r1:r1 + w_out]
+            - table[..., r1:r1 + h_out, r0:r0 + w_out] + table[..., r0:r0 + h_out, r0:r0 + w_out])
+
+
+def _pca(m):
+    """Normals, variation, covariance, centroid and count of window moments ``m`` (10, ...)
+    (sums of 1, x, y, z, xx, xy, xz, yy, yz, zz), flattened."""
+    s1 = m[0].ravel()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = np.where(s1 > 0, 1.0 / s1, np.nan)
+    mx, my, mz = (m[i].ravel() * inv for i in (1, 2, 3))
+    cov = [m[4].ravel() * inv - mx * mx, m[5].ravel() * inv - mx * my,
+           m[6].ravel() * inv - mx * mz, m[7].ravel() * inv - my * my,
+           m[8].ravel() * inv - my * mz, m[9].ravel() * inv - mz * mz]
+    bad = ~(s1 > 0)
+    cov = [np.where(bad, 0.0, c) for c in cov]
+    vec, sv = normals._normals_from_covariance(cov)
+    vec[bad] = np.nan
+    sv[bad] = np.nan
+    return vec, sv, cov, (mx, my, mz), s1
+
+
+def _to_frame(local, xc, yc, dz):
+    """Cell-local moment sums (10, H, W) to the tile frame: each cell's points moved by its
+    centre ``(xc, yc)`` (W,), (H,) and height ``dz`` (H, W) (the moment sums of ``p + o``)."""
+    s1, sx, sy, sz, sxx, sxy, sxz, syy, syz, szz = local
+    a = xc[None, :]
+    b = yc[:, None]
+    d = dz
+    return np.stack([
+        s1, sx + a * s1, sy + b * s1, sz + d * s1,
+        sxx + 2 * a * sx + a * a * s1,
+        sxy + a * sy + b * sx + a * b * s1,
+        sxz + a * sz + d * sx + a * d * s1,
+        syy + 2 * b * sy + b * b * s1,
+        syz + b * sz + d * sy + b * d * s1,
+        szz + 2 * d * sz + d * d * s1])
+
+
+def cell_normals(points, dsm_grid, dsm_transform, rules: geometry.GeometryRules, index=None,
+                 *, refine: bool = True, top_tolerance_m: float | None = None,
+                 min_points: int | None = None, box_refine: bool = False,
+                 workers: int = -1) -> CellNormals:
+    """Normals of every DSM cell by moment images (module docstring).
+
+    Parameters
+    ----------
+    points : (N, 3) float64 cloud in the DSM's frame (the pipeline's local frame)
+    dsm_grid, dsm_transform : the "max" DSM (:func:`.dsm.rasterize_dsm`), north-up
+    rules : GeometryRules of the cloud (``knn``, ``knn_radius_m``, the refinement rules)
+    index : the cloud's :class:`.normals.NeighbourIndex`, for the cells with too few points
+        (built when None and needed)
+    refine : apply the edge refinement (PipelineOptions.refine_normals)
+    top_tolerance_m : a point counts if at most this far below its cell's DSM height;
+        None: ``rules.knn_radius_m`` plus one cell
+    min_points : fewer top-surface points in a window send its cell to the kNN path;
+        None: ``k / 2``
+    workers : threads of the kNN path
+
+    Returns
+    -------
+    CellNormals
+    """
+    grid = np.asarray(dsm_grid)
+    rows, cols = grid.shape
+    tr = dsm_transform
+    if not tr.is_north_up:
+        raise ValueError("cell_normals needs a north-up DSM")
+    cw, ch = float(tr.dx_col), float(-tr.dy_row)  # cell width, height (> 0)
+    cell = min(cw, ch)
+    a, t = window_weights(rules.knn_radius_m, cell)
+    w = a + 1
+    shift_cells = int(math.ceil(rules.shift_m / cell)) if refine else 0
+    halo = w + shift_cells + 2
+    tol = float(top_tolerance_m) if top_tolerance_m is not None else rules.knn_radius_m + cell
+    min_pts = float(min_points) if min_points is not None else rules.knn / 2.0
+
+    # 1. top-surface points, cell-local float32 offsets, sorted by cell (row-major)
+    pts = np.asarray(points)
+    c = np.floor((pts[:, 0] - tr.x0) / cw).astype(np.int64)
+    r = np.floor((tr.y0 - pts[:, 1]) / ch).astype(np.int64)
+    inside = (c >= 0) & (c < cols) & (r >= 0) & (r < rows)
+    lin = r * cols + c
+    del r, c
+    lin[~inside] = 0
+    top = grid.ravel()[lin].astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        keep = inside & (pts[:, 2] >= top - tol)
+    sel = np.flatnonzero(keep)
+    del inside, keep
+    order = np.argsort(lin[sel], kind="stable")
+    sel = sel[order]
+    del order
+    key = lin[sel]
+    del lin
+    kr, kc = np.divmod(key, cols)
+    off = np.empty((3, sel.size), dtype=np.float32)
+    off[0] = pts[sel, 0] - (tr.x0 + (kc + 0.5) * cw)
+    off[1] = pts[sel, 1] - (tr.y0 - (kr + 0.5) * ch)
+    off[2] = pts[sel, 2] - top[sel]
+    del kr, kc, top, sel
+
+    out_n = np.full((rows, cols, 3), np.nan, dtype=np.float32)
+    out_sv = np.full((rows, cols), np.nan, dtype=np.float32)
+    out_as = np.full((rows, cols), np.nan, dtype=np.float32)
+    out_ref = np.zeros((rows, cols), dtype=bool)
+    # windows spanning more DSM height than a plane of _MAX_SLOPE_DEG across their diagonal
+    span_m = (2 * w + 1) * math.hypot(cw, ch) * math.tan(math.radians(_MAX_SLOPE_DEG))
+    big = np.where(np.isfinite(grid), grid, np.nan).astype(np.float32)
+    hi = ndimage.maximum_filter(np.where(np.isnan(big), -np.inf, big), size=2 * w + 1,
+                                mode="nearest")
+    lo = ndimage.minimum_filter(np.where(np.isnan(big), np.inf, big), size=2 * w + 1,
+                                mode="nearest")
+    with np.errstate(invalid="ignore"):
+        sparse = (hi - lo) > span_m
+    del big, hi, lo
+
+    wpad = cols + 2 * halo
+    strip = int(min(_TILE, max(8, _STRIP_BYTES // (80 * wpad) - 2 * halo)))
+    for r0 in range(0, rows, strip):
+        r1 = min(rows, r0 + strip)
+        e0, e1 = max(0, r0 - halo), min(rows, r1 + halo)
+        i0, i1 = np.searchsorted(key, [e0 * cols, e1 * cols])
+        k_loc = key[i0:i1] - e0 * cols
+        n_cells = (e1 - e0) * cols
+        o = off[:, i0:i1].astype(np.float64)
+        prods = (None, o[0], o[1], o[2], o[0] * o[0], o[0] * o[1], o[0] * o[2], o[1] * o[1],
+                 o[1] * o[2], o[2] * o[2])
+        local = np.zeros((10, r1 - r0 + 2 * halo, wpad))
+        pr = halo - (r0 - e0)  # padded row of DSM row e0
+        for i, wgt in enumerate(prods):
+            local[i, pr:pr + e1 - e0, halo:halo + cols] = np.bincount(
+                k_loc, weights=wgt, minlength=n_cells).reshape(e1 - e0, cols)
+        del o, prods, k_loc
+        zs = np.full((r1 - r0 + 2 * halo, wpad), np.nan)
+        zs[pr:pr + e1 - e0, halo:halo + cols] = grid[e0:e1]
+        for c0 in range(0, cols, _TILE):
+            c1 = min(cols, c0 + _TILE)
+            _tile(local[:, :, c0:c1 + 2 * halo], zs[:, c0:c1 + 2 * halo], (r0, r1, c0, c1),
+                  halo, a, t, cw, ch, rules, refine and box_refine, grid, tr, min_pts,
+                  out_n, out_sv, out_as, out_ref, sparse)
+        del local, zs
+
+    # cells with too few points in their window: the exact kNN path at the cell centre
+    todo_r, todo_c = np.nonzero(sparse & np.isfinite(grid))
+    if todo_r.size:
+        if index is None:
+            index = normals.build_neighbour_index(pts, k=rules.knn)
+        xc = tr.x0 + (todo_c + 0.5) * cw
+        yc = tr.y0 - (todo_r + 0.5) * ch
+        pos = np.column_stack([xc, yc, grid[todo_r, todo_c].astype(np.float64)])
+        n0, sv0, as0 = normals.estimate_normals(index, pos, k=rules.knn, workers=workers,
+                                                return_quality=True, return_support=True)
+        if refine:
+            n1, sv1, ref1 = geometry.refine_normals(index, grid, tr, pos, n0, sv0, rules)
+        else:
+            n1, sv1, ref1 = n0, sv0, np.zeros(todo_r.size, bool)
+        out_n[todo_r, todo_c] = n1
+        out_sv[todo_r, todo_c] = sv1
+        out_as[todo_r, todo_c] = as0
+        out_ref[todo_r, todo_c] = ref1
+    return CellNormals(out_n, out_sv, out_as, out_ref, int(todo_r.size), (a, t))
+
+
+def _tile(local, zs, core, halo, a, t, cw, ch, rules, refine, grid, tr, min_pts,
+          out_n, out_sv, out_as, out_ref, sparse):
+    """One tile: ``local`` (10, H, W) cell-local moments and ``zs`` (H, W) DSM heights of the
+    tile and its halo (zeros / NaN beyond the raster); results into the ``out_*`` rasters."""
+    r0, r1, c0, c1 = core
+    hh, ww = zs.shape
+    finite = np.isfinite(zs)
+    zref = float(np.nanmean(zs)) if finite.any() else 0.0
+    xc = (np.arange(ww) + 0.5) * cw
+    yc = -(np.arange(hh) + 0.5) * ch
+    dz = np.where(finite, zs - zref, 0.0)
+    mom = _to_frame(local, xc, yc, dz)
+    table = np.zeros((10, hh + 1, ww + 1))
+    np.cumsum(mom, axis=1, out=table[:, 1:, 1:])
+    np.cumsum(table[:, 1:, 1:], axis=2, out=table[:, 1:, 1:])
+    del mom
+    w = a + 1
+    # box sums centred on padded rows/cols w .. H - w (everything the refinement may read)
+    bh, bw = hh - 2 * w, ww - 2 * w
+    box = _box(table, a, bh, bw, w)
+    if t > 0.0:
+        box *= 1.0 - t
+        box += t * _box(table, w, bh, bw, w)
+    del table
+    # the core cells: padded rows halo .. halo + (r1 - r0) -> box rows halo - w ..
+    nr, nc = r1 - r0, c1 - c0
+    b0 = halo - w
+    core_m = box[:, b0:b0 + nr, b0:b0 + nc]
+    vec, sv, cov, means, count = _pca(core_m)
+    zc = zs[halo:halo + nr, halo:halo + nc].ravel()
+    xq = np.broadcast_to(xc[halo:halo + nc][None, :], (nr, nc)).ravel()
+    yq = np.broadcast_to(yc[halo:halo + nr][:, None], (nr, nc)).ravel()
+    rel = (means[0] - xq, means[1] - yq, means[2] - (zc - zref))
+    asym = normals._asymmetry(vec, cov, rel)
+    nan = ~np.isfinite(zc)
+    few = ~(count >= min_pts)
+    vec[nan] = np.nan
+    sv[nan] = np.nan
+    asym[nan] = np.nan
+    refined = np.zeros(nr * nc, dtype=bool)
+    if refine:
+        tilt = np.hypot(vec[:, 0], vec[:, 1])
+        todo = np.flatnonzero(np.isfinite(sv) & (sv > rules.refine_trigger) & (tilt > 1e-6)
+                              & ~few)
+        if todo.size:
+            direction = vec[todo, :2] / tilt[todo, None]
+            offsets = np.concatenate([direction, -direction]) * rules.shift_m  # (2m, 2) map
+            ti, tj = np.divmod(todo, nc)
+            # fractional box indices of the shifted windows (rows grow southward)
+            fi = np.concatenate([ti, ti]) + b0 - offsets[:, 1] / ch
+            fj = np.concatenate([tj, tj]) + b0 + offsets[:, 0] / cw
+            i0 = np.clip(np.floor(fi).astype(np.int64), 0, bh - 2)
+            j0 = np.clip(np.floor(fj).astype(np.int64), 0, bw - 2)
+            u, v = fi - i0, fj - j0
+            shifted = ((1 - u) * (1 - v) * box[:, i0, j0] + (1 - u) * v * box[:, i0, j0 + 1]
+                       + u * (1 - v) * box[:, i0 + 1, j0] + u * v * box[:, i0 + 1, j0 + 1])
+            cand, cand_sv, _, _, cand_count = _pca(shifted)
+            cand_sv[~(cand_count >= min_pts)] = np.nan
+            gr, gc = ti + r0, tj + c0
+            x_map = tr.x0 + (gc + 0.5) * cw
+            y_map = tr.y0 - (gr + 0.5) * ch
+            xy = np.column_stack([np.concatenate([x_map, x_map]),
+                                  np.concatenate([y_map, y_map])]) + offsets
+            z = dsm.sample_heights(grid, xy, tr)
+            z0 = np.concatenate([zc[todo], zc[todo]]).astype(np.float64)
+            use, rows = geometry.choose_shifted(z0, offsets, z, cand, cand_sv,
+                                                np.concatenate([sv[todo], sv[todo]]), rules,
+                                                min(cw, ch))
+            vec[todo[use]] = cand[rows]
+            sv[todo[use]] = cand_sv[rows]
+            refined[todo[use]] = True
+    out_n[r0:r1, c0:c1] = vec.reshape(nr, nc, 3)
+    out_sv[r0:r1, c0:c1] = sv.reshape(nr, nc)
+    out_as[r0:r1, c0:c1] = asym.reshape(nr, nc)
+    out_ref[r0:r1, c0:c1] = refined.reshape(nr, nc)
+    # rough windows (edges, steps, vegetation) that no shifted window fixed: the kNN path
+    # A window over a step of a few metres holds two parallel layers: a near-vertical "plane"
+    # of low variation that a 3-D kNN (which never reaches the other layer) does not see.
+    rough = ~refined & ~(sv <= rules.refine_trigger)
+    steep = ~(vec[:, 2] >= _MIN_NZ)
+    sparse[r0:r1, c0:c1] |= (few | rough | steep).reshape(nr, nc)

@@ -48,38 +48,77 @@ _MAX_SLOPE_DEG = 60.0  # windows tilted more, or spanning more DSM height than s
 _MIN_NZ = math.cos(math.radians(_MAX_SLOPE_DEG))  # (steps, walls), go to the kNN path
 
 
-@dataclass(frozen=True, eq=False)
 class CellNormals:
     """Normal, surface variation, asymmetry and refinement flag of every DSM cell.
+
+    The moment-image cells are filled by :func:`cell_normals`; the cells it leaves to the kNN
+    path (``pending``) are computed when a sample first looks them up (:meth:`lookup`) and
+    kept, so a cell is computed once whichever swath or flight asks, and cells no sample
+    reaches (height steps, shadows, outside the swaths) cost nothing.
 
     Attributes
     ----------
     normals : (rows, cols, 3) float32, oriented up; NaN where the DSM is NaN
     variation : (rows, cols) float32, ``lambda0 / (lambda0 + lambda1 + lambda2)``
     asymmetry : (rows, cols) float32, as :func:`.normals.estimate_normals`' ``return_support``
-    refined : (rows, cols) bool, the normal comes from a shifted window
-    knn_cells : number of cells computed by the kNN path (too few points in the window)
-    window : (inner half-width a in cells, ring weight t)
+    refined : (rows, cols) bool, the normal comes from a shifted neighbourhood
+    pending : (rows, cols) bool, left to the kNN path and not computed yet
+    knn_cells : cells computed by the kNN path so far
+    window : (inner half-width a in cells, ring weight t), :func:`window_weights`
     """
 
-    normals: np.ndarray
-    variation: np.ndarray
-    asymmetry: np.ndarray
-    refined: np.ndarray
-    knn_cells: int
-    window: tuple
+    def __init__(self, normals_, variation, asymmetry, refined, pending, window, knn):
+        self.normals, self.variation, self.asymmetry = normals_, variation, asymmetry
+        self.refined, self.pending, self.window = refined, pending, window
+        self.knn_cells = 0
+        self._knn = knn  # (points, index, dsm_grid, dsm_transform, rules, refine, workers)
 
     def lookup(self, rows, cols):
-        """The values of cells ``(rows, cols)`` (:func:`.dsm.cell_of`): ``(normals (N, 3)
-        float64, variation (N,) float64, asymmetry (N,) float64, refined (N,) bool)``."""
+        """The values of cells ``(rows, cols)`` (:func:`.dsm.cell_of`), computing the pending
+        ones among them: ``(normals (N, 3) float64, variation (N,) float64, asymmetry (N,)
+        float64, refined (N,) bool)``."""
+        rows = np.asarray(rows, dtype=np.int64)
+        cols = np.asarray(cols, dtype=np.int64)
+        todo = self.pending[rows, cols]
+        if todo.any():
+            shape = self.pending.shape
+            self._fill(*np.divmod(np.unique(rows[todo] * shape[1] + cols[todo]), shape[1]))
         return (self.normals[rows, cols].astype(np.float64),
                 self.variation[rows, cols].astype(np.float64),
                 self.asymmetry[rows, cols].astype(np.float64), self.refined[rows, cols])
 
+    def fill_all(self) -> None:
+        """Compute every pending cell now."""
+        self._fill(*np.nonzero(self.pending))
+
+    def _fill(self, rr, cc) -> None:
+        """The exact kNN path (estimate_normals + refine_normals) at the centres of cells
+        ``(rr, cc)``, at their DSM height."""
+        if rr.size == 0:
+            return
+        pts, index, grid, tr, rules, refine, workers = self._knn
+        if index is None:
+            index = normals.build_neighbour_index(pts, k=rules.knn)
+            self._knn = (pts, index, grid, tr, rules, refine, workers)
+        pos = np.column_stack([tr.x0 + (cc + 0.5) * tr.dx_col, tr.y0 + (rr + 0.5) * tr.dy_row,
+                               grid[rr, cc].astype(np.float64)])
+        n0, sv0, as0 = normals.estimate_normals(index, pos, k=rules.knn, workers=workers,
+                                                return_quality=True, return_support=True)
+        if refine:
+            n1, sv1, ref1 = geometry.refine_normals(index, grid, tr, pos, n0, sv0, rules)
+        else:
+            n1, sv1, ref1 = n0, sv0, np.zeros(rr.size, bool)
+        self.normals[rr, cc] = n1
+        self.variation[rr, cc] = sv1
+        self.asymmetry[rr, cc] = as0
+        self.refined[rr, cc] = ref1
+        self.pending[rr, cc] = False
+        self.knn_cells += int(rr.size)
+
     @property
     def nbytes(self) -> int:
         return int(self.normals.nbytes + self.variation.nbytes + self.asymmetry.nbytes
-                   + self.refined.nbytes)
+                   + self.refined.nbytes + self.pending.nbytes)
 
 
 def window_weights(radius_m: float, cell_m: float) -> tuple[int, float]:
@@ -155,11 +194,14 @@ def cell_normals(points, dsm_grid, dsm_transform, rules: geometry.GeometryRules,
         None: ``rules.knn_radius_m`` plus one cell
     min_points : fewer top-surface points in a window send its cell to the kNN path;
         None: ``k / 2``
+    box_refine : refine rough windows by shifted windows of the moment images first (the
+        kNN path only for those none fixes); off by default: it disagrees with the kNN
+        refinement more often (docs/GEOMETRY.md, "Normals per DSM cell")
     workers : threads of the kNN path
 
     Returns
     -------
-    CellNormals
+    CellNormals, the kNN-path cells pending (computed by :meth:`CellNormals.lookup`)
     """
     grid = np.asarray(dsm_grid)
     rows, cols = grid.shape
@@ -241,25 +283,15 @@ def cell_normals(points, dsm_grid, dsm_transform, rules: geometry.GeometryRules,
                   out_n, out_sv, out_as, out_ref, sparse)
         del local, zs
 
-    # cells with too few points in their window: the exact kNN path at the cell centre
-    todo_r, todo_c = np.nonzero(sparse & np.isfinite(grid))
-    if todo_r.size:
-        if index is None:
-            index = normals.build_neighbour_index(pts, k=rules.knn)
-        xc = tr.x0 + (todo_c + 0.5) * cw
-        yc = tr.y0 - (todo_r + 0.5) * ch
-        pos = np.column_stack([xc, yc, grid[todo_r, todo_c].astype(np.float64)])
-        n0, sv0, as0 = normals.estimate_normals(index, pos, k=rules.knn, workers=workers,
-                                                return_quality=True, return_support=True)
-        if refine:
-            n1, sv1, ref1 = geometry.refine_normals(index, grid, tr, pos, n0, sv0, rules)
-        else:
-            n1, sv1, ref1 = n0, sv0, np.zeros(todo_r.size, bool)
-        out_n[todo_r, todo_c] = n1
-        out_sv[todo_r, todo_c] = sv1
-        out_as[todo_r, todo_c] = as0
-        out_ref[todo_r, todo_c] = ref1
-    return CellNormals(out_n, out_sv, out_as, out_ref, int(todo_r.size), (a, t))
+    # cells with too few points, rough or steep windows: the exact kNN path at the cell
+    # centre, when a sample first needs them (CellNormals.lookup)
+    sparse &= np.isfinite(grid)
+    out_n[sparse] = np.nan
+    out_sv[sparse] = np.nan
+    out_as[sparse] = np.nan
+    out_ref[sparse] = False
+    return CellNormals(out_n, out_sv, out_as, out_ref, sparse, (a, t),
+                       (pts, index, grid, tr, rules, refine, workers))
 
 
 def _tile(local, zs, core, halo, a, t, cw, ch, rules, refine, grid, tr, min_pts,

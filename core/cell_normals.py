@@ -42,8 +42,9 @@ from . import dsm, geometry, normals
 
 __all__ = ["CellNormals", "cell_normals", "window_weights"]
 
+_POINT_CHUNK = 1 << 20  # points binned at a time
 _TILE = 256  # cells per tile side (summed-area tables over at most this plus the halo)
-_STRIP_BYTES = 48 << 20  # the moment images of one strip of DSM rows
+_STRIP_BYTES = 16 << 20  # the moment images of one strip of DSM rows
 _MAX_SLOPE_DEG = 60.0  # windows tilted more, or spanning more DSM height than such a plane
 _MIN_NZ = math.cos(math.radians(_MAX_SLOPE_DEG))  # (steps, walls), go to the kNN path
 
@@ -58,9 +59,11 @@ class CellNormals:
 
     Attributes
     ----------
-    normals : (rows, cols, 3) float32, oriented up; NaN where the DSM is NaN
+    normals_xy : (rows, cols, 2) float32, the normals' x and y (oriented up: ``z = sqrt(1 -
+        x^2 - y^2)``, :attr:`normals`); NaN where the DSM is NaN or the cell is pending
     variation : (rows, cols) float32, ``lambda0 / (lambda0 + lambda1 + lambda2)``
-    asymmetry : (rows, cols) float32, as :func:`.normals.estimate_normals`' ``return_support``
+    asymmetry : (rows, cols) float16, as :func:`.normals.estimate_normals`' ``return_support``
+        (half precision: 16 bytes a cell in all, 2.4e-4 at the 0.5 bound)
     refined : (rows, cols) bool, the normal comes from a shifted neighbourhood
     pending : (rows, cols) bool, left to the kNN path and not computed yet
     knn_cells : cells computed by the kNN path so far
@@ -68,7 +71,7 @@ class CellNormals:
     """
 
     def __init__(self, normals_, variation, asymmetry, refined, pending, window, knn):
-        self.normals, self.variation, self.asymmetry = normals_, variation, asymmetry
+        self.normals_xy, self.variation, self.asymmetry = normals_, variation, asymmetry
         self.refined, self.pending, self.window = refined, pending, window
         self.knn_cells = 0
         self._knn = knn  # (points, index, dsm_grid, dsm_transform, rules, refine, workers)
@@ -83,7 +86,7 @@ class CellNormals:
         if todo.any():
             shape = self.pending.shape
             self._fill(*np.divmod(np.unique(rows[todo] * shape[1] + cols[todo]), shape[1]))
-        return (self.normals[rows, cols].astype(np.float64),
+        return (_unit(self.normals_xy[rows, cols]),
                 self.variation[rows, cols].astype(np.float64),
                 self.asymmetry[rows, cols].astype(np.float64), self.refined[rows, cols])
 
@@ -108,7 +111,7 @@ class CellNormals:
             n1, sv1, ref1 = geometry.refine_normals(index, grid, tr, pos, n0, sv0, rules)
         else:
             n1, sv1, ref1 = n0, sv0, np.zeros(rr.size, bool)
-        self.normals[rr, cc] = n1
+        self.normals_xy[rr, cc] = n1[:, :2]
         self.variation[rr, cc] = sv1
         self.asymmetry[rr, cc] = as0
         self.refined[rr, cc] = ref1
@@ -116,9 +119,21 @@ class CellNormals:
         self.knn_cells += int(rr.size)
 
     @property
+    def normals(self) -> np.ndarray:
+        """(rows, cols, 3) float64 unit normals (a new array)."""
+        return _unit(self.normals_xy)
+
+    @property
     def nbytes(self) -> int:
-        return int(self.normals.nbytes + self.variation.nbytes + self.asymmetry.nbytes
+        return int(self.normals_xy.nbytes + self.variation.nbytes + self.asymmetry.nbytes
                    + self.refined.nbytes + self.pending.nbytes)
+
+
+def _unit(xy: np.ndarray) -> np.ndarray:
+    """Upward unit normals from their x, y (..., 2) float32."""
+    x = xy[..., 0].astype(np.float64)
+    y = xy[..., 1].astype(np.float64)
+    return np.stack([x, y, np.sqrt(np.maximum(1.0 - x * x - y * y, 0.0))], axis=-1)
 
 
 def window_weights(radius_m: float, cell_m: float) -> tuple[int, float]:
@@ -219,44 +234,42 @@ def cell_normals(points, dsm_grid, dsm_transform, rules: geometry.GeometryRules,
 
     # 1. top-surface points, cell-local float32 offsets, sorted by cell (row-major)
     pts = np.asarray(points)
-    c = np.floor((pts[:, 0] - tr.x0) / cw).astype(np.int64)
-    r = np.floor((tr.y0 - pts[:, 1]) / ch).astype(np.int64)
-    inside = (c >= 0) & (c < cols) & (r >= 0) & (r < rows)
-    lin = r * cols + c
-    del r, c
-    lin[~inside] = 0
-    top = grid.ravel()[lin].astype(np.float64)
-    with np.errstate(invalid="ignore"):
-        keep = inside & (pts[:, 2] >= top - tol)
-    sel = np.flatnonzero(keep)
-    del inside, keep
-    order = np.argsort(lin[sel], kind="stable")
+    idt = np.int32 if rows * cols < 2**31 else np.int64
+    sels, keys = [], []
+    for p0 in range(0, pts.shape[0], _POINT_CHUNK):  # a few MB of temporaries at a time
+        p = pts[p0:p0 + _POINT_CHUNK]
+        c = np.floor((p[:, 0] - tr.x0) / cw)
+        r = np.floor((tr.y0 - p[:, 1]) / ch)
+        inside = (c >= 0) & (c < cols) & (r >= 0) & (r < rows)
+        lin = (r * cols + c)[inside].astype(idt)
+        idx = np.flatnonzero(inside)
+        with np.errstate(invalid="ignore"):
+            top_ok = p[idx, 2] >= grid.ravel()[lin] - tol
+        sels.append((idx[top_ok] + p0).astype(np.int32 if pts.shape[0] < 2**31 else np.int64))
+        keys.append(lin[top_ok])
+    sel = np.concatenate(sels)
+    lin = np.concatenate(keys)
+    del sels, keys
+    order = np.argsort(lin, kind="stable")
     sel = sel[order]
-    del order
-    key = lin[sel]
-    del lin
-    kr, kc = np.divmod(key, cols)
+    key = lin[order]
+    del lin, order
+    top = grid.ravel()[key]  # float32, the DSM height of each point's cell
     off = np.empty((3, sel.size), dtype=np.float32)
+    kc = (key % cols).astype(np.float64)
     off[0] = pts[sel, 0] - (tr.x0 + (kc + 0.5) * cw)
-    off[1] = pts[sel, 1] - (tr.y0 - (kr + 0.5) * ch)
-    off[2] = pts[sel, 2] - top[sel]
-    del kr, kc, top, sel
+    kc[:] = key // cols
+    off[1] = pts[sel, 1] - (tr.y0 - (kc + 0.5) * ch)
+    del kc
+    off[2] = pts[sel, 2] - top
+    del top, sel
 
-    out_n = np.full((rows, cols, 3), np.nan, dtype=np.float32)
+    out_n = np.full((rows, cols, 2), np.nan, dtype=np.float32)
     out_sv = np.full((rows, cols), np.nan, dtype=np.float32)
-    out_as = np.full((rows, cols), np.nan, dtype=np.float32)
+    out_as = np.full((rows, cols), np.nan, dtype=np.float16)
     out_ref = np.zeros((rows, cols), dtype=bool)
-    # windows spanning more DSM height than a plane of _MAX_SLOPE_DEG across their diagonal
     span_m = (2 * w + 1) * math.hypot(cw, ch) * math.tan(math.radians(_MAX_SLOPE_DEG))
-    big = np.where(np.isfinite(grid), grid, np.nan).astype(np.float32)
-    hi = ndimage.maximum_filter(np.where(np.isnan(big), -np.inf, big), size=2 * w + 1,
-                                mode="nearest")
-    lo = ndimage.minimum_filter(np.where(np.isnan(big), np.inf, big), size=2 * w + 1,
-                                mode="nearest")
-    with np.errstate(invalid="ignore"):
-        sparse = (hi - lo) > span_m
-    del big, hi, lo
-
+    sparse = np.zeros((rows, cols), dtype=bool)
     wpad = cols + 2 * halo
     strip = int(min(_TILE, max(8, _STRIP_BYTES // (80 * wpad) - 2 * halo)))
     for r0 in range(0, rows, strip):
@@ -276,6 +289,15 @@ def cell_normals(points, dsm_grid, dsm_transform, rules: geometry.GeometryRules,
         del o, prods, k_loc
         zs = np.full((r1 - r0 + 2 * halo, wpad), np.nan)
         zs[pr:pr + e1 - e0, halo:halo + cols] = grid[e0:e1]
+        # windows spanning more DSM height than a plane of _MAX_SLOPE_DEG across their
+        # diagonal (a wall, a step of metres): the kNN path
+        core = zs[halo - w:halo + (r1 - r0) + w, halo - w:halo + cols + w]
+        nan = np.isnan(core)
+        hi = ndimage.maximum_filter(np.where(nan, -np.inf, core), size=2 * w + 1)
+        lo = ndimage.minimum_filter(np.where(nan, np.inf, core), size=2 * w + 1)
+        with np.errstate(invalid="ignore"):
+            sparse[r0:r1] = ((hi - lo) > span_m)[w:w + r1 - r0, w:w + cols]
+        del core, nan, hi, lo
         for c0 in range(0, cols, _TILE):
             c1 = min(cols, c0 + _TILE)
             _tile(local[:, :, c0:c1 + 2 * halo], zs[:, c0:c1 + 2 * halo], (r0, r1, c0, c1),
@@ -365,7 +387,7 @@ def _tile(local, zs, core, halo, a, t, cw, ch, rules, refine, grid, tr, min_pts,
             vec[todo[use]] = cand[rows]
             sv[todo[use]] = cand_sv[rows]
             refined[todo[use]] = True
-    out_n[r0:r1, c0:c1] = vec.reshape(nr, nc, 3)
+    out_n[r0:r1, c0:c1] = vec.reshape(nr, nc, 3)[..., :2]
     out_sv[r0:r1, c0:c1] = sv.reshape(nr, nc)
     out_as[r0:r1, c0:c1] = asym.reshape(nr, nc)
     out_ref[r0:r1, c0:c1] = refined.reshape(nr, nc)

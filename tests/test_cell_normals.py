@@ -43,8 +43,8 @@ def _both(pts, area_m2=64.0, cell_m=0.1, box_refine=False):
     n0, sv0, as0 = normals.estimate_normals(index, pos, k=30, return_quality=True,
                                             return_support=True)
     n1, sv1, ref1 = geometry.refine_normals(index, grid, tr, pos, n0, sv0, rules)
-    flat = dict(n=cells.normals.reshape(-1, 3).astype(np.float64),
-                sv=cells.variation.ravel(), asym=cells.asymmetry.ravel(),
+    flat = dict(n=cells.normals.reshape(-1, 3),
+                sv=cells.variation.ravel(), asym=cells.asymmetry.ravel().astype(np.float64),
                 refined=cells.refined.ravel(), pending=pending)
     knn = dict(n=n1, sv=sv1, asym=as0, refined=ref1)
     return cells, flat, knn, pos, rules

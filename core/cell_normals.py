@@ -67,6 +67,9 @@ class CellNormals:
     refined : (rows, cols) bool, the normal comes from a shifted neighbourhood
     pending : (rows, cols) bool, left to the kNN path and not computed yet
     knn_cells : cells computed by the kNN path so far
+    pending_reasons : dict, why cells were left to the kNN path (each counted once, in this
+        order): ``span`` (the window spans more DSM height than a 60-degree plane),
+        ``few_points``, ``rough`` (variation above ``refine_trigger``), ``steep`` (tilt > 60 deg)
     window : (inner half-width a in cells, ring weight t), :func:`window_weights`
     """
 
@@ -74,6 +77,7 @@ class CellNormals:
         self.normals_xy, self.variation, self.asymmetry = normals_, variation, asymmetry
         self.refined, self.pending, self.window = refined, pending, window
         self.knn_cells = 0
+        self.pending_reasons: dict = {}
         self._knn = knn  # (points, index, dsm_grid, dsm_transform, rules, refine, workers)
 
     def lookup(self, rows, cols):
@@ -270,6 +274,7 @@ def cell_normals(points, dsm_grid, dsm_transform, rules: geometry.GeometryRules,
     out_ref = np.zeros((rows, cols), dtype=bool)
     span_m = (2 * w + 1) * math.hypot(cw, ch) * math.tan(math.radians(_MAX_SLOPE_DEG))
     sparse = np.zeros((rows, cols), dtype=bool)
+    reasons = {"span": 0, "few_points": 0, "rough": 0, "steep": 0}
     wpad = cols + 2 * halo
     strip = int(min(_TILE, max(8, _STRIP_BYTES // (80 * wpad) - 2 * halo)))
     for r0 in range(0, rows, strip):
@@ -302,7 +307,7 @@ def cell_normals(points, dsm_grid, dsm_transform, rules: geometry.GeometryRules,
             c1 = min(cols, c0 + _TILE)
             _tile(local[:, :, c0:c1 + 2 * halo], zs[:, c0:c1 + 2 * halo], (r0, r1, c0, c1),
                   halo, a, t, cw, ch, rules, refine and box_refine, grid, tr, min_pts,
-                  out_n, out_sv, out_as, out_ref, sparse)
+                  out_n, out_sv, out_as, out_ref, sparse, reasons)
         del local, zs
 
     # cells with too few points, rough or steep windows: the exact kNN path at the cell
@@ -312,12 +317,14 @@ def cell_normals(points, dsm_grid, dsm_transform, rules: geometry.GeometryRules,
     out_sv[sparse] = np.nan
     out_as[sparse] = np.nan
     out_ref[sparse] = False
-    return CellNormals(out_n, out_sv, out_as, out_ref, sparse, (a, t),
-                       (pts, index, grid, tr, rules, refine, workers))
+    out = CellNormals(out_n, out_sv, out_as, out_ref, sparse, (a, t),
+                      (pts, index, grid, tr, rules, refine, workers))
+    out.pending_reasons = reasons
+    return out
 
 
 def _tile(local, zs, core, halo, a, t, cw, ch, rules, refine, grid, tr, min_pts,
-          out_n, out_sv, out_as, out_ref, sparse):
+          out_n, out_sv, out_as, out_ref, sparse, reasons):
     """One tile: ``local`` (10, H, W) cell-local moments and ``zs`` (H, W) DSM heights of the
     tile and its halo (zeros / NaN beyond the raster); results into the ``out_*`` rasters."""
     r0, r1, c0, c1 = core
@@ -396,4 +403,9 @@ def _tile(local, zs, core, halo, a, t, cw, ch, rules, refine, grid, tr, min_pts,
     # of low variation that a 3-D kNN (which never reaches the other layer) does not see.
     rough = ~refined & ~(sv <= rules.refine_trigger)
     steep = ~(vec[:, 2] >= _MIN_NZ)
+    spans = sparse[r0:r1, c0:c1].ravel()
+    finite = np.isfinite(zc)
+    for name, m in (("span", spans), ("few_points", few & ~spans),
+                    ("rough", rough & ~few & ~spans), ("steep", steep & ~rough & ~few & ~spans)):
+        reasons[name] += int(np.count_nonzero(m & finite))
     sparse[r0:r1, c0:c1] |= (few | rough | steep).reshape(nr, nc)

@@ -19,21 +19,26 @@ sample takes the values of the cell it falls in (:func:`.dsm.cell_of`):
    :func:`.normals.smallest_eigenvector_sym3`, oriented up; surface variation from the
    eigenvalues; asymmetry (:func:`.normals._asymmetry`) from the window centroid's offset to
    the cell centre at its DSM height, the query of the kNN path.
-5. **Refinement** where the window is rougher than ``rules.refine_trigger``: the two windows
-   shifted by ``rules.shift_m`` along the normal's horizontal tilt (bilinear interpolation of
-   the box-summed moments, i.e. the window moved by a fraction of a cell), accepted by the
-   rules of :func:`.geometry.refine_normals` (:func:`.geometry.choose_shifted`).
+5. **The kNN path where a box is no kNN neighbourhood**: windows with fewer than
+   ``min_points`` (``k / 2``) points (the cloud's edge, hole rims), rougher than
+   ``rules.refine_trigger`` (edges, ridges, kerbs, vegetation: what the per-sample path would
+   refine), tilted more than 60 deg, or spanning more DSM height than a 60-degree plane across
+   their diagonal (a window over a wall holds two parallel layers, a near-vertical "plane" of
+   low variation that a 3-D kNN never sees). Those cells get the exact path
+   (:func:`.normals.estimate_normals` + :func:`.geometry.refine_normals`) at the cell centre
+   and its DSM height, lazily: :meth:`CellNormals.lookup` computes a cell the first time a
+   sample needs it and keeps it.
 
-A cell whose window holds fewer than ``min_points`` (``k / 2``) top-surface points (the cloud's
-outer edge, hole rims, sparse patches) takes the exact kNN path at its centre instead, so sparse
-places get a ``k``-point neighbourhood as before. docs/GEOMETRY.md, "Normals per DSM cell",
-compares both paths.
+``box_refine=True`` first tries the two windows shifted by ``rules.shift_m`` along the tilt
+(bilinear interpolation of the box sums: the window moved by a fraction of a cell), accepted
+by the rules of :func:`.geometry.refine_normals` (:func:`.geometry.choose_shifted`); measured
+to disagree with the kNN refinement more often, so off by default. docs/GEOMETRY.md, "Normals
+per DSM cell", has the figures and the difference to the per-sample path.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage

@@ -194,3 +194,32 @@ def test_lookup_and_option_checks(tiny, tmp_path):
     assert v["brdf"]["cells"] >= 400
     with pytest.raises(ValueError, match="normals"):
         run_survey(tiny / "survey.toml", tmp_path / "bad", options=PipelineOptions(normals="x"))
+
+
+def test_knn_cells_are_computed_once_when_looked_up():
+    """The kNN-path cells are pending until a sample asks; a lookup computes just those, the
+    same values as computing all of them, and counts why each cell was left over."""
+    pts = _grid_cloud(lambda x, y: np.where(x < 4.0, 5.0, 0.0) + 0.2 * np.sin(y),
+                      noise_m=0.003)
+    index = normals.build_neighbour_index(pts)
+    grid, tr = dsm.rasterize_dsm(pts, 0.1)
+    rules = geometry.geometry_rules(index, pts.shape[0], 64.0, 30)
+    lazy = cn.cell_normals(pts, grid, tr, rules, index)
+    full = cn.cell_normals(pts, grid, tr, rules, index)
+    n_pending = int(lazy.pending.sum())
+    assert sum(lazy.pending_reasons.values()) == n_pending
+    assert lazy.pending_reasons["span"] > 0         # the cells next to the 5 m step
+    rows, cols = np.nonzero(lazy.pending)
+    ask = slice(0, rows.size, 3)
+    # every asked cell three times over: computed once
+    r3, c3 = np.tile(rows[ask], 3), np.tile(cols[ask], 3)
+    n_lazy, sv_lazy, as_lazy, ref_lazy = lazy.lookup(r3, c3)
+    assert lazy.knn_cells == rows[ask].size
+    assert int(lazy.pending.sum()) == n_pending - rows[ask].size
+    full.fill_all()
+    n_full, sv_full, as_full, ref_full = full.lookup(r3, c3)
+    np.testing.assert_array_equal(n_lazy, n_full)
+    np.testing.assert_array_equal(sv_lazy, sv_full)
+    np.testing.assert_array_equal(as_lazy, as_full)
+    np.testing.assert_array_equal(ref_lazy, ref_full)
+    assert np.isfinite(n_lazy).all()

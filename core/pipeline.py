@@ -115,7 +115,7 @@ class PipelineOptions:
         height. False restores the old behaviour (geometry invented across holes), for
         comparisons only.
     normals : str
-        ``"knn"``: a kNN-PCA normal per sample (:mod:`.normals`, :func:`.geometry.refine_normals`);
+        ``"knn"``: a kNN-PCA normal per sample (:mod:`.normals`, :func:`.refine_normals`);
         ``"cells"``: one normal per DSM cell from moment images, looked up by the samples
         (:mod:`.cell_normals`, docs/GEOMETRY.md "Normals per DSM cell").
     """
@@ -135,6 +135,11 @@ class PipelineOptions:
     height_step_m: float | None = 0.5
     support_checks: bool = True
     normals: str = "knn"
+
+    def __post_init__(self):
+        if self.normals not in ("knn", "cells"):
+            raise ValueError(f"PipelineOptions.normals must be 'knn' or 'cells', "
+                             f"not {self.normals!r}")
 
 
 ProgressFn = Callable[[float, str], None]
@@ -458,8 +463,6 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     if opt.normals == "cells":  # one normal per DSM cell (core/cell_normals.py)
         cells = cell_normals_mod.cell_normals(cloud.xyz, dsm_grid, dsm_transform, rules, index,
                                               refine=opt.refine_normals)
-    elif opt.normals != "knn":
-        raise ValueError(f"PipelineOptions.normals must be 'knn' or 'cells', not {opt.normals!r}")
     step_grid = (None if opt.height_step_m is None
                  else dsm.height_step_raster(dsm_grid, opt.height_step_m))
     say(f"point cloud: {cloud.count} points, DSM {dsm_grid.shape[0]} x {dsm_grid.shape[1]} "

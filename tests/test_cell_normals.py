@@ -193,7 +193,7 @@ def test_lookup_and_option_checks(tiny, tmp_path):
     assert v["brdf"]["median_relative_error"] <= 0.0114
     assert v["brdf"]["cells"] >= 400
     with pytest.raises(ValueError, match="normals"):
-        run_survey(tiny / "survey.toml", tmp_path / "bad", options=PipelineOptions(normals="x"))
+        PipelineOptions(normals="x")
 
 
 def test_knn_cells_are_computed_once_when_looked_up():

@@ -43,6 +43,7 @@ from typing import Callable
 import numpy as np
 
 from . import bands as bands_mod
+from . import cell_normals as cell_normals_mod
 from . import binning, dsm, forecast, gaps, geometry, normals, radiance, references, sam
 from . import sensor, shadows, skyview, solar
 from . import sky as sky_mod
@@ -120,6 +121,10 @@ class PipelineOptions:
         ``no_point_cloud``, the DSM does not bridge holes, holes occlude at their rim's
         height. False restores the old behaviour (geometry invented across holes), for
         comparisons only.
+    normals : str
+        ``"knn"``: a kNN-PCA normal per sample (:mod:`.normals`, :func:`.refine_normals`);
+        ``"cells"``: one normal per DSM cell from moment images, looked up by the samples
+        (:mod:`.cell_normals`, docs/GEOMETRY.md "Normals per DSM cell").
     """
 
     rows_per_chunk: int = 64
@@ -137,6 +142,12 @@ class PipelineOptions:
     height_step_m: float | None = 0.5
     support_checks: bool = True
     block_rows: int = 512
+    normals: str = "knn"
+
+    def __post_init__(self):
+        if self.normals not in ("knn", "cells"):
+            raise ValueError(f"PipelineOptions.normals must be 'knn' or 'cells', "
+                             f"not {self.normals!r}")
 
 
 ProgressFn = Callable[[float, str], None]
@@ -491,6 +502,11 @@ def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
         if not checks:
             rules = dataclasses.replace(rules, max_asymmetry=2.0)  # above any asymmetry (<= 1)
         lap("geometry_rules")
+    cells = None
+    if opt.normals == "cells":  # one normal per DSM cell (core/cell_normals.py)
+        cells = cell_normals_mod.cell_normals(cloud.xyz, dsm_grid, dsm_transform, rules, index,
+                                              refine=opt.refine_normals)
+        lap("cell_normals")
     say(f"point cloud: {cloud.count} points, DSM {dsm_grid.shape[0]} x {dsm_grid.shape[1]} "
         f"cells of {cell:g} m, kNN radius {rules.knn_radius_m:.3f} m, surface variation floor "
         f"{rules.variation_floor:.2e}, point spacing {support.spacing.median_m:.3f} m "
@@ -510,7 +526,7 @@ def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
         points_outside=int(points_outside), area=float(area), cell=float(cell),
         dsm_grid=dsm_grid, dsm_transform=dsm_transform, shadow_dsm=shadow_dsm, rules=rules,
         step_grid=step_grid, sky_mode=sky_mode, horizon=horizon, dsm_up=dsm_up,
-        timings_s=timings)
+        timings_s=timings, cell_normals=cells)
 
 
 def _timed(timings: dict, name: str, fn, *args, **kwargs):
@@ -610,7 +626,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     ctx = work.RunContext(
         swaths=tuple(swath_work), origin=origin, index=index, dsm_grid=dsm_grid,
         dsm_transform=dsm_transform, step_grid=step_grid, rules=rules, support=support,
-        horizon=horizon, options=opt, grid=grid,
+        horizon=horizon, cell_normals=scene.cell_normals, options=opt, grid=grid,
         classifier=sam.SamClassifier.build(
             refs, thresholds, wavelengths_used.size, source=f"{survey.path}: references",
             material_names=[m.name for m in survey.materials]),
@@ -721,7 +737,8 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                      "origin": [float(v) for v in origin], "dsm_cell_m": cell},
         geometry={**rules.to_dict(), **support.to_dict(), "support_checks": checks,
                   "shadow_margin_m": float(opt.shadow_margin_m),
-                  "height_step_m": opt.height_step_m, "refine_normals": bool(opt.refine_normals)},
+                  "height_step_m": opt.height_step_m, "refine_normals": bool(opt.refine_normals),
+                  "normals": opt.normals},
         flights=flights_out, swaths=swaths_out)
     partial = partials.RunPartial(materials=states, confusion=confusion)
     summary = finish.finish_run(meta, partial, writer, opt, scratch=scratch, report=report)

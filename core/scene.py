@@ -36,6 +36,7 @@ class SceneContext:
     step_grid : (rows, cols) bool or None, ``dsm.height_step_raster``
     sky_mode : str, ``[radiometry] sky``
     horizon, dsm_up : sky-view rasters (``skyview``), None when ``sky_mode == "none"``
+    cell_normals : cell_normals.CellNormals or None, ``PipelineOptions.normals == "cells"``
     timings_s : dict, seconds per step (for bench/bench_pipeline.py)
     """
 
@@ -60,3 +61,4 @@ class SceneContext:
     horizon: np.ndarray | None = None
     dsm_up: np.ndarray | None = None
     timings_s: dict | None = None
+    cell_normals: object | None = None

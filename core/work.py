@@ -65,6 +65,7 @@ class RunContext:
     rules: geometry.GeometryRules
     support: gaps.CloudSupport
     horizon: np.ndarray | None
+    cell_normals: object | None  # cell_normals.CellNormals (PipelineOptions.normals "cells")
     options: object  # PipelineOptions
     grid: binning.BinGrid
     classifier: sam.SamClassifier
@@ -164,7 +165,7 @@ def run_block(ctx: RunContext, block: Block, on_chunk: Callable[[int], None] | N
             sensor_spec=sw.sensor_spec, trajectory=sw.trajectory_local, grid=ctx.grid,
             truth=ctx.truth, band_idx=sw.band_idx, where=sw.where, swath_name=sw.name,
             sample_hook=ctx.sample_hook, radiometry=sw.radiometry,
-            sky=block.sky, horizon=ctx.horizon)
+            sky=block.sky, horizon=ctx.horizon, cell_normals=ctx.cell_normals)
     cube = open_cube(sw.cube_path)
     try:
         for row0, chunk in cube.iter_row_chunks(opt.rows_per_chunk, bands=sw.band_idx,
@@ -242,6 +243,7 @@ class ChunkContext:
     radiometry: radiance.SwathRadiometry | None = None
     sky: sky_mod.SkyEstimate | None = None
     horizon: np.ndarray | None = None
+    cell_normals: object | None = None  # PipelineOptions.normals "cells"
 
 
 def process_chunk(ctx: ChunkContext, states, rr, cc, row0, labels, reflectance,
@@ -274,7 +276,10 @@ def process_chunk(ctx: ChunkContext, states, rr, cc, row0, labels, reflectance,
     sv = np.full(n_samples, np.nan)
     refined = np.zeros(n_samples, dtype=bool)
     ok = np.nonzero(reason < 0)[0]
-    if ok.size:
+    if ok.size and ctx.cell_normals is not None:  # normals = "cells": the sample's DSM cell
+        n[ok], sv[ok], asym0, refined[ok] = ctx.cell_normals.lookup(sr[ok], sc[ok])
+        n[ok[~(asym0 <= ctx.rules.max_asymmetry)]] = np.nan
+    elif ok.size:
         n0, sv0, asym0 = normals.estimate_normals(ctx.index, pos[ok], k=ctx.rules.knn,
                                                   return_quality=True, return_support=True)
         if opt.refine_normals:

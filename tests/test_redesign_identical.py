@@ -26,6 +26,7 @@ REL = 1e-12
 # Keys added since the baselines by features that report more without changing any number
 # the baseline holds (each names the change).
 ADDED_KEYS = {
+    "summary/geometry/normals",  # issue 10: which normal method ran ("knn" is the baseline's)
     "summary/point_cloud/points_outside_dsm",  # issue 11: outliers do not size the DSM
     "summary/state",  # issue 10: the run's mergeable state in DIR/state/ (run id, bytes)
 }

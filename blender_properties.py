@@ -181,7 +181,50 @@ def object_metadata(ob) -> dict:
     return _json_dict(ob.spectral_brdf.metadata_json)
 
 
-CLASSES = (SPECTRAL_BRDF_PG_material, SPECTRAL_BRDF_PG_scene, SPECTRAL_BRDF_PG_object)
+SCHEDULERS = (
+    ("THREADS", "Threads", "Blocks of swath rows on threads of this Blender process (numpy and "
+                           "scipy release the GIL)"),
+    ("SERIAL", "Serial", "One block after the other (the reference for any other scheduler)"),
+    ("DASK", "Dask scheduler", "An existing dask.distributed scheduler (tcp://host:port) whose "
+                               "workers read the survey's files from a shared path; needs "
+                               "dask[distributed] in Blender's Python, else threads are used"),
+)
+
+
+class SPECTRAL_BRDF_AP_preferences(bpy.types.AddonPreferences):
+    """Where *Measure BRDFs* runs its blocks of swath rows (docs/PIPELINE.md, "Schedulers")."""
+
+    bl_idname = __package__
+
+    scheduler: EnumProperty(name="Run on", items=SCHEDULERS, default="THREADS")
+    threads: IntProperty(name="Threads", default=0, min=0, max=256,
+                         description="Threads for the blocks; 0: one per CPU core")
+    dask_address: StringProperty(name="Scheduler address", default="tcp://127.0.0.1:8786",
+                                 description="tcp://host:port of a running dask scheduler")
+
+    def draw(self, _context):
+        layout = self.layout
+        layout.prop(self, "scheduler")
+        if self.scheduler == "THREADS":
+            layout.prop(self, "threads")
+        elif self.scheduler == "DASK":
+            layout.prop(self, "dask_address")
+
+
+def scheduler_text(context) -> str:
+    """The ``--scheduler`` text of the add-on's preferences (threads when unset)."""
+    addon = context.preferences.addons.get(__package__)
+    prefs = addon.preferences if addon is not None else None
+    if prefs is None or prefs.scheduler == "THREADS":
+        threads = 0 if prefs is None else prefs.threads
+        return f"threads:{threads}" if threads else "threads"
+    if prefs.scheduler == "SERIAL":
+        return "serial"
+    return prefs.dask_address.strip()
+
+
+CLASSES = (SPECTRAL_BRDF_PG_material, SPECTRAL_BRDF_PG_scene, SPECTRAL_BRDF_PG_object,
+           SPECTRAL_BRDF_AP_preferences)
 
 
 def register_pointers() -> None:

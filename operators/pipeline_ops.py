@@ -647,6 +647,27 @@ def attach_results(context, out_dir, survey=None, pack_images: bool = False) -> 
     return summary
 
 
+def blender_scheduler(context):
+    """The scheduler of *Measure BRDFs* from the add-on's preferences (threads by default).
+
+    A Dask scheduler address without dask.distributed in Blender's Python (the extension
+    does not bundle it) falls back to threads, said on the console; a malformed address is
+    an InputError naming the preference."""
+    from ..blender_properties import scheduler_text
+    from ..core import scheduler as sched
+
+    spec = sched.parse_scheduler(scheduler_text(context),
+                                 source="Preferences > Add-ons > Spectral BRDF > Run on")
+    if spec.needs_dask:
+        try:
+            sched.check_available(spec)
+        except sched.SchedulerError:
+            print(f"spectral_brdf: {spec}: dask.distributed is not installed in Blender's "
+                  "Python; the blocks run on threads")
+            spec = sched.parse_scheduler("threads")
+    return spec
+
+
 def brdf_job(context, directory: str = "", overwrite: bool = True, pack_images: bool = False,
              add: bool = False):
     """(Job, finish) of *compute_brdf*: ``run_survey`` into the results folder.
@@ -662,6 +683,7 @@ def brdf_job(context, directory: str = "", overwrite: bool = True, pack_images: 
     if directory.startswith("//") and not bpy.data.filepath:
         raise InputError(directory, "a folder relative to the .blend needs a saved .blend; "
                          "save it first or choose an absolute folder")
+    scheduler = blender_scheduler(context)
     props = scene_settings(context)
     if directory:
         out = bpy.path.abspath(directory)
@@ -680,7 +702,8 @@ def brdf_job(context, directory: str = "", overwrite: bool = True, pack_images: 
 
     def work(progress, cancel):
         if not add:
-            return run_survey(survey, out, overwrite=overwrite, progress=progress, cancel=cancel)
+            return run_survey(survey, out, overwrite=overwrite, progress=progress, cancel=cancel,
+                              scheduler=scheduler)
         import shutil
 
         from ..core.folders import make_scratch
@@ -690,7 +713,7 @@ def brdf_job(context, directory: str = "", overwrite: bool = True, pack_images: 
         tmp = make_scratch(os.path.dirname(out), f".{os.path.basename(out)}.partial-add-")
         try:
             run_survey(survey, os.path.join(tmp, "run"), progress=lambda f, m: progress(
-                0.8 * f, m), cancel=cancel)
+                0.8 * f, m), cancel=cancel, scheduler=scheduler)
             if cancel():
                 from ..core.pipeline import Cancelled
                 raise Cancelled("cancelled")

@@ -277,12 +277,12 @@ def bilinear_at_pixel(dsm: np.ndarray, col, row) -> np.ndarray:
     col, row = col.ravel(), row.ravel()
     # The arithmetic of _bilinear_weights with flat gathers and in-place clipping (the shadow
     # sweep's inner loop): the same numbers, in about half the time.
-    u = col - 0.5
-    v = row - 0.5
-    c0 = np.floor(u)
-    r0 = np.floor(v)
-    fu = u - c0
-    fv = v - r0
+    fu = col - 0.5
+    fv = row - 0.5
+    c0 = np.floor(fu)
+    r0 = np.floor(fv)
+    fu -= c0
+    fv -= r0
     c0 = c0.astype(np.int64)
     r0 = r0.astype(np.int64)
     c1 = c0 + 1
@@ -294,9 +294,15 @@ def bilinear_at_pixel(dsm: np.ndarray, col, row) -> np.ndarray:
     r1 *= cols
     flat = dsm.ravel()
     gu = 1 - fu
-    z = (flat.take(r0 + c0) * gu + flat.take(r0 + c1) * fu) * (1 - fv) + (
-        flat.take(r1 + c0) * gu + flat.take(r1 + c1) * fu
-    ) * fv
+    # (h00 (1 - fu) + h01 fu) (1 - fv) + (h10 (1 - fu) + h11 fu) fv, term by term in place
+    z = flat.take(r0 + c0) * gu
+    z += flat.take(r0 + c1) * fu
+    z *= 1 - fv
+    low = flat.take(r1 + c0) * gu
+    low += flat.take(r1 + c1) * fu
+    low *= fv
+    z += low
+    del low, gu, c0, c1, r0, r1
     outside = ~((col >= 0) & (col <= cols) & (row >= 0) & (row <= rows))
     return np.where(outside, np.nan, z).reshape(shape)
 

@@ -290,9 +290,14 @@ def _shadow_sweep(dsm_grid, cell_m, sun, horizontal, tolerance_m, poll,
             s = ds * np.arange(k0, k1 + 1, dtype=np.float64)
             pc = s[None, :] * a[0] + t_line[j:j1, None] * b[0]
             pr = s[None, :] * a[1] + t_line[j:j1, None] * b[1]
-            h = bilinear_at_pixel(dsm_grid, pc, pr)  # float64
-            g = np.where(np.isfinite(h), h - s[None, :] * rise, -np.inf)
+            g = bilinear_at_pixel(dsm_grid, pc, pr)  # float64
+            del pc, pr
+            unknown = ~np.isfinite(g)
+            g -= s[None, :] * rise
+            g[unknown] = -np.inf
+            del unknown
             m = np.maximum.accumulate(g[:, ::-1], axis=1)[:, ::-1]
+            del g
             for i in range(j, j1):
                 if length[i]:
                     suffix[offset[i]:offset[i + 1]] = m[i - j, k_lo[i] - k0:k_hi[i] - k0 + 1]

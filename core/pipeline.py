@@ -465,6 +465,13 @@ def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
         spacing = math.sqrt(area / max(cloud.count - points_outside, 1))
         cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
         lap("dsm_window")
+        # the noise floor of the rules, on a worker as soon as the index is there
+        rules_job = pool.submit(lambda: _timed(
+            timings, "geometry_rules (thread)", geometry.geometry_rules,
+            index_job.result(), cloud.count, area, brdf.knn,
+            refine_accept_variation=opt.refine_accept_variation,
+            refine_shift_m=opt.refine_shift_m, rough_variation=opt.rough_variation,
+            refine_ratio=opt.refine_ratio))
         report(0.02, "building the surface model")
         support = support_job.result()
         lap("wait_support")
@@ -479,15 +486,10 @@ def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
                      else dsm.height_step_raster(dsm_grid, opt.height_step_m))
         lap("height_step")
         index = index_job.result()
-        lap("wait_index")
-        rules = geometry.geometry_rules(
-            index, cloud.count, area, brdf.knn,
-            refine_accept_variation=opt.refine_accept_variation,
-            refine_shift_m=opt.refine_shift_m, rough_variation=opt.rough_variation,
-            refine_ratio=opt.refine_ratio)
+        rules = rules_job.result()
         if not checks:
             rules = dataclasses.replace(rules, max_asymmetry=2.0)  # above any asymmetry (<= 1)
-        lap("geometry_rules")
+        lap("wait_index_and_rules")
     say(f"point cloud: {cloud.count} points, DSM {dsm_grid.shape[0]} x {dsm_grid.shape[1]} "
         f"cells of {cell:g} m, kNN radius {rules.knn_radius_m:.3f} m, surface variation floor "
         f"{rules.variation_floor:.2e}, point spacing {support.spacing.median_m:.3f} m "

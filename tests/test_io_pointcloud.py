@@ -37,6 +37,10 @@ def test_autzen_laz_count_rgb_classes(shared_data):
     assert np.array_equal(pc.xyz[:, 0], np.asarray(las.x)) and np.array_equal(pc.xyz[:, 2], np.asarray(las.z))
     lo, hi = pc.bounds_world()
     assert 406 < lo[2] < hi[2] < 521  # z 406..520 ft
+    # point format 3 (not layered): attributes=False decompresses everything, keeps positions
+    bare = read_point_cloud(path, origin="auto", attributes=False)
+    assert bare.rgb is None and bare.classification is None
+    assert np.array_equal(bare.xyz, pc.xyz - bare.origin)
 
 
 def test_simple_las_and_local_origin(shared_data):

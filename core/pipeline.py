@@ -403,6 +403,9 @@ def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
     Reads the cloud, builds its neighbour index, the DSM over the swaths' footprint, the gap
     rules, the normal-quality rules, the height-step raster and (``[radiometry] sky`` not
     "none") the sky-view rasters. The cast shadows, one per sun, are :func:`flight_shadows`.
+    The two k-d trees (and the rules after the index) are built on two worker threads while
+    this one grids the DSM; nothing depends on the threads (docs/PIPELINE.md, "The cloud
+    baseline"). ``report`` and ``say`` are called from the calling thread only.
 
     Parameters
     ----------

@@ -139,7 +139,10 @@ class CloudSupport:
 
     def __init__(self, xy, max_gap_m: float | None = None, path=None):
         pts = np.asarray(xy, dtype=np.float64)[:, :2]
-        self.tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
+        # Only distances are read from this tree (the nearest point's, the k-th neighbour's),
+        # which its shape does not change: large leaves build a third faster (0.54 s instead of
+        # 0.81 s on 4.5 M points) and query as fast.
+        self.tree = cKDTree(pts, leafsize=64, balanced_tree=False, compact_nodes=False)
         try:
             self.spacing = measure_point_spacing(self.tree)
         except ValueError as exc:

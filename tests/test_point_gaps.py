@@ -334,3 +334,23 @@ def test_dsm_fill_distance_on_a_grid():
     assert np.all(grid[outside] == 1.0)
     # without the distance the old fill bridges the hole
     assert np.isfinite(dsm.rasterize_dsm(pts, 0.5)[0]).all()
+
+
+def test_support_answers_do_not_depend_on_the_trees_leaf_size():
+    """CloudSupport builds its 2-D tree with large leaves (faster); it reads only distances,
+    so the gaps, the spacing and every distance equal those of scipy's default tree."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(8)
+    xy = rng.uniform(0, 50, (60000, 2))
+    xy = xy[np.hypot(xy[:, 0] - 25, xy[:, 1] - 25) > 4.0]  # a hole
+    sup = gaps.CloudSupport(xy)
+    ref = cKDTree(xy)
+    assert sup.tree.leafsize > ref.leafsize
+    assert sup.spacing == gaps.measure_point_spacing(ref)
+    q = rng.uniform(-2, 52, (50000, 2))
+    d_ref, _ = ref.query(q, k=1)
+    d, _ = sup.tree.query(q, k=1)
+    assert np.array_equal(d, d_ref)
+    unsupported = sup.unsupported(q)
+    assert unsupported.any() and np.array_equal(unsupported, ~(d_ref <= sup.max_gap_m))

@@ -417,6 +417,9 @@ def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
     Reads the cloud, builds its neighbour index, the DSM over the swaths' footprint, the gap
     rules, the normal-quality rules, the height-step raster and (``[radiometry] sky`` not
     "none") the sky-view rasters. The cast shadows, one per sun, are :func:`flight_shadows`.
+    The two k-d trees (and the rules after the index) are built on two worker threads while
+    this one grids the DSM; nothing depends on the threads (docs/PIPELINE.md, "The cloud
+    baseline"). ``report`` and ``say`` are called from the calling thread only.
 
     Parameters
     ----------
@@ -479,6 +482,13 @@ def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
         spacing = math.sqrt(area / max(cloud.count - points_outside, 1))
         cell = opt.dsm_cell_m or float(min(max(2.0 * spacing, 0.05), max(gsd, 0.05)))
         lap("dsm_window")
+        # the noise floor of the rules, on a worker as soon as the index is there
+        rules_job = pool.submit(lambda: _timed(
+            timings, "geometry_rules (thread)", geometry.geometry_rules,
+            index_job.result(), cloud.count, area, brdf.knn,
+            refine_accept_variation=opt.refine_accept_variation,
+            refine_shift_m=opt.refine_shift_m, rough_variation=opt.rough_variation,
+            refine_ratio=opt.refine_ratio))
         report(0.02, "building the surface model")
         support = support_job.result()
         lap("wait_support")
@@ -493,15 +503,10 @@ def prepare_scene(survey: Survey, options: PipelineOptions, report, say, *,
                      else dsm.height_step_raster(dsm_grid, opt.height_step_m))
         lap("height_step")
         index = index_job.result()
-        lap("wait_index")
-        rules = geometry.geometry_rules(
-            index, cloud.count, area, brdf.knn,
-            refine_accept_variation=opt.refine_accept_variation,
-            refine_shift_m=opt.refine_shift_m, rough_variation=opt.rough_variation,
-            refine_ratio=opt.refine_ratio)
+        rules = rules_job.result()
         if not checks:
             rules = dataclasses.replace(rules, max_asymmetry=2.0)  # above any asymmetry (<= 1)
-        lap("geometry_rules")
+        lap("wait_index_and_rules")
     cells = None
     if opt.normals == "cells":  # one normal per DSM cell (core/cell_normals.py)
         cells = cell_normals_mod.cell_normals(cloud.xyz, dsm_grid, dsm_transform, rules, index,

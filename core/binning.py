@@ -50,6 +50,8 @@ __all__ = [
     "trim_keep_mask",
     "trimmed_accumulator",
     "trimmed_stats",
+    "trimmed_stats_bounded",
+    "band_means",
 ]
 
 ACCUMULATOR_FORMAT = "spectral_brdf.BrdfAccumulator/1"
@@ -63,6 +65,25 @@ _BLOCK_ROWS = 4096
 # --------------------------------------------------------------------------------------------
 # The grid
 # --------------------------------------------------------------------------------------------
+
+
+def _uniform_bin(x: np.ndarray, width_total: float, edges: np.ndarray) -> np.ndarray:
+    """``np.searchsorted(edges, x, side="right") - 1`` for the uniform ``edges`` over
+    ``[0, width_total]``, exactly, for x in that range (other values give some bin in
+    ``[-1, n]`` for the caller to mask).
+
+    A first guess from the scaled value is off by at most one bin from the edge comparison
+    (the edges are ``np.linspace`` values, within an ulp of ``k * width``); one comparison
+    with each neighbouring edge makes it exact.
+    """
+    n = edges.size - 1
+    q = x * (n / width_total)
+    np.fmax(q, 0.0, out=q)  # NaN -> 0 (masked by the caller)
+    np.fmin(q, n - 1, out=q)
+    k = q.astype(np.int64)
+    k -= x < edges[k]
+    k += x >= edges[1:][k]
+    return k
 
 
 @dataclass(frozen=True)
@@ -149,18 +170,57 @@ class BinGrid:
         ti, to, po = np.broadcast_arrays(np.asarray(theta_i_deg, dtype=np.float64),
                                          np.asarray(theta_o_deg, dtype=np.float64),
                                          np.asarray(phi_o_deg, dtype=np.float64))
-        n_i, n_t, n_p = self.shape
-        i = np.searchsorted(np.asarray(self.theta_i_edges_deg), ti, side="right") - 1
-        t = np.minimum(np.searchsorted(self.theta_o_edges_deg, to, side="right") - 1, n_t - 1)
-        with np.errstate(invalid="ignore"):  # inf -> NaN -> outside
-            wrapped = np.mod(po, 360.0)
-        # np.mod(-1e-20, 360) rounds to 360.0; that direction belongs to the first bin.
-        wrapped = np.where(wrapped >= 360.0, 0.0, wrapped)
-        p = np.minimum(np.searchsorted(self.phi_o_edges_deg, wrapped, side="right") - 1, n_p - 1)
-        inside = ((ti >= self.theta_i_edges_deg[0]) & (ti < self.theta_i_edges_deg[-1])
-                  & (to >= 0.0) & (to <= 90.0) & np.isfinite(wrapped))
-        flat = (i * n_t + t) * n_p + p
-        return np.where(inside, flat, -1).astype(np.int64)
+        shape = ti.shape
+        flat = self.direction_index(to.reshape(-1), po.reshape(-1))
+        return self.combine_index(self.range_index(ti.reshape(-1)), flat).reshape(shape)
+
+    def range_index(self, theta_i_deg) -> np.ndarray:
+        """The ``theta_i`` range of each sample (int64), -1 outside ``[edges[0], edges[-1])``."""
+        ti = np.asarray(theta_i_deg, dtype=np.float64)
+        if ti.ndim != 1:
+            return self.range_index(ti.reshape(-1)).reshape(ti.shape)
+        edges = self.theta_i_edges_deg
+        # i = number of inner edges <= ti (the searchsorted "right" rule); NaN compares False
+        i = (ti >= edges[0]).astype(np.int64)
+        inside = ti < edges[-1]
+        for e in edges[1:-1]:
+            i += ti >= e
+        i -= 1
+        i[~inside] = -1
+        return i
+
+    def direction_index(self, theta_o_deg, phi_o_deg) -> np.ndarray:
+        """``t * P + p`` of each outgoing direction (int64), -1 outside (class notes)."""
+        to, po = np.broadcast_arrays(np.asarray(theta_o_deg, dtype=np.float64),
+                                     np.asarray(phi_o_deg, dtype=np.float64))
+        if to.ndim != 1:
+            return self.direction_index(to.reshape(-1), po.reshape(-1)).reshape(to.shape)
+        n_t, n_p = self.theta_o_bins, self.phi_o_bins
+        t = _uniform_bin(to, 90.0, self.theta_o_edges_deg)
+        if to.size and np.min(po) >= 0.0 and np.max(po) < 360.0:  # NaN: the general path
+            wrapped = po  # np.mod would return the same values (and -0.0 as 0.0, same bin)
+            finite = True
+        else:
+            with np.errstate(invalid="ignore"):  # inf -> NaN -> outside
+                wrapped = np.mod(po, 360.0)
+            # np.mod(-1e-20, 360) rounds to 360.0; that direction belongs to the first bin.
+            wrapped = np.where(wrapped >= 360.0, 0.0, wrapped)
+            finite = np.isfinite(wrapped)
+        p = _uniform_bin(wrapped, 360.0, self.phi_o_edges_deg)
+        np.minimum(t, n_t - 1, out=t)
+        np.minimum(p, n_p - 1, out=p)
+        t *= n_p
+        t += p
+        inside = (to >= 0.0) & (to <= 90.0) & finite
+        t[~inside] = -1
+        return t
+
+    def combine_index(self, range_index, direction_index) -> np.ndarray:
+        """Flat cell from :meth:`range_index` and :meth:`direction_index` (-1 if either is)."""
+        i = np.asarray(range_index, dtype=np.int64)
+        d = np.asarray(direction_index, dtype=np.int64)
+        flat = i * (self.theta_o_bins * self.phi_o_bins) + d
+        return np.where((i < 0) | (d < 0), -1, flat)
 
     def unravel(self, flat) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(i, t, p)`` of flat cell indices (all >= 0)."""
@@ -191,25 +251,37 @@ def _batch_moments(group: np.ndarray, n_groups: int, values: np.ndarray):
     float64 buffer, so the working memory stays small whatever N and ``values`` is never
     copied whole. Skipped rows are routed to an extra "discard" group rather than removed, which
     avoids a copy per block.
+
+    Rows with a non-finite value are looked for only when a group's sum is not finite (a
+    float64 sum of float32 values is finite iff every value is): the usual batch, all finite,
+    costs no extra pass, and the rare one is redone with those rows skipped.
     """
     n_rows, n_bands = values.shape
     discard = n_groups
     buf = np.empty((min(_BLOCK_ROWS, n_rows), n_bands))
     total = np.zeros((n_groups + 1, n_bands))
+    routed = np.where(group >= 0, group, discard)
     for r0 in range(0, n_rows, _BLOCK_ROWS):
-        rows = group[r0:r0 + _BLOCK_ROWS]
+        rows = routed[r0:r0 + _BLOCK_ROWS]
         block = buf[:rows.shape[0]]
         np.copyto(block, values[r0:r0 + _BLOCK_ROWS])
-        # A row sum is non-finite iff a value is (float32 input cannot overflow float64).
-        rows[~np.isfinite(block.sum(axis=1))] = -1
-        total += _one_hot(np.where(rows >= 0, rows, discard), n_groups + 1) @ block
+        total += _one_hot(rows, n_groups + 1) @ block
+    if not np.isfinite(total[:n_groups]).all():
+        total[...] = 0.0
+        for r0 in range(0, n_rows, _BLOCK_ROWS):
+            rows = group[r0:r0 + _BLOCK_ROWS]
+            block = buf[:rows.shape[0]]
+            np.copyto(block, values[r0:r0 + _BLOCK_ROWS])
+            # A row sum is non-finite iff a value is (float32 input cannot overflow float64).
+            rows[~np.isfinite(block.sum(axis=1))] = -1
+            total += _one_hot(np.where(rows >= 0, rows, discard), n_groups + 1) @ block
+        routed = np.where(group >= 0, group, discard)
     used = group >= 0
     count = np.bincount(group[used], minlength=n_groups).astype(np.int64)
     mean = total / np.maximum(np.append(count, 1), 1)[:, None]
     m2 = np.zeros((n_groups + 1, n_bands))
     for r0 in range(0, n_rows, _BLOCK_ROWS):
-        rows = group[r0:r0 + _BLOCK_ROWS]
-        rows = np.where(rows >= 0, rows, discard)
+        rows = routed[r0:r0 + _BLOCK_ROWS]
         dev = buf[:rows.shape[0]]
         np.take(mean, rows, axis=0, out=dev, mode="clip")  # mode="raise" would buffer out
         with np.errstate(invalid="ignore", over="ignore"):  # only the discard row sees inf
@@ -296,9 +368,11 @@ class BrdfAccumulator:
         inside = cells >= 0
         if not inside.any():
             return 0
-        present, compact = np.unique(cells[inside], return_inverse=True)
-        group = np.full(cells.shape[0], -1, dtype=np.int64)
-        group[inside] = compact.reshape(-1)
+        # the occupied cells, in order, and each sample's rank among them (-1 outside)
+        present = np.flatnonzero(np.bincount(cells[inside], minlength=self.grid.n_cells))
+        lookup = np.full(self.grid.n_cells + 1, -1, dtype=np.int64)
+        lookup[present] = np.arange(present.size)
+        group = lookup[cells]  # cells == -1 reads the extra last entry
         n_b, mean_b, m2_b = _batch_moments(group, present.size, values)
         nonempty = n_b > 0
         self._merge_rows(present[nonempty], n_b[nonempty], mean_b[nonempty], m2_b[nonempty])
@@ -460,6 +534,22 @@ class BrdfAccumulator:
 # --------------------------------------------------------------------------------------------
 
 _CHUNK_RE = re.compile(r"^chunk_(\d{6,})_cells\.npy$")
+_MEAN_BLOCK_ROWS = 8192
+
+
+def band_means(values) -> np.ndarray:
+    """Each sample's value averaged over the bands: float64 mean of the float32 values,
+    stored as float32 (the trimming's ``a``, :func:`trimmed_stats`), (N,) float32."""
+    values = np.asarray(values)
+    out = np.empty(values.shape[0], dtype=np.float32)
+    for r0 in range(0, values.shape[0], _MEAN_BLOCK_ROWS):
+        out[r0:r0 + _MEAN_BLOCK_ROWS] = np.mean(values[r0:r0 + _MEAN_BLOCK_ROWS], axis=1,
+                                                dtype=np.float64)
+    return out
+
+
+def _mean_path(cells_path: Path) -> Path:
+    return cells_path.with_name(cells_path.name.replace("_cells.", "_mean."))
 
 
 class SampleStore:
@@ -528,9 +618,18 @@ class SampleStore:
                              f"got {values.shape}")
         if cells.size and cells.max() > np.iinfo(np.int32).max:
             raise ValueError("cell indices exceed int32")
-        keep = (cells >= 0) & np.isfinite(values).all(axis=1)
-        cells = cells[keep].astype(np.int32)
-        values = values[keep].astype(np.float32)
+        if values.dtype == np.float32:
+            # a float64 row sum of float32 values is finite iff every value is
+            finite = np.isfinite(np.add.reduce(values, axis=1, dtype=np.float64))
+        else:
+            finite = np.isfinite(values).all(axis=1)
+        keep = (cells >= 0) & finite
+        if keep.all():
+            cells = cells.astype(np.int32)
+            values = np.array(values, dtype=np.float32)  # one copy: the caller keeps its own
+        else:
+            cells = cells[keep].astype(np.int32, copy=False)
+            values = values[keep].astype(np.float32, copy=False)
         if cells.size:
             self._buffer_cells.append(cells)
             self._buffer_values.append(values)
@@ -543,8 +642,11 @@ class SampleStore:
         """Write the buffered samples as chunk files (at most ``chunk_rows`` rows each)."""
         if not self._buffered:
             return
-        cells = np.concatenate(self._buffer_cells)
-        values = np.concatenate(self._buffer_values)
+        if len(self._buffer_cells) == 1:
+            cells, values = self._buffer_cells[0], self._buffer_values[0]
+        else:
+            cells = np.concatenate(self._buffer_cells)
+            values = np.concatenate(self._buffer_values)
         self._buffer_cells, self._buffer_values, self._buffered = [], [], 0
         for r0 in range(0, cells.size, self.chunk_rows):
             self._write_chunk(cells[r0:r0 + self.chunk_rows], values[r0:r0 + self.chunk_rows])
@@ -555,10 +657,12 @@ class SampleStore:
 
     def _write_chunk(self, cells: np.ndarray, values: np.ndarray) -> None:
         k = self._next_chunk_number()
-        # values first, cells last: a chunk whose cells file exists is complete
+        # values and band means first, cells last: a chunk whose cells file exists is complete
         with atomic_output(self.directory / f"chunk_{k:06d}_values.npy",
-                           self.directory / f"chunk_{k:06d}_cells.npy") as (tmp_v, tmp_c):
+                           self.directory / f"chunk_{k:06d}_mean.npy",
+                           self.directory / f"chunk_{k:06d}_cells.npy") as (tmp_v, tmp_m, tmp_c):
             np.save(tmp_v, values)
+            np.save(tmp_m, band_means(values))
             np.save(tmp_c, cells)
 
     def close(self) -> None:
@@ -594,6 +698,31 @@ class SampleStore:
                                               f"{cells.shape[0]} cells x {self.n_bands} bands")
             yield cells, values
 
+    def iter_index(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """Yield ``(cells int32 (n,), band_mean float32 (n,))`` chunk by chunk, without
+        reading the spectra.
+
+        ``band_mean`` is :func:`band_means` of the chunk's values, written beside them
+        (``chunk_NNNNNN_mean.npy``); a chunk without that file (a store written before it
+        existed) has it computed from its values. Buffered samples are flushed first.
+        """
+        self.flush()
+        for cells_path, values_path in self.chunk_paths():
+            cells = np.load(cells_path, mmap_mode="r")
+            mean_path = _mean_path(cells_path)
+            if mean_path.is_file():
+                band_mean = np.load(mean_path, mmap_mode="r")
+            else:
+                values = np.load(values_path, mmap_mode="r")
+                if values.shape != (cells.shape[0], self.n_bands):
+                    raise InputError(values_path, f"chunk shape {values.shape} does not match "
+                                                  f"{cells.shape[0]} cells x {self.n_bands} bands")
+                band_mean = band_means(values)
+            if band_mean.shape != cells.shape:
+                raise InputError(mean_path, f"{band_mean.shape[0]} band means for "
+                                            f"{cells.shape[0]} cells")
+            yield cells, band_mean
+
     def __len__(self) -> int:
         total = self._buffered
         for cells_path, _ in self.chunk_paths():
@@ -617,7 +746,10 @@ class SampleStore:
         added = 0
         for cells_path, values_path in other.chunk_paths():
             k = self._next_chunk_number()
-            for src, kind in ((values_path, "values"), (cells_path, "cells")):
+            pairs = [(values_path, "values"), (cells_path, "cells")]
+            if _mean_path(cells_path).is_file():
+                pairs.insert(1, (_mean_path(cells_path), "mean"))
+            for src, kind in pairs:
                 dst = self.directory / f"chunk_{k:06d}_{kind}.npy"
                 tmp = self.directory / f".{dst.name}.link.tmp"
                 try:
@@ -672,8 +804,14 @@ def trim_keep_mask(cells: np.ndarray, band_mean: np.ndarray, trim_fraction: floa
     n_cells = int(cells.max()) + 1
     count = np.bincount(cells, minlength=n_cells)
     start = np.concatenate(([0], np.cumsum(count)[:-1]))
+    # Sorting by (cell, key) is a sort by key followed by a stable sort by cell (numpy sorts
+    # 16-bit integers stably by radix in O(N)): the order of np.lexsort((key, cells)), at a
+    # third of its cost.
+    small_cells = cells.astype(np.int16) if n_cells <= np.iinfo(np.int16).max else cells
     # Median per cell: sort by (cell, value) and take the middle one or two.
-    a_sorted = a[np.lexsort((a, cells))]
+    by_value = np.argsort(a)  # ties may come in any order: only the values are used
+    a_sorted = a[by_value[np.argsort(small_cells[by_value], kind="stable")]]
+    del by_value
     occupied = count > 0
     lo = start + (count - 1) // 2
     hi = start + count // 2
@@ -681,9 +819,12 @@ def trim_keep_mask(cells: np.ndarray, band_mean: np.ndarray, trim_fraction: floa
     median[occupied] = 0.5 * (a_sorted[lo[occupied]] + a_sorted[hi[occupied]])
     del a_sorted
     distance = np.abs(a - median[cells])
-    # Drop the k farthest of each cell; among equal distances the later sample goes first.
-    order = np.lexsort((np.arange(n_total), distance, cells))
+    # Drop the k farthest of each cell; among equal distances the later sample goes first
+    # (the stable sorts keep store order among ties, as np.lexsort((index, distance, cells))).
+    by_distance = np.argsort(distance, kind="stable")
     del distance
+    order = by_distance[np.argsort(small_cells[by_distance], kind="stable")]
+    del by_distance
     # The tiny tolerance keeps e.g. 0.1 * 30 = 3.0000000000000004 from rounding the wrong way.
     n_drop = np.floor(trim_fraction * count + 1e-9).astype(np.int64)
     rank = np.empty(n_total, dtype=np.int64)
@@ -692,25 +833,26 @@ def trim_keep_mask(cells: np.ndarray, band_mean: np.ndarray, trim_fraction: floa
     return keep
 
 
+def _check_cells(store: SampleStore, grid: BinGrid, cells: np.ndarray) -> None:
+    if cells.size and (cells.max() >= grid.n_cells or cells.min() < 0):
+        raise InputError(store.directory, f"sample store holds cell indices outside the "
+                                          f"grid of {grid.n_cells} cells")
+
+
 def trimmed_accumulator(store: SampleStore, grid: BinGrid, trim_fraction: float = 0.1
                         ) -> BrdfAccumulator:
     """The :class:`BrdfAccumulator` of the samples kept by the trimming rule.
 
-    Two streaming passes over the store: the first collects each sample's cell and
-    band-averaged value (4 + 4 bytes per sample), the second adds the kept samples chunk by
-    chunk. See :func:`trimmed_stats` for the rule.
+    The keep mask comes from each sample's cell and band-averaged value, stored beside the
+    spectra (:meth:`SampleStore.iter_index`, 4 + 4 bytes per sample); then one streaming pass
+    over the spectra adds the kept samples chunk by chunk. See :func:`trimmed_stats` for the
+    rule.
     """
     cells_parts, mean_parts = [], []
-    for cells, values in store.iter_chunks():
-        if cells.size and (cells.max() >= grid.n_cells or cells.min() < 0):
-            raise InputError(store.directory, f"sample store holds cell indices outside the "
-                                              f"grid of {grid.n_cells} cells")
+    for cells, band_mean in store.iter_index():
+        _check_cells(store, grid, cells)
         cells_parts.append(np.array(cells, dtype=np.int32))
-        band_mean = np.empty(cells.shape[0], dtype=np.float32)
-        for r0 in range(0, cells.shape[0], _BLOCK_ROWS):
-            band_mean[r0:r0 + _BLOCK_ROWS] = np.mean(values[r0:r0 + _BLOCK_ROWS], axis=1,
-                                                     dtype=np.float64)
-        mean_parts.append(band_mean)
+        mean_parts.append(np.array(band_mean, dtype=np.float32))
     acc = BrdfAccumulator(grid, store.n_bands)
     if not cells_parts:
         return acc
@@ -757,12 +899,14 @@ def trimmed_stats_bounded(store: SampleStore, grid: BinGrid, work_dir,
                           trim_fraction: float = 0.1, max_group: int = 1_000_000, ddof: int = 1):
     """:func:`trimmed_stats` with memory bounded by ``max_group`` samples.
 
-    The same rule and the same result (tested equal): the store's chunks are read three
-    times; the band average of every sample and the keep mask go to ``work_dir`` on disk, and
-    the cells are trimmed in groups of consecutive cells holding at most ``max_group``
-    samples (a cell with more is a group of its own), each group with
-    :func:`.trim_keep_mask` on its samples in store order. Memory: one chunk, plus
-    ~50 bytes x the largest group, instead of ~50 bytes x every sample of the material.
+    The same rule and the same result (tested equal). The keep mask is decided from each
+    sample's cell and band average, which the store keeps beside the spectra
+    (:meth:`SampleStore.iter_index`, 8 bytes per sample), so the spectra are read once, by
+    the final pass that adds the kept samples. The cells are trimmed in groups of
+    consecutive cells holding at most ``max_group`` samples (a cell with more is a group of
+    its own), each group with :func:`.trim_keep_mask` on its samples in store order; the keep
+    mask goes to ``work_dir`` on disk. Memory: one chunk, plus ~50 bytes x the largest group,
+    instead of ~50 bytes x every sample of the material.
 
     Returns
     -------
@@ -771,15 +915,9 @@ def trimmed_stats_bounded(store: SampleStore, grid: BinGrid, work_dir,
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     counts = np.zeros(grid.n_cells, dtype=np.int64)
-    parts = []
-    for k, (cells, values) in enumerate(store.iter_chunks()):
-        band_mean = np.empty(cells.shape[0], dtype=np.float32)
-        for r0 in range(0, cells.shape[0], 8192):
-            band_mean[r0:r0 + 8192] = np.mean(values[r0:r0 + 8192], axis=1, dtype=np.float64)
-        path = work / f"band_mean_{k:06d}.npy"
-        np.save(path, band_mean)
+    for cells, _ in store.iter_index():
+        _check_cells(store, grid, cells)
         counts += np.bincount(cells, minlength=grid.n_cells)
-        parts.append(path)
     acc = BrdfAccumulator(grid, store.n_bands)
     total = int(counts.sum())
     if total == 0:
@@ -798,11 +936,13 @@ def trimmed_stats_bounded(store: SampleStore, grid: BinGrid, work_dir,
             continue
         sel_cells, sel_mean, sel_index = [], [], []
         start = 0
-        for (cells, _), path in zip(store.iter_chunks(), parts):
-            mask = (cells >= lo) & (cells < hi)
-            where = np.nonzero(mask)[0]
+        for cells, band_mean in store.iter_index():
+            if lo == 0 and hi == grid.n_cells:  # one group: every sample
+                where = np.arange(cells.shape[0])
+            else:
+                where = np.nonzero((cells >= lo) & (cells < hi))[0]
             sel_cells.append(np.asarray(cells[where], dtype=np.int64))
-            sel_mean.append(np.load(path, mmap_mode="r")[where])
+            sel_mean.append(np.asarray(band_mean[where]))
             sel_index.append(where + start)
             start += cells.shape[0]
         g_cells = np.concatenate(sel_cells)

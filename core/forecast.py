@@ -33,7 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from .binning import BinGrid
-from .frames import local_angles
+from .frames import local_angles, local_angles_columns
 from .solar import daylight_times, solar_position, sun_vector
 from .statistics import normal_angles, normal_coverage_table, occupation_table
 
@@ -318,21 +318,40 @@ class ForecastReducer:
         self.kept_views: list = []
 
     def add(self, normals32: np.ndarray, views32: np.ndarray) -> None:
+        """Bin one batch of samples under every planned sun and keep the first occupants.
+
+        The angles are :func:`.frames.local_angles` computed on columns
+        (:func:`.frames.local_angles_columns`, bit-identical) and the normal cell's
+        direction part is computed once for all suns, so the kept samples are exactly those
+        of binning every sample with :func:`forecast_occupation`'s code. A sun whose BRDF and
+        normal cells are all occupied already is skipped.
+        """
         n = np.asarray(normals32, dtype=np.float64)
         with np.errstate(invalid="ignore", divide="ignore"):
             nc = n / np.linalg.norm(n, axis=1, keepdims=True)
         wc = np.asarray(views32, dtype=np.float64)
         facing = (np.einsum("ij,ij->i", nc, wc) > 0) & np.isfinite(nc).all(axis=1)
-        theta_n, phi_n = normal_angles(nc)
         keep = np.zeros(n.shape[0], dtype=bool)
+        normal_dir = None
         for f, s in enumerate(self.suns):
+            if self.occupied[f].all() and self.normal_occupied[f].all():
+                continue
             idx = np.nonzero(facing & (nc @ s >= self.min_cos_i))[0]
             if idx.size == 0:
                 continue
-            theta_i, theta_o, phi_o = local_angles(s, wc[idx], nc[idx])
-            for occ, cells in ((self.occupied[f], self.grid.cell_index(theta_i, theta_o, phi_o)),
+            if normal_dir is None:  # sun-independent: the normal's (theta_n, phi_n) bin
+                normal_dir = self.grid.direction_index(*normal_angles(nc))
+                n_cols = nc.T
+                w_cols = wc.T
+            theta_i, theta_o, phi_o = local_angles_columns(
+                (s[0], s[1], s[2]), tuple(c[idx] for c in w_cols),
+                tuple(c[idx] for c in n_cols))
+            ranges = self.grid.range_index(theta_i)
+            for occ, cells in ((self.occupied[f],
+                                self.grid.combine_index(ranges,
+                                                        self.grid.direction_index(theta_o, phi_o))),
                                (self.normal_occupied[f],
-                                self.grid.cell_index(theta_i, theta_n[idx], phi_n[idx]))):
+                                self.grid.combine_index(ranges, normal_dir[idx]))):
                 inside = cells >= 0
                 c, who = cells[inside], idx[inside]
                 new = ~occ[c]

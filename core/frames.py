@@ -93,6 +93,78 @@ def to_local(v, frame) -> np.ndarray:
     return np.stack([_rowdot(vv, x), _rowdot(vv, y), _rowdot(vv, z)], axis=1)
 
 
+def _columns(v, name: str):
+    """The three float64 columns of a (3,) or (N, 3) array (a (3,) vector gives scalars)."""
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape[-1:] != (3,) or a.ndim > 2:
+        raise ValueError(f"{name} must be (3,) or (N, 3), got shape {a.shape}")
+    if a.ndim == 2 and a.shape[0] > 1 and a.strides[0] == 0:  # one vector broadcast to rows
+        a = a[0]
+    if a.ndim == 1:
+        return a[0], a[1], a[2]
+    t = a.T.copy()  # contiguous columns
+    return t[0], t[1], t[2]
+
+
+def _dot3(a0, a1, a2, b0, b1, b2):
+    # The order of np.einsum("ij,ij->i") on rows of 3 (numpy 1.26, any SIMD width: the
+    # products in vector lanes [0, 1, 2, 0], lanes summed pairwise, added to a zeroed output).
+    return 0.0 + ((a0 * b0 + a2 * b2) + a1 * b1)
+
+
+def _unit3(a0, a1, a2):
+    # a / np.linalg.norm(a, axis=1, keepdims=True), same operations in the same order
+    norm = np.sqrt((a0 * a0 + a1 * a1) + a2 * a2)
+    return a0 / norm, a1 / norm, a2 / norm
+
+
+def local_angles_columns(wi, wo, n):
+    """:func:`local_angles` on column triples: ``wi``, ``wo``, ``n`` are 3-tuples of (N,)
+    float64 arrays or scalars (one vector for every sample).
+
+    Bit-identical to :func:`local_angles` (the same floating-point operations in the same
+    order, tested), but without the (N, 3) temporaries. Returns ``(theta_i_deg, theta_o_deg,
+    phi_o_deg)``, (N,) float64.
+    """
+    with np.errstate(invalid="ignore", divide="ignore"):
+        wi0, wi1, wi2 = _unit3(*wi)
+        z0, z1, z2 = _unit3(*n)
+        d = _dot3(wi0, wi1, wi2, z0, z1, z2)
+        x0, x1, x2 = wi0 - d * z0, wi1 - d * z1, wi2 - d * z2
+        size = max(np.size(c) for c in (*wi, *wo, *n))
+        x0, x1, x2 = (np.broadcast_to(c, (size,)) for c in (x0, x1, x2))
+        z0, z1, z2 = (np.broadcast_to(c, (size,)) for c in (z0, z1, z2))
+        norm = np.sqrt((x0 * x0 + x1 * x1) + x2 * x2)
+        degenerate = norm < _DEGENERATE
+        if np.any(degenerate):
+            zd = np.column_stack([z0[degenerate], z1[degenerate], z2[degenerate]])
+            fallback = np.array([0.0, 1.0, 0.0]) - zd[:, 1:2] * zd
+            along_north = np.linalg.norm(fallback, axis=1) < _DEGENERATE
+            fallback[along_north] = (np.array([1.0, 0.0, 0.0])
+                                     - zd[along_north, 0:1] * zd[along_north])
+            x0, x1, x2 = x0.copy(), x1.copy(), x2.copy()
+            x0[degenerate], x1[degenerate], x2[degenerate] = fallback.T
+            norm = np.sqrt((x0 * x0 + x1 * x1) + x2 * x2)
+        x0, x1, x2 = x0 / norm, x1 / norm, x2 / norm
+        # y = np.cross(z, x)
+        y0 = z1 * x2 - z2 * x1
+        y1 = z2 * x0 - z0 * x2
+        y2 = z0 * x1 - z1 * x0
+        r0, r1, r2 = wi  # the coordinates of w_i as given (not normalised), like to_local
+        li0 = _dot3(r0, r1, r2, x0, x1, x2)
+        li1 = _dot3(r0, r1, r2, y0, y1, y2)
+        li2 = _dot3(r0, r1, r2, z0, z1, z2)
+        o0, o1, o2 = wo
+        lo0 = _dot3(o0, o1, o2, x0, x1, x2)
+        lo1 = _dot3(o0, o1, o2, y0, y1, y2)
+        lo2 = _dot3(o0, o1, o2, z0, z1, z2)
+        theta_i = np.degrees(np.arctan2(np.hypot(li0, li1), li2))
+        theta_o = np.degrees(np.arctan2(np.hypot(lo0, lo1), lo2))
+        phi_o = np.mod(np.degrees(np.arctan2(lo1, lo0)), 360.0)
+    phi_o[phi_o >= 360.0] = 0.0
+    return theta_i, theta_o, phi_o
+
+
 def local_angles(w_i, w_o, n) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Zenith angles of sun and sensor and the sensor's azimuth in the local BRDF frame.
 
@@ -110,16 +182,19 @@ def local_angles(w_i, w_o, n) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     theta_i_deg, theta_o_deg, phi_o_deg : (N,) float64
         ``theta`` from the normal in [0, 180] (above 90: behind the facet, for the caller to
         drop); ``phi_o`` in [0, 360), 0 toward the sun's side, 180 the mirror side.
+
+    Notes
+    -----
+    Computed on columns (:func:`local_angles_columns`): the frame of :func:`local_frame` and
+    the coordinates of :func:`to_local`, the same operations without (N, 3) temporaries, and
+    a sun shared by every sample (a (3,) ``w_i`` or one broadcast to rows) normalised once.
+    atan2 of (tangential, normal) components is accurate near 0 and 180 deg, unlike arccos,
+    and independent of the vectors' lengths.
     """
-    w_i, w_o, n = np.broadcast_arrays(*(np.atleast_2d(np.asarray(v, dtype=np.float64))
-                                        for v in (w_i, w_o, n)))
-    frame = local_frame(w_i, n)
-    # atan2 of (tangential, normal) components is accurate near 0 and 180 deg, unlike arccos,
-    # and independent of the vectors' lengths.
-    li = to_local(w_i, frame)
-    lo = to_local(w_o, frame)
-    theta_i = np.degrees(np.arctan2(np.hypot(li[:, 0], li[:, 1]), li[:, 2]))
-    theta_o = np.degrees(np.arctan2(np.hypot(lo[:, 0], lo[:, 1]), lo[:, 2]))
-    phi_o = np.mod(np.degrees(np.arctan2(lo[:, 1], lo[:, 0])), 360.0)
-    phi_o[phi_o >= 360.0] = 0.0
-    return theta_i, theta_o, phi_o
+    arrays = [np.asarray(v, dtype=np.float64) for v in (w_i, w_o, n)]
+    for a, name in zip(arrays, ("w_i", "w_o", "n")):
+        if a.shape[-1:] != (3,) or a.ndim > 2:
+            raise ValueError(f"{name} must be (3,) or (N, 3), got shape {a.shape}")
+    np.broadcast_shapes(*(np.atleast_2d(a).shape for a in arrays))  # ValueError if not
+    return local_angles_columns(_columns(arrays[0], "w_i"), _columns(arrays[1], "w_o"),
+                                _columns(arrays[2], "n"))

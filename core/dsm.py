@@ -249,6 +249,16 @@ def bilinear_at_pixel(dsm: np.ndarray, col, row) -> np.ndarray:
     return np.where(outside, np.nan, z)
 
 
+class _FlatView:
+    """``take`` of flat indices on a non-contiguous 2-D raster (no copy of the raster)."""
+
+    def __init__(self, grid: np.ndarray):
+        self.grid = grid
+
+    def take(self, index: np.ndarray) -> np.ndarray:
+        return self.grid[np.divmod(index, self.grid.shape[1])]
+
+
 def sample_dsm(dsm, transform, x, y, *, edge_step_m: float | None = 1.0):
     """Height of the DSM at map coordinates (vectorised).
 
@@ -271,14 +281,24 @@ def sample_dsm(dsm, transform, x, y, *, edge_step_m: float | None = 1.0):
     rows, cols = dsm.shape
     outside = ~((col >= 0) & (col <= cols) & (row >= 0) & (row <= rows))
     r0, r1, c0, c1, fu, fv = _bilinear_weights(dsm.shape, col, row)
-    h00 = dsm[r0, c0].astype(np.float64)
-    h01 = dsm[r0, c1].astype(np.float64)
-    h10 = dsm[r1, c0].astype(np.float64)
-    h11 = dsm[r1, c1].astype(np.float64)
-    z = (h00 * (1 - fu) + h01 * fu) * (1 - fv) + (h10 * (1 - fu) + h11 * fu) * fv
+    # gathers from the flat raster (np.take on flat indices is faster than 2-D indexing)
+    if dsm.flags.c_contiguous:
+        flat = dsm.reshape(-1)
+    else:  # a view: gather from it without copying the raster
+        flat = _FlatView(dsm)
+    r0 *= cols
+    r1 *= cols
+    h00 = flat.take(r0 + c0).astype(np.float64)
+    h01 = flat.take(r0 + c1).astype(np.float64)
+    h10 = flat.take(r1 + c0).astype(np.float64)
+    h11 = flat.take(r1 + c1).astype(np.float64)
+    gu = 1 - fu
+    z = (h00 * gu + h01 * fu) * (1 - fv) + (h10 * gu + h11 * fu) * fv
     own_r = np.clip(np.floor(row).astype(np.int64), 0, rows - 1)
     own_c = np.clip(np.floor(col).astype(np.int64), 0, cols - 1)
-    own = dsm[own_r, own_c].astype(np.float64)
+    own_r *= cols
+    own_r += own_c
+    own = flat.take(own_r).astype(np.float64)
     use_own = np.isnan(z)
     if edge_step_m is not None:
         # fmax/fmin skip NaN corners: a hole next to a cell does not hide an edge.

@@ -33,7 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from .binning import BinGrid
-from .frames import local_angles, local_angles_columns
+from .frames import local_angles, local_angles_columns, unit_columns
 from .solar import daylight_times, solar_position, sun_vector
 from .statistics import normal_angles, normal_coverage_table, occupation_table
 
@@ -341,11 +341,12 @@ class ForecastReducer:
                 continue
             if normal_dir is None:  # sun-independent: the normal's (theta_n, phi_n) bin
                 normal_dir = self.grid.direction_index(*normal_angles(nc))
-                n_cols = nc.T
+                # local_angles normalises the normals again (the last bits may change)
+                z_cols = unit_columns(*np.ascontiguousarray(nc.T))
                 w_cols = wc.T
             theta_i, theta_o, phi_o = local_angles_columns(
-                (s[0], s[1], s[2]), tuple(c[idx] for c in w_cols),
-                tuple(c[idx] for c in n_cols))
+                (s[0], s[1], s[2]), tuple(c[idx] for c in w_cols), None,
+                unit_n=tuple(c[idx] for c in z_cols))
             ranges = self.grid.range_index(theta_i)
             for occ, cells in ((self.occupied[f],
                                 self.grid.combine_index(ranges,

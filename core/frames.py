@@ -118,9 +118,18 @@ def _unit3(a0, a1, a2):
     return a0 / norm, a1 / norm, a2 / norm
 
 
-def local_angles_columns(wi, wo, n):
+def unit_columns(c0, c1, c2):
+    """The columns of ``v / np.linalg.norm(v, axis=1, keepdims=True)`` (bit-identical)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return _unit3(c0, c1, c2)
+
+
+def local_angles_columns(wi, wo, n, *, unit_n=None):
     """:func:`local_angles` on column triples: ``wi``, ``wo``, ``n`` are 3-tuples of (N,)
     float64 arrays or scalars (one vector for every sample).
+
+    ``unit_n``, if given, is ``unit_columns(*n)`` computed by the caller (e.g. once for
+    several suns); ``n`` is then not used.
 
     Bit-identical to :func:`local_angles` (the same floating-point operations in the same
     order, tested), but without the (N, 3) temporaries. Returns ``(theta_i_deg, theta_o_deg,
@@ -128,10 +137,10 @@ def local_angles_columns(wi, wo, n):
     """
     with np.errstate(invalid="ignore", divide="ignore"):
         wi0, wi1, wi2 = _unit3(*wi)
-        z0, z1, z2 = _unit3(*n)
+        z0, z1, z2 = _unit3(*n) if unit_n is None else unit_n
         d = _dot3(wi0, wi1, wi2, z0, z1, z2)
         x0, x1, x2 = wi0 - d * z0, wi1 - d * z1, wi2 - d * z2
-        size = max(np.size(c) for c in (*wi, *wo, *n))
+        size = max(np.size(c) for c in (*wi, *wo, z0, z1, z2))
         x0, x1, x2 = (np.broadcast_to(c, (size,)) for c in (x0, x1, x2))
         z0, z1, z2 = (np.broadcast_to(c, (size,)) for c in (z0, z1, z2))
         norm = np.sqrt((x0 * x0 + x1 * x1) + x2 * x2)

@@ -150,22 +150,63 @@ class CloudSupport:
         else:
             self.max_gap_m = float(max_gap_m)
             self.source = "survey"
+        self._cells = _point_cells(pts, self.max_gap_m)
 
     def unsupported(self, xy) -> np.ndarray:
         """True where no cloud point lies within ``max_gap_m`` of the (M, 2) positions (and
-        where a position is not finite)."""
+        where a position is not finite).
+
+        A position in a square cell of side ``max_gap_m / sqrt(2)`` (less a safety margin)
+        that holds a cloud point has that point within ``max_gap_m``: it is supported without
+        a k-d tree query. Only the others (holes and their rims) are queried, so the answer is
+        the tree's for every position.
+        """
         q = np.asarray(xy, dtype=np.float64)
         out = np.ones(q.shape[0], dtype=bool)
-        finite = np.isfinite(q).all(axis=1)
-        if finite.any():
-            dist, _ = self.tree.query(q[finite], k=1, distance_upper_bound=self.max_gap_m)
-            out[finite] = ~(dist <= self.max_gap_m)
+        todo = np.isfinite(q).all(axis=1)
+        if self._cells is not None and todo.any():
+            x0, y0, side, occupied = self._cells
+            with np.errstate(invalid="ignore"):
+                ci = np.floor((q[:, 0] - x0) / side)
+                cj = np.floor((q[:, 1] - y0) / side)
+            inside = (todo & (ci >= 0) & (ci < occupied.shape[0])
+                      & (cj >= 0) & (cj < occupied.shape[1]))
+            hit = np.zeros(q.shape[0], dtype=bool)
+            hit[inside] = occupied[ci[inside].astype(np.int64), cj[inside].astype(np.int64)]
+            out[hit] = False
+            todo &= ~hit
+        if todo.any():
+            dist, _ = self.tree.query(q[todo], k=1, distance_upper_bound=self.max_gap_m)
+            out[todo] = ~(dist <= self.max_gap_m)
         return out
 
     def to_dict(self) -> dict:
         return {"max_point_gap_m": self.max_gap_m, "max_point_gap_source": self.source,
                 "point_spacing_median_m": self.spacing.median_m,
                 "point_spacing_p95_m": self.spacing.p95_m}
+
+
+_MAX_SUPPORT_CELLS = 20_000_000
+_CELL_MARGIN = 1e-6  # relative: far above the rounding of the cell arithmetic
+
+
+def _point_cells(pts: np.ndarray, max_gap_m: float):
+    """``(x0, y0, side, occupied)``: which cells of side ``max_gap_m / sqrt 2`` hold a point
+    (any two positions in one cell are within ``max_gap_m``), or None when the raster would
+    be too large (or the gap is not a positive finite distance)."""
+    side = max_gap_m / math.sqrt(2.0) * (1.0 - _CELL_MARGIN)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if pts.shape[0] == 0 or not (math.isfinite(side) and side > 0.0):
+        return None
+    lo = pts.min(axis=0)
+    extent = np.floor((pts.max(axis=0) - lo) / side) + 1.0
+    if float(extent[0]) * float(extent[1]) > _MAX_SUPPORT_CELLS:
+        return None
+    shape = extent.astype(np.int64)
+    occupied = np.zeros((int(shape[0]), int(shape[1])), dtype=bool)
+    ij = np.floor((pts - lo) / side).astype(np.int64)
+    occupied[np.minimum(ij[:, 0], shape[0] - 1), np.minimum(ij[:, 1], shape[1] - 1)] = True
+    return float(lo[0]), float(lo[1]), side, occupied
 
 
 def shadow_surface(dsm_grid: np.ndarray) -> np.ndarray:

@@ -169,7 +169,10 @@ def local_angles_columns(wi, wo, n, *, unit_n=None):
         lo2 = _dot3(o0, o1, o2, z0, z1, z2)
         theta_i = np.degrees(np.arctan2(np.hypot(li0, li1), li2))
         theta_o = np.degrees(np.arctan2(np.hypot(lo0, lo1), lo2))
-        phi_o = np.mod(np.degrees(np.arctan2(lo1, lo0)), 360.0)
+        phi_o = np.degrees(np.arctan2(lo1, lo0))
+    # np.mod(phi_o, 360) on [-180, 180] and NaN, bit for bit: + 360 below 0, -0.0 -> 0.0
+    np.add(phi_o, 360.0, out=phi_o, where=phi_o < 0.0)
+    phi_o += 0.0
     phi_o[phi_o >= 360.0] = 0.0
     return theta_i, theta_o, phi_o
 

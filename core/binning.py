@@ -708,10 +708,10 @@ class SampleStore:
         """
         self.flush()
         for cells_path, values_path in self.chunk_paths():
-            cells = np.load(cells_path, mmap_mode="r")
+            cells = np.load(cells_path)  # small files: read whole, no memory map
             mean_path = _mean_path(cells_path)
             if mean_path.is_file():
-                band_mean = np.load(mean_path, mmap_mode="r")
+                band_mean = np.load(mean_path)
             else:
                 values = np.load(values_path, mmap_mode="r")
                 if values.shape != (cells.shape[0], self.n_bands):
@@ -915,9 +915,14 @@ def trimmed_stats_bounded(store: SampleStore, grid: BinGrid, work_dir,
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     counts = np.zeros(grid.n_cells, dtype=np.int64)
-    for cells, _ in store.iter_index():
+    index = []  # the cells and band means while they fit in one group (read once, then)
+    for cells, band_mean in store.iter_index():
         _check_cells(store, grid, cells)
         counts += np.bincount(cells, minlength=grid.n_cells)
+        if index is not None:
+            index.append((cells, band_mean))
+            if int(counts.sum()) > max_group:
+                index = None
     acc = BrdfAccumulator(grid, store.n_bands)
     total = int(counts.sum())
     if total == 0:
@@ -936,7 +941,7 @@ def trimmed_stats_bounded(store: SampleStore, grid: BinGrid, work_dir,
             continue
         sel_cells, sel_mean, sel_index = [], [], []
         start = 0
-        for cells, band_mean in store.iter_index():
+        for cells, band_mean in (index if index is not None else store.iter_index()):
             if lo == 0 and hi == grid.n_cells:  # one group: every sample
                 where = np.arange(cells.shape[0])
             else:
@@ -954,5 +959,5 @@ def trimmed_stats_bounded(store: SampleStore, grid: BinGrid, work_dir,
         stop = start + cells.shape[0]
         acc.add(np.where(keep[start:stop], cells, -1), values)
         start = stop
-    del keep
+    del keep, index
     return acc.count.copy(), acc.mean(), acc.std(ddof)

@@ -14,16 +14,20 @@ Three pieces:
   batch; merging two accumulators uses the pairwise combination of Chan, Golub & LeVeque
   (1979), so an accumulator built from any split of the samples (chunks, swaths, flights,
   machines) equals the one-pass result up to floating-point rounding (tested to 1e-12).
-* :class:`SampleStore` keeps every sample (cell index int32, spectrum float32) on disk in
-  ``.npy`` chunks so that trimmed statistics (:func:`trimmed_stats`, the paper's "we have
-  discarded outliers, i.e., 10% of the samples") can be computed streaming, with memory that
-  grows only by a few scalars per sample.
+* :class:`SampleStore` keeps every sample (cell index int32, spectrum float32, and its band
+  average float32) on disk in ``.npy`` chunks so that trimmed statistics
+  (:func:`trimmed_stats`, the paper's "we have discarded outliers, i.e., 10% of the samples")
+  can be computed streaming, with memory that grows only by a few scalars per sample, and
+  one read of the spectra.
 
 Performance note (bench/bench_binning.py measures it in one run): for 1e6 samples x 200 bands
 the two per-batch reductions are fastest as a sparse one-hot matrix product (scipy.sparse CSC
 times the dense (n, B) float64 block) over blocks of 4096 rows through one reused buffer:
 1.0-1.6 s on the shared development machine, against 2.2x for ``np.bincount`` over flattened
-``cell * B + band`` indices, 3x for ``np.add.at`` and 4.6x for sorting + ``np.add.reduceat``.
+``cell * B + band`` indices, 3x for ``np.add.at`` and 4.6x for sorting + ``np.add.reduceat``
+(measured again for issue 10 on 20,000 x 200 batches: sort + reduceat 2.4x, a bincount per band
+2.5x slower). bench/bench_reducers.py times the cell index, the store and the trimming against
+their previous implementations.
 """
 
 from __future__ import annotations
@@ -555,11 +559,12 @@ def _mean_path(cells_path: Path) -> Path:
 class SampleStore:
     """Every sample of one material on disk: cell index (int32) and spectrum (float32).
 
-    Samples are appended in memory and written as numbered chunk pairs
-    ``chunk_NNNNNN_values.npy`` (float32 (n, B)) and ``chunk_NNNNNN_cells.npy`` (int32 (n,))
-    once ``chunk_rows`` samples are buffered (and on :meth:`flush`, ``close`` or leaving a
-    ``with`` block). Each file is written atomically, the cells file last, so a chunk whose
-    cells file exists is complete. ``store.json`` holds the format and the band count.
+    Samples are appended in memory and written as numbered chunks
+    ``chunk_NNNNNN_values.npy`` (float32 (n, B)), ``chunk_NNNNNN_mean.npy`` (float32 (n,), the
+    samples' :func:`band_means`) and ``chunk_NNNNNN_cells.npy`` (int32 (n,)) once
+    ``chunk_rows`` samples are buffered (and on :meth:`flush`, ``close`` or leaving a ``with``
+    block). Each file is written atomically, the cells file last, so a chunk whose cells file
+    exists is complete (a chunk without a mean file, from an older store, is read too). ``store.json`` holds the format and the band count.
     Chunks are read back as memory maps. Stores combine by concatenating their chunks
     (:meth:`extend`, :func:`merge_stores`).
 

@@ -631,16 +631,26 @@ class SampleStore:
         keep = (cells >= 0) & finite
         if keep.all():
             cells = cells.astype(np.int32)
-            values = np.array(values, dtype=np.float32)  # one copy: the caller keeps its own
+            given = values
+            values = np.asarray(values, dtype=np.float32)  # may be the caller's array
+            owned = values is not given
         else:
             cells = cells[keep].astype(np.int32, copy=False)
             values = values[keep].astype(np.float32, copy=False)
-        if cells.size:
-            self._buffer_cells.append(cells)
-            self._buffer_values.append(values)
-            self._buffered += cells.size
-            if self._buffered >= self.chunk_rows:
-                self.flush()
+            owned = True
+        if not cells.size:
+            return 0
+        if not self._buffered and cells.size >= self.chunk_rows:
+            # what buffering and flush() would write, without the buffer's copy
+            for r0 in range(0, cells.size, self.chunk_rows):
+                self._write_chunk(cells[r0:r0 + self.chunk_rows],
+                                  values[r0:r0 + self.chunk_rows])
+            return int(cells.size)
+        self._buffer_cells.append(cells)
+        self._buffer_values.append(values if owned else values.copy())
+        self._buffered += cells.size
+        if self._buffered >= self.chunk_rows:
+            self.flush()
         return int(cells.size)
 
     def flush(self) -> None:

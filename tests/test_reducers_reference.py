@@ -291,3 +291,20 @@ def test_sample_heights_on_a_view_equals_a_copy():
     finite = np.isfinite(plain)
     assert finite.mean() > 0.8
     np.testing.assert_array_equal(z_blend[finite], plain[finite])
+
+
+def test_store_owns_its_buffer_and_keeps_the_chunk_layout(tmp_path):
+    rng = np.random.default_rng(20)
+    store = SampleStore(tmp_path / "s", 3, chunk_rows=100)
+    sizes, written = [30, 250, 40, 90, 130], []
+    for n in sizes:
+        cells = rng.integers(0, 10, n)
+        values = rng.random((n, 3), dtype=np.float32)
+        store.append(cells, values)
+        written.append(values.copy())
+        values[:] = -1.0  # the caller reuses its array: the store must not see it
+    store.flush()
+    got = np.concatenate([np.array(v) for _, v in store.iter_chunks()])
+    np.testing.assert_array_equal(got, np.concatenate(written))
+    # buffered until chunk_rows are reached, then written in chunks of at most chunk_rows
+    assert [c.shape[0] for c, _ in store.iter_chunks()] == [100, 100, 80, 100, 30, 100, 30]

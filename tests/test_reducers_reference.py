@@ -308,3 +308,32 @@ def test_store_owns_its_buffer_and_keeps_the_chunk_layout(tmp_path):
     np.testing.assert_array_equal(got, np.concatenate(written))
     # buffered until chunk_rows are reached, then written in chunks of at most chunk_rows
     assert [c.shape[0] for c, _ in store.iter_chunks()] == [100, 100, 80, 100, 30, 100, 30]
+
+
+def test_reducers_in_two_threads_give_the_sequential_results():
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(21)
+    grid = BinGrid()
+    plan = forecast.plan_flights(40.0, 200.0, 4)
+    support = gaps.CloudSupport(rng.uniform(0, 30, (20000, 2)))
+    batches = []
+    for _ in range(4):
+        n, w_o = _normals_views(rng, 5000)
+        batches.append((n.astype(np.float32), w_o.astype(np.float32),
+                        rng.uniform(-2, 32, (5000, 2))))
+
+    def work(batch):
+        n, w_o, xy = batch
+        red = forecast.ForecastReducer(grid, plan)
+        red.add(n, w_o)
+        angles = frames.local_angles(plan[0].sun_vector, w_o, n)
+        return (red.occupied, red.samples()[0], grid.cell_index(*angles),
+                support.unsupported(xy))
+
+    sequential = [work(b) for b in batches]
+    with ThreadPoolExecutor(2) as pool:
+        threaded = list(pool.map(work, batches))
+    for s, t in zip(sequential, threaded):
+        for a, b in zip(s, t):
+            np.testing.assert_array_equal(a, b)

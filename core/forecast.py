@@ -353,12 +353,13 @@ class ForecastReducer:
                                                         self.grid.direction_index(theta_o, phi_o))),
                                (self.normal_occupied[f],
                                 self.grid.combine_index(ranges, normal_dir[idx]))):
-                inside = cells >= 0
-                c, who = cells[inside], idx[inside]
+                inside = np.flatnonzero(cells >= 0)
+                c = cells[inside]
                 new = ~occ[c]
-                first_cells, first = np.unique(c[new], return_index=True)
-                keep[who[new][first]] = True
-                occ[first_cells] = True
+                if new.any():  # the first sample of each newly occupied cell is kept
+                    first_cells, first = np.unique(c[new], return_index=True)
+                    keep[idx[inside[new][first]]] = True
+                    occ[first_cells] = True
         if keep.any():
             self.kept_normals.append(np.asarray(normals32)[keep])
             self.kept_views.append(np.asarray(views32)[keep])

@@ -107,8 +107,10 @@ def _columns(v, name: str):
 
 
 def _dot3(a0, a1, a2, b0, b1, b2):
-    # The order of np.einsum("ij,ij->i") on rows of 3 (numpy 1.26, any SIMD width: the
-    # products in vector lanes [0, 1, 2, 0], lanes summed pairwise, added to a zeroed output).
+    # The order of np.einsum("ij,ij->i") on rows of 3 in numpy 1.26, whose einsum loops are
+    # built for the baseline SIMD (x86-64: SSE2/3, two float64 lanes, no FMA): lanes
+    # [p0 + p2, p1], summed, added to a zeroed output. tests/test_reducers_reference.py checks
+    # it against np.einsum on the machine that runs the tests.
     return 0.0 + ((a0 * b0 + a2 * b2) + a1 * b1)
 
 

@@ -60,6 +60,19 @@ def _same(a, b):
     np.testing.assert_array_equal(a, b)
 
 
+def test_dot_products_in_the_order_of_einsum():
+    """frames' column dot product sums as np.einsum("ij,ij->i") does (the bit-identity of
+    local_angles rests on it)."""
+    rng = np.random.default_rng(10)
+    a, b = rng.normal(size=(100_000, 3)), rng.normal(size=(100_000, 3))
+    a[:10] = -0.0
+    _same(frames._dot3(*a.T, *b.T), np.einsum("ij,ij->i", a, b))
+    with np.errstate(invalid="ignore"):  # the zero rows
+        want = (a / np.linalg.norm(a, axis=1, keepdims=True)).T
+    for got, w in zip(frames.unit_columns(*a.T), want):
+        _same(got, w)
+
+
 @pytest.mark.parametrize("sun", ["vector", "unit", "broadcast", "rows"])
 def test_local_angles_bit_identical_to_row_reference(sun):
     rng = np.random.default_rng(11)

@@ -49,6 +49,10 @@ __all__ = [
 
 MAX_INCIDENCE_DEG = 85.0  # a facet lit more obliquely than this counts as unlit
 MIN_FORECAST_ELEVATION_DEG = 20.0  # planned flights only while the sun is at least this high
+# ForecastReducer: estimated angles this close to a bin edge are binned exactly; the estimate
+# is used once a flight's grid is this much occupied (before, most samples are new anyway)
+_EDGE_MARGIN_DEG = 1e-4
+_PREFILTER_OCCUPIED = 0.05
 
 
 @dataclass(frozen=True)
@@ -295,6 +299,43 @@ def forecast_occupation(normals, w_o, sun_vectors: Sequence, grid: BinGrid,
     }
 
 
+def estimated_angles(sun, w_o, z):
+    """Cheap estimates of :func:`.frames.local_angles` for one sun, without the local frame.
+
+    Parameters
+    ----------
+    sun : (3,) unit vector toward the sun
+    w_o, z : 3-tuples of (N,) columns: views (any length) and unit normals
+
+    Returns
+    -------
+    theta_i_deg, theta_o_deg, phi_o_deg : (N,) float64
+        From the cosines ``s . z`` and ``w_o . z / |w_o|``, and ``phi_o`` as
+        ``atan2(w_o . (z x s), w_o . s - (s . z)(w_o . z))`` (the local frame's y and x
+        components of ``w_o``, both times ``|s_t|``).
+    reliable : (N,) bool
+        Where the tangential parts of the sun and the view (as a product of unit lengths) are
+        above 1e-4: there the estimates agree with the exact angles to ~1e-10 deg
+        (rounding errors of ~1e-15 divided by at most 1e-4 in arccos and atan2), far below
+        the forecast's edge margin; elsewhere ``phi_o`` (or the frame) is ill-conditioned.
+    """
+    s0, s1, s2 = (float(v) for v in sun)
+    o0, o1, o2 = w_o
+    z0, z1, z2 = z
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos_i = z0 * s0 + z1 * s1 + z2 * s2
+        wz = o0 * z0 + o1 * z1 + o2 * z2
+        w_len = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+        py = o0 * (z1 * s2 - z2 * s1) + o1 * (z2 * s0 - z0 * s2) + o2 * (z0 * s1 - z1 * s0)
+        px = (o0 * s0 + o1 * s1 + o2 * s2) - cos_i * wz
+        theta_i = np.degrees(np.arccos(np.clip(cos_i, -1.0, 1.0)))
+        theta_o = np.degrees(np.arccos(np.clip(wz / w_len, -1.0, 1.0)))
+        phi_o = np.degrees(np.arctan2(py, px))
+        reliable = (px * px + py * py) > (1e-4 * w_len) ** 2
+    phi_o[phi_o < 0.0] += 360.0
+    return theta_i, theta_o, phi_o, reliable
+
+
 class ForecastReducer:
     """Keeps the few samples that decide Table 4, so the forecast needs no per-sample lists.
 
@@ -324,7 +365,8 @@ class ForecastReducer:
         (:func:`.frames.local_angles_columns`, bit-identical) and the normal cell's
         direction part is computed once for all suns, so the kept samples are exactly those
         of binning every sample with :func:`forecast_occupation`'s code. A sun whose BRDF and
-        normal cells are all occupied already is skipped.
+        normal cells are all occupied already is skipped, and samples whose cells are
+        certainly occupied already (:meth:`_settled`) are not binned.
         """
         n = np.asarray(normals32, dtype=np.float64)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -344,6 +386,10 @@ class ForecastReducer:
                 # local_angles normalises the normals again (the last bits may change)
                 z_cols = unit_columns(*np.ascontiguousarray(nc.T))
                 w_cols = wc.T
+            if self.occupied[f].mean() >= _PREFILTER_OCCUPIED:
+                idx = idx[~self._settled(f, s, idx, z_cols, w_cols, normal_dir)]
+                if idx.size == 0:
+                    continue
             theta_i, theta_o, phi_o = local_angles_columns(
                 (s[0], s[1], s[2]), tuple(c[idx] for c in w_cols), None,
                 unit_n=tuple(c[idx] for c in z_cols))
@@ -363,6 +409,43 @@ class ForecastReducer:
         if keep.any():
             self.kept_normals.append(np.asarray(normals32)[keep])
             self.kept_views.append(np.asarray(views32)[keep])
+
+    def _settled(self, f, s, idx, z_cols, w_cols, normal_dir) -> np.ndarray:
+        """Which of the samples ``idx`` certainly occupy no new cell under sun ``f``.
+
+        A sample is settled if its estimated angles (:func:`estimated_angles`) are reliable,
+        each more than ``_EDGE_MARGIN_DEG`` from every bin edge (so its cells are the ones
+        the exact angles give), and both its BRDF cell and its normal cell are occupied or
+        outside the grid. Settled samples cannot change the occupation or the kept samples;
+        the others are binned exactly.
+        """
+        grid = self.grid
+        n_i, n_t, n_p = grid.shape
+        theta_i, theta_o, phi_o, certain = estimated_angles(
+            s, tuple(c[idx] for c in w_cols), tuple(c[idx] for c in z_cols))
+        margin = _EDGE_MARGIN_DEG
+        i = np.full(idx.size, -1, dtype=np.int64)
+        for e in grid.theta_i_edges_deg:
+            certain &= np.abs(theta_i - e) > margin
+            i += theta_i >= e
+        i[theta_i >= grid.theta_i_edges_deg[-1]] = -1
+        bins = []
+        for angle, n_bins, span in ((theta_o, n_t, 90.0), (phi_o, n_p, 360.0)):
+            q = angle * (n_bins / span)
+            b = np.floor(q)
+            certain &= np.minimum(q - b, b + 1.0 - q) * (span / n_bins) > margin
+            certain &= (angle > margin) & (angle < span - margin)
+            with np.errstate(invalid="ignore"):
+                bins.append(np.clip(b, 0, n_bins - 1).astype(np.int64))
+        t, p = bins
+        inside = i >= 0
+        brdf_done = ~inside
+        brdf_done[inside] = self.occupied[f][((i * n_t + t) * n_p + p)[inside]]
+        nd = normal_dir[idx]
+        normal_in = inside & (nd >= 0)
+        normal_done = ~normal_in
+        normal_done[normal_in] = self.normal_occupied[f][(i * (n_t * n_p) + nd)[normal_in]]
+        return certain & brdf_done & normal_done
 
     def samples(self) -> tuple[np.ndarray, np.ndarray]:
         if not self.kept_normals:

@@ -350,3 +350,78 @@ def test_reducers_in_two_threads_give_the_sequential_results():
     for s, t in zip(sequential, threaded):
         for a, b in zip(s, t):
             np.testing.assert_array_equal(a, b)
+
+
+def test_forecast_reducer_near_bin_edges_after_saturation():
+    """Views built at given local angles on and around the bin edges (the cheap estimate of
+    ForecastReducer must hand every uncertain sample to the exact binning)."""
+    rng = np.random.default_rng(22)
+    grid = BinGrid((0, 20, 40, 60, 80), 16, 16)
+    plan = forecast.plan_flights(50.0, 150.0, 4)
+    fast, ref = forecast.ForecastReducer(grid, plan), _ReferenceForecast(grid, plan)
+    # Every other cell occupied (a checkerboard in theta_o, phi_o and theta_i), so that a
+    # sample binned on the wrong side of an edge changes the result.
+    i, t, p = np.indices(grid.shape)
+    board = ((i + t + p) % 2 == 0).reshape(-1)
+    for red in (fast, ref):
+        red.occupied[:] = board
+        red.normal_occupied[:] = board
+    s = fast.suns[0]
+    offsets = np.array([0.0, 1e-9, -1e-9, 1e-6, -1e-6, 5e-5, -5e-5, 2e-4, -2e-4, 0.3])
+    for _ in range(4):
+        m = 6000
+        n, _ = _normals_views(rng, m)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        x, y, z = frames.local_frame(s, n)
+        theta = rng.choice(grid.theta_o_edges_deg[1:-1], m) + rng.choice(offsets, m)
+        phi = rng.choice(grid.phi_o_edges_deg[:-1], m) + rng.choice(offsets, m)
+        near_normal = rng.random(m) < 0.05  # theta_o ~ 0: phi_o ill-defined
+        theta[near_normal] = rng.choice([0.0, 1e-7, 1e-3], near_normal.sum())
+        t, p = np.radians(theta)[:, None], np.radians(phi)[:, None]
+        w_o = np.sin(t) * (np.cos(p) * x + np.sin(p) * y) + np.cos(t) * z
+        # normals tilted so that theta_i sits on its edges too
+        fast.add(n.astype(np.float32), w_o.astype(np.float32))
+        ref.add(n.astype(np.float32), w_o.astype(np.float32))
+    n = np.empty((0, 3))
+    for e in (20.0, 40.0, 60.0):  # theta_i on the range edges: n tilted away from the sun
+        axis = np.cross(s, [0.0, 0.0, 1.0])
+        axis /= np.linalg.norm(axis)
+        for d in offsets:
+            a = np.radians(e + d)
+            n = np.vstack([n, np.cos(a) * s + np.sin(a) * np.cross(axis, s)])
+    n = np.repeat(n, 50, axis=0)
+    _, w_o = _normals_views(rng, n.shape[0])
+    w_o[np.einsum("ij,ij->i", w_o, n) <= 0] *= -1
+    fast.add(n.astype(np.float32), w_o.astype(np.float32))
+    ref.add(n.astype(np.float32), w_o.astype(np.float32))
+    np.testing.assert_array_equal(fast.occupied, ref.occupied)
+    np.testing.assert_array_equal(fast.normal_occupied, ref.normal_occupied)
+    for g, w in zip(fast.samples(), ref.samples()):
+        np.testing.assert_array_equal(g, w)
+
+
+def test_estimated_angles_agree_with_the_exact_ones_where_reliable():
+    """The forecast's cheap estimate is within 1e-8 deg of local_angles wherever it says it
+    is reliable (the edge margin it relies on is 1e-4 deg), also near the normal, near
+    grazing and for the degenerate frame; and it does call near-degenerate cases unreliable."""
+    rng = np.random.default_rng(23)
+    s = np.array([0.3, -0.5, 0.8])
+    s /= np.linalg.norm(s)
+    n, w_o = _normals_views(rng, 60000)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    k = 6000
+    w_o[:k] = n[:k] + rng.normal(size=(k, 3)) * rng.choice([1e-9, 1e-6, 1e-4, 1e-3], (k, 1))
+    n[k:2 * k] = s + rng.normal(size=(k, 3)) * rng.choice([1e-9, 1e-6, 1e-4, 1e-3], (k, 1))
+    n[k:2 * k] /= np.linalg.norm(n[k:2 * k], axis=1, keepdims=True)
+    n[2 * k:2 * k + 10] = s  # w_i along n: the fallback frame
+    n32, w32 = n.astype(np.float32), w_o.astype(np.float32)  # what the reducer receives
+    z = frames.unit_columns(*frames.unit_columns(*n32.astype(np.float64).T))
+    w = tuple(w32.astype(np.float64).T)
+    ti, to, po, reliable = forecast.estimated_angles(s, w, z)
+    exact = frames.local_angles(s, w32.astype(np.float64), np.column_stack(z))
+    assert 0.7 < reliable.mean() < 0.99
+    assert not reliable[2 * k:2 * k + 10].any()
+    np.testing.assert_allclose(ti[reliable], exact[0][reliable], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(to[reliable], exact[1][reliable], rtol=0, atol=1e-8)
+    d_phi = (po - exact[2] + 180.0) % 360.0 - 180.0
+    assert np.abs(d_phi[reliable]).max() < 1e-8

@@ -390,8 +390,21 @@ class BrdfAccumulator:
         count = self.count.reshape(-1)
         mean = self.mean_.reshape(-1, self.n_bands)
         m2 = self.m2.reshape(-1, self.n_bands)
-        n, mu, s = _combine(count[flat_cells], mean[flat_cells], m2[flat_cells], n_b, mean_b, m2_b)
-        count[flat_cells], mean[flat_cells], m2[flat_cells] = n, mu, s
+        n_a = count[flat_cells]
+        mean_a = mean.take(flat_cells, axis=0)
+        m2_a = m2.take(flat_cells, axis=0)
+        # _combine's operations in its order, in place on the gathered rows (fewer (K, B)
+        # temporaries; bit-identical)
+        n = n_a + n_b
+        safe_n = np.maximum(n, 1).astype(np.float64)[:, None]
+        delta = mean_b - mean_a
+        step = delta * (n_b[:, None] / safe_n)
+        mean_a += step
+        np.multiply(delta, delta, out=delta)
+        delta *= n_a[:, None].astype(np.float64) * n_b[:, None] / safe_n
+        m2_a += m2_b
+        m2_a += delta
+        count[flat_cells], mean[flat_cells], m2[flat_cells] = n, mean_a, m2_a
 
     def merge(self, other: "BrdfAccumulator") -> "BrdfAccumulator":
         """Fold ``other`` into this accumulator (in place) and return ``self``.

@@ -6,9 +6,12 @@ arrays like one chunk of the paper-scale survey (160,000 samples, 200 bands, 8 m
 against the implementation it replaced, kept below as the baseline and measured in the same
 run; the script prints both times (best of ``--repeat``, process CPU time, so that other
 processes on a shared machine disturb it less), the ratio, and whether the results are
-identical. Usage:
+identical. The forecast reducer gains more the more chunks it has seen (most samples then
+fall in occupied cells), so ``--chunks`` matters for it. OpenBLAS threads spin in process
+time on a loaded machine; ``OPENBLAS_NUM_THREADS=1`` steadies the figures. Usage:
 
     .venv/bin/python bench/bench_reducers.py [--samples 160000] [--bands 200] [--repeat 5]
+                                             [--chunks 8]
 """
 
 from __future__ import annotations

@@ -142,9 +142,9 @@ def local_angles_columns(wi, wo, n, *, unit_n=None):
         z0, z1, z2 = _unit3(*n) if unit_n is None else unit_n
         d = _dot3(wi0, wi1, wi2, z0, z1, z2)
         x0, x1, x2 = wi0 - d * z0, wi1 - d * z1, wi2 - d * z2
-        size = max(np.size(c) for c in (*wi, *wo, z0, z1, z2))
-        x0, x1, x2 = (np.broadcast_to(c, (size,)) for c in (x0, x1, x2))
-        z0, z1, z2 = (np.broadcast_to(c, (size,)) for c in (z0, z1, z2))
+        shape = np.broadcast_shapes(*(np.shape(c) for c in (*wi, *wo, z0, z1, z2)), (1,))
+        x0, x1, x2 = (np.broadcast_to(c, shape) for c in (x0, x1, x2))
+        z0, z1, z2 = (np.broadcast_to(c, shape) for c in (z0, z1, z2))
         norm = np.sqrt((x0 * x0 + x1 * x1) + x2 * x2)
         degenerate = norm < _DEGENERATE
         if np.any(degenerate):

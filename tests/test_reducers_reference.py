@@ -101,7 +101,7 @@ def test_local_angles_float32_inputs_and_one_row():
     n, w_o = _normals_views(rng, 3000)
     s = np.array([0.2, 0.5, 0.84])
     for args in ((s, w_o.astype(np.float32), n.astype(np.float32)), (s, w_o[:1], n),
-                 (s, s, [0.0, 0.0, 1.0])):
+                 (s, s, [0.0, 0.0, 1.0]), (s, np.zeros((0, 3)), np.zeros((0, 3)))):
         for g, w in zip(frames.local_angles(*args), _reference_local_angles(*args)):
             _same(g, w)
 

@@ -565,7 +565,8 @@ def band_means(values) -> np.ndarray:
     return out
 
 
-def _mean_path(cells_path: Path) -> Path:
+def mean_path(cells_path: Path) -> Path:
+    """The band-mean file of a store chunk, named after its cells file."""
     return cells_path.with_name(cells_path.name.replace("_cells.", "_mean."))
 
 
@@ -737,7 +738,7 @@ class SampleStore:
         self.flush()
         for cells_path, values_path in self.chunk_paths():
             cells = np.load(cells_path)  # small files: read whole, no memory map
-            mean_path = _mean_path(cells_path)
+            mean_path = mean_path(cells_path)
             if mean_path.is_file():
                 band_mean = np.load(mean_path)
             else:
@@ -775,8 +776,8 @@ class SampleStore:
         for cells_path, values_path in other.chunk_paths():
             k = self._next_chunk_number()
             pairs = [(values_path, "values"), (cells_path, "cells")]
-            if _mean_path(cells_path).is_file():
-                pairs.insert(1, (_mean_path(cells_path), "mean"))
+            if mean_path(cells_path).is_file():
+                pairs.insert(1, (mean_path(cells_path), "mean"))
             for src, kind in pairs:
                 dst = self.directory / f"chunk_{k:06d}_{kind}.npy"
                 tmp = self.directory / f".{dst.name}.link.tmp"

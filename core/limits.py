@@ -399,7 +399,7 @@ def estimate_scratch_bytes(survey, cubes, bands_used: int | None = None) -> int:
     nb = int(bands_used if bands_used is not None else cube_list[0].bands)
     pixels = sum(c.lines * c.samples for c in cube_list)
     cells = (len(brdf.theta_i_edges_deg) - 1) * brdf.theta_o_bins * brdf.phi_o_bins
-    samples = pixels * (4 + 4 * nb)
+    samples = pixels * (8 + 4 * nb)  # cell, band mean and spectrum per sample
     results = pixels + len(survey.materials) * (8 * cells * nb * 8 + 1024**2)
     return int(samples + results)
 

@@ -329,8 +329,11 @@ def move_store(store: binning.SampleStore, directory) -> binning.SampleStore:
     if out.chunk_paths():
         raise ValueError(f"{directory} already holds a sample store")
     for k, (cells, values) in enumerate(store.chunk_paths()):
-        # values first, cells last: a chunk whose cells file exists is complete
+        # values (and band means) first, cells last: a chunk whose cells file exists is complete
         os.replace(values, out.directory / f"chunk_{k:06d}_values.npy")
+        mean = binning.mean_path(cells)
+        if mean.is_file():
+            os.replace(mean, out.directory / f"chunk_{k:06d}_mean.npy")
         os.replace(cells, out.directory / f"chunk_{k:06d}_cells.npy")
     return out
 

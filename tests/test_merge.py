@@ -163,8 +163,11 @@ def test_state_layout_and_size(tiny_run):
     size = partials.state_size_bytes(out)
     assert summary["state"]["saved"] is True and summary["state"]["bytes"] == size
     store = sum(p.stat().st_size for p in (out / "state").rglob("chunk_*.npy"))
-    # the store: 4 bytes of cell + 4 x bands of spectrum per used sample, plus .npy headers
-    assert used * (4 + 4 * n_bands) <= store <= used * (4 + 4 * n_bands) + 300 * 128
+    # the store: 4 bytes of cell, 4 of band mean + 4 x bands of spectrum per used sample,
+    # plus .npy headers; every chunk keeps its band means (the trimming reads no spectrum)
+    assert used * (8 + 4 * n_bands) <= store <= used * (8 + 4 * n_bands) + 450 * 128
+    cells = sorted((out / "state").rglob("chunk_*_cells.npy"))
+    assert cells and all(binning.mean_path(c).is_file() for c in cells)
     assert size - store < 40e6  # the reductions (compressed npz), a few MB per material
     marker = json.loads((out / ".spectral-brdf-results").read_text())
     assert "state/state.json" in marker["files"]

@@ -738,9 +738,9 @@ class SampleStore:
         self.flush()
         for cells_path, values_path in self.chunk_paths():
             cells = np.load(cells_path)  # small files: read whole, no memory map
-            mean_path = mean_path(cells_path)
-            if mean_path.is_file():
-                band_mean = np.load(mean_path)
+            means_file = mean_path(cells_path)
+            if means_file.is_file():
+                band_mean = np.load(means_file)
             else:
                 values = np.load(values_path, mmap_mode="r")
                 if values.shape != (cells.shape[0], self.n_bands):
@@ -748,7 +748,7 @@ class SampleStore:
                                                   f"{cells.shape[0]} cells x {self.n_bands} bands")
                 band_mean = band_means(values)
             if band_mean.shape != cells.shape:
-                raise InputError(mean_path, f"{band_mean.shape[0]} band means for "
+                raise InputError(means_file, f"{band_mean.shape[0]} band means for "
                                             f"{cells.shape[0]} cells")
             yield cells, band_mean
 

@@ -15,12 +15,16 @@ length. Every measurement runs in its own subprocess and reports its peak reside
   every flight; it also reports the seconds of each step (``steps_s``) and the CPU seconds;
 * ``read``: stream every swath once through ``iter_row_chunks`` (the I/O floor);
 * ``pipeline``: ``run_survey`` on the survey (no ground truth: the real-data path), or with
-  ``--truth`` the synthetic survey's validation too.
+  ``--truth`` the synthetic survey's validation too, once per ``--configs`` entry
+  (``SCHEDULER/NORMALS``: a ``--scheduler`` spec and ``PipelineOptions.normals``).
 
-It prints the times, the throughput in Mpx/s (swath pixels of all swaths per second), the
-ratios to the read floor and the memory above the cloud baseline, for each length. Usage:
+It prints the times, the throughput in Mpx/s (swath pixels of all swaths per second), each
+run's time as a multiple of the read floor measured in the same invocation (``x read``), the
+cloud baseline, the peak memory, and the speed-up against the first configuration, for each
+length. Usage:
 
-    .venv/bin/python bench/bench_pipeline.py [--lines 5000 10000] [--truth] [--profile-demo]
+    .venv/bin/python bench/bench_pipeline.py [--lines 5000 10000] [--truth]
+        [--configs serial/knn threads:2/knn threads:2/cells] [--profile-demo]
 
 ``--profile-demo`` also runs cProfile over the pipeline on the default demo survey and prints
 the functions with the most own time.
@@ -32,6 +36,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import time
@@ -136,8 +141,10 @@ def _child(mode: str, survey_path: str, out: str) -> dict:
                 n += block.shape[0] * block.shape[1]
                 float(block[0, 0, 0])
         info["pixels"] = n
-    else:
-        summary = pipeline.run_survey(survey, out, overwrite=True)
+    else:  # "pipeline/<scheduler>/<normals>"
+        _, spec, normals = mode.split("/")
+        summary = pipeline.run_survey(survey, out, overwrite=True, scheduler=spec,
+                                      options=pipeline.PipelineOptions(normals=normals))
         info["pixels"] = sum(s["lines"] * s["samples"] for s in summary["swaths"])
         info["samples_used"] = sum(m["samples_used"] for m in summary["materials"])
         if summary.get("validation"):
@@ -152,6 +159,7 @@ def _child(mode: str, survey_path: str, out: str) -> dict:
 
 
 def _measure(mode: str, survey: Path, out: Path) -> dict:
+    shutil.rmtree(out, ignore_errors=True)  # not part of the measurement
     cmd = [sys.executable, __file__, "--child", mode, str(survey), str(out)]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
@@ -181,6 +189,11 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--lines", type=int, nargs="+", default=[5000, 10000])
     p.add_argument("--truth", action="store_true", help="validate against the ground truth too")
+    p.add_argument("--configs", nargs="+", default=["serial/knn", "threads:2/knn",
+                                                    "threads:2/cells"],
+                   metavar="SCHEDULER/NORMALS",
+                   help="pipeline runs: a --scheduler spec and PipelineOptions.normals; the "
+                        "first is the baseline of the 'vs serial' column")
     p.add_argument("--profile-demo", action="store_true")
     p.add_argument("--child", nargs=3, metavar=("MODE", "SURVEY", "OUT"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -194,31 +207,39 @@ def main(argv=None) -> int:
     for lines in args.lines:
         survey = _cut_survey(full, lines, args.truth)
         out = survey.parent / "results"
-        cloud = _measure("cloud", survey, out)
         read = _measure("read", survey, out)
-        run = _measure("pipeline", survey, out)
-        rows.append((lines, cloud, read, run))
-        print(json.dumps({"lines": lines, "cloud": cloud, "read": read, "pipeline": run}),
+        cloud = _measure("cloud", survey, out)
+        runs = {}
+        for config in args.configs:
+            runs[config] = _measure(f"pipeline/{config}", survey, out)
+        rows.append((lines, cloud, read, runs))
+        print(json.dumps({"lines": lines, "cloud": cloud, "read": read, "pipeline": runs}),
               flush=True)
 
     print(f"\nPipeline on the synthetic paper-scale survey (2 swaths x 640 px x L lines x 200 "
-          f"bands, {rows[0][1]['points']:,} cloud points, {os.cpu_count()} cores)")
-    print(f"{'lines L':>8} {'pixels':>11} {'pipeline s':>11} {'Mpx/s':>7} {'read Mpx/s':>11} "
-          f"{'pipe/read':>9} {'peak RSS MB':>12} {'cloud base MB':>14} {'above base':>11}")
-    for lines, cloud, read, run in rows:
-        mpx = run["pixels"] / run["seconds"] / 1e6
-        rmpx = read["pixels"] / read["seconds"] / 1e6
-        print(f"{lines:>8} {run['pixels']:>11,} {run['seconds']:>11.1f} {mpx:>7.3f} {rmpx:>11.2f} "
-              f"{mpx / rmpx:>9.3f} {run['peak_rss_mb']:>12.0f} {cloud['peak_rss_mb']:>14.0f} "
-              f"{run['peak_rss_mb'] - cloud['peak_rss_mb']:>11.0f}")
+          f"bands, {rows[0][1]['points']:,} cloud points, {os.cpu_count()} cores); each "
+          "ratio against the read floor and the cloud baseline measured in the same run")
+    print(f"{'lines L':>8} {'scheduler/normals':>20} {'seconds':>8} {'Mpx/s':>7} {'read s':>7} "
+          f"{'x read':>7} {'cloud s':>8} {'peak RSS MB':>12} {'vs serial':>10}")
+    for lines, cloud, read, runs in rows:
+        base = runs[args.configs[0]]["seconds"]
+        for config, run in runs.items():
+            print(f"{lines:>8} {config:>20} {run['seconds']:>8.1f} "
+                  f"{run['pixels'] / run['seconds'] / 1e6:>7.3f} {read['seconds']:>7.2f} "
+                  f"{run['seconds'] / read['seconds']:>7.1f} {cloud['seconds']:>8.2f} "
+                  f"{run['peak_rss_mb']:>12.0f} {base / run['seconds']:>9.2f}x")
     if len(rows) > 1:
         (l0, _, _, a), (l1, _, _, b) = rows[0], rows[-1]
-        print(f"peak RSS {l1} vs {l0} lines: {b['peak_rss_mb'] / a['peak_rss_mb']:.3f}x "
-              f"({b['peak_rss_mb'] - a['peak_rss_mb']:+.0f} MB for {l1 - l0:,} more lines per "
-              f"swath); time {b['seconds'] / a['seconds']:.2f}x")
-        for lines, _, _, run in rows:
+        for config in args.configs:
+            print(f"{config}: peak RSS {l1} vs {l0} lines {b[config]['peak_rss_mb']:.0f} vs "
+                  f"{a[config]['peak_rss_mb']:.0f} MB "
+                  f"({b[config]['peak_rss_mb'] - a[config]['peak_rss_mb']:+.0f} MB for "
+                  f"{l1 - l0:,} more lines per swath); time "
+                  f"{b[config]['seconds'] / a[config]['seconds']:.2f}x")
+    for lines, _, _, runs in rows:
+        for config, run in runs.items():
             if "validation" in run:
-                print(f"validation at {lines} lines: {run['validation']}")
+                print(f"validation at {lines} lines, {config}: {run['validation']}")
     if args.profile_demo:
         _profile_demo()
     return 0

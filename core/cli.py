@@ -75,22 +75,24 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def run_survey_cli(survey_path, out, overwrite: bool = False, scheduler=None,
-                   lean: bool = False) -> int:
+                   lean: bool = False, normals: str = "knn") -> int:
     """``spectral-brdf run``: run, print the tables and the validation, return the status.
 
     ``scheduler`` is a :class:`.scheduler.SchedulerSpec` (None: serial); ``lean`` drops the
-    results folder's ``state/`` (then it cannot be merged).
+    results folder's ``state/`` (then it cannot be merged); ``normals`` is
+    :attr:`.pipeline.PipelineOptions.normals`.
     """
     def progress(fraction, message, _last=[-1.0]):
         if fraction - _last[0] >= 0.1 or fraction >= 1.0:
             _last[0] = fraction
             print(f"[{fraction * 100:5.1f} %] {message}", file=sys.stderr)
 
-    from .pipeline import run_survey
+    from .pipeline import PipelineOptions, run_survey
     from .results import print_tables
 
     summary = run_survey(survey_path, out, overwrite=overwrite, progress=progress,
-                         scheduler=scheduler, keep_state=not lean)
+                         scheduler=scheduler, keep_state=not lean,
+                         options=PipelineOptions(normals=normals))
     print_tables(summary)
     print(f"results written to {Path(out).resolve()}")
     return 0
@@ -106,7 +108,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise InputError(args.blend, "--blend needs Blender: run it as 'blender --background "
                          "--command spectral_brdf run SURVEY --out DIR --blend FILE'")
     status = run_survey_cli(args.survey, args.out, overwrite=args.overwrite,
-                            scheduler=scheduler, lean=args.lean)
+                            scheduler=scheduler, lean=args.lean, normals=args.normals)
     if status == EXIT_OK and args.blend:
         save_blend(args.survey, args.out, args.blend)
         print(f"scene saved to {args.blend}")
@@ -176,6 +178,9 @@ def build_parser(prog: str = "spectral-brdf") -> argparse.ArgumentParser:
     p.add_argument("--lean", action="store_true",
                    help="do not keep the run's state/ (its reductions and every sample, ~4 x "
                         "bands bytes a sample): smaller, but it cannot be merged")
+    p.add_argument("--normals", choices=("knn", "cells"), default="knn",
+                   help="knn (default): a kNN-PCA normal per sample; cells: one normal per DSM "
+                        "cell from moment images, faster on long swaths (docs/GEOMETRY.md)")
     p.set_defaults(handler=_cmd_run)
 
     p = sub.add_parser("merge", help="merge results folders of runs of one campaign into one "

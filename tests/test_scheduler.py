@@ -436,3 +436,24 @@ def test_cli_passes_the_scheduler_to_run_survey(argv, want, tmp_path, monkeypatc
 def test_run_survey_checks_its_scheduler_argument(tmp_path):
     with pytest.raises(InputError, match=r"^scheduler: 'threads:x'"):
         pipeline.run_survey(tmp_path / "missing.toml", tmp_path / "r", scheduler="threads:x")
+
+
+@pytest.mark.parametrize("argv, want", [([], "knn"), (["--normals", "cells"], "cells")])
+def test_cli_passes_the_normal_method_to_run_survey(argv, want, tmp_path, monkeypatch):
+    calls = []
+
+    def fake_run_survey(survey, out, **kwargs):
+        calls.append(kwargs["options"].normals)
+        raise InputError(survey, "stop here")
+
+    monkeypatch.setattr(pipeline, "run_survey", fake_run_survey)
+    status = cli.main(["run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "r"), *argv])
+    assert status == 2 and calls == [want]
+
+
+def test_cli_refuses_an_unknown_normal_method(tmp_path, capsys):
+    status = cli.main(["run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "r"),
+                       "--normals", "pca"])
+    assert status == 2
+    assert "invalid choice: 'pca'" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

@@ -128,13 +128,16 @@ def _run(survey: Path, out: Path, spec: str) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+_NOT_COMPARED = ("timing_s", "path", "software", "state")  # per run: time, ids, sizes
+
+
 def _compare(a: dict, b: dict, path: str = "") -> list[str]:
     """Differences between two summaries: counts exactly, floats within 1e-9 relative."""
     out = []
     if isinstance(a, dict) and isinstance(b, dict):
         for k in sorted(set(a) | set(b)):
-            if k in ("timing_s", "path") or k not in a or k not in b:
-                if k not in ("timing_s", "path") and (k not in a or k not in b):
+            if k in _NOT_COMPARED or k not in a or k not in b:
+                if k not in _NOT_COMPARED and (k not in a or k not in b):
                     out.append(f"{path}/{k}: missing on one side")
                 continue
             out += _compare(a[k], b[k], f"{path}/{k}")

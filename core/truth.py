@@ -147,7 +147,7 @@ def paired_mean(st, naive: bool = False) -> np.ndarray:
     if untrue is None:
         return acc.mean()
     count = acc.count - untrue.count
-    total = acc.sum() - untrue.sum()
+    total = acc.sum - untrue.sum
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(count[..., None] > 0, total / count[..., None], np.nan)
 

@@ -184,3 +184,24 @@ def test_angle_histogram_matches_numpy_percentiles():
     other.merge(h)
     assert other.summary()["count"] == e.size + 10
     assert math.isnan(AngleHistogram().summary()["median_deg"])
+
+
+def test_paired_mean_leaves_out_the_samples_without_truth():
+    """The measured mean that pairs with the true BRDF: all samples minus those of untrue_acc."""
+    from types import SimpleNamespace
+
+    from spectral_brdf.core.binning import BinGrid, BrdfAccumulator
+    from spectral_brdf.core.truth import paired_mean
+
+    grid = BinGrid((0.0, 40.0, 80.0), 2, 2)
+    rng = np.random.default_rng(3)
+    cells = rng.integers(0, grid.n_cells, 200)
+    values = rng.uniform(0.05, 0.5, (200, 3))
+    untrue = rng.random(200) < 0.3
+    acc, no_truth = BrdfAccumulator(grid, 3), BrdfAccumulator(grid, 3)
+    acc.add(cells, values)
+    no_truth.add(cells[untrue], values[untrue])
+    got = paired_mean(SimpleNamespace(acc=acc, untrue_acc=no_truth))
+    want = BrdfAccumulator(grid, 3)
+    want.add(cells[~untrue], values[~untrue])
+    np.testing.assert_allclose(got, want.mean(), rtol=1e-12, equal_nan=True)

@@ -163,6 +163,14 @@ class _ReferenceForecast(forecast.ForecastReducer):
             self.kept_views.append(np.asarray(views32)[keep])
 
 
+def _assert_same_forecast(fast, ref) -> None:
+    """Same occupation tables and the same kept samples, in the same order."""
+    np.testing.assert_array_equal(fast.occupied, ref.occupied)
+    np.testing.assert_array_equal(fast.normal_occupied, ref.normal_occupied)
+    for g, w in zip(fast.samples(), ref.samples()):
+        np.testing.assert_array_equal(g, w)
+
+
 def test_forecast_reducer_keeps_the_reference_samples():
     rng = np.random.default_rng(14)
     grid = BinGrid()
@@ -175,10 +183,7 @@ def test_forecast_reducer_keeps_the_reference_samples():
             n[:5] = np.nan
         fast.add(n.astype(np.float32), w_o.astype(np.float32))
         ref.add(n.astype(np.float32), w_o.astype(np.float32))
-    np.testing.assert_array_equal(fast.occupied, ref.occupied)
-    np.testing.assert_array_equal(fast.normal_occupied, ref.normal_occupied)
-    for g, w in zip(fast.samples(), ref.samples()):
-        np.testing.assert_array_equal(g, w)
+    _assert_same_forecast(fast, ref)
     assert fast.occupied.sum() > 300 and fast.samples()[0].shape[0] > 300
 
 
@@ -394,10 +399,7 @@ def test_forecast_reducer_near_bin_edges_after_saturation():
     w_o[np.einsum("ij,ij->i", w_o, n) <= 0] *= -1
     fast.add(n.astype(np.float32), w_o.astype(np.float32))
     ref.add(n.astype(np.float32), w_o.astype(np.float32))
-    np.testing.assert_array_equal(fast.occupied, ref.occupied)
-    np.testing.assert_array_equal(fast.normal_occupied, ref.normal_occupied)
-    for g, w in zip(fast.samples(), ref.samples()):
-        np.testing.assert_array_equal(g, w)
+    _assert_same_forecast(fast, ref)
 
 
 def test_estimated_angles_agree_with_the_exact_ones_where_reliable():

@@ -101,7 +101,7 @@ def test_results_layout_matches_docs(tiny_run):
                      f"state/materials/{slug(m)}/samples/store.json"}
     chunks = {n for n in names - expected if n.startswith("state/materials/")}
     assert chunks and all(re.fullmatch(r"state/materials/[a-z-]+/samples/chunk_\d{6}_"
-                                       r"(cells|values)\.npy", n) for n in chunks)
+                                       r"(cells|mean|values)\.npy", n) for n in chunks)
     assert names - chunks == expected
     # nothing left beside the results folder: no partial folder, no sample scratch
     assert sorted(p.name for p in out.parent.iterdir()) == ["results", "results-acc"]

@@ -21,8 +21,11 @@ def tiny_survey(tmp_path_factory):
 
 
 def _numbers(summary: dict) -> dict:
-    """The summary without what legitimately differs between two runs (the timing)."""
-    return {k: v for k, v in summary.items() if k != "timing_s"}
+    """The summary without what legitimately differs between two runs (the timing, the run's
+    id in its state)."""
+    out = {k: v for k, v in summary.items() if k != "timing_s"}
+    out["state"] = {k: v for k, v in out["state"].items() if k != "run_id"}
+    return out
 
 
 def test_run_with_blend_equals_console_results_and_saves_the_scene(registration, tiny_survey,

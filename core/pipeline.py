@@ -561,7 +561,8 @@ def flight_shadows(scene: SceneContext, w_i, options: PipelineOptions, sky_mode:
 
 
 def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOptions, report,
-         say, sample_hook=None, scheduler=None, cancel=None) -> tuple[dict, list]:
+         say, sample_hook=None, scheduler=None, cancel=None) -> tuple[dict, object, dict]:
+    """The run inside :func:`run_survey`'s results writer: ``(summary, RunPartial, meta)``."""
     brdf = survey.brdf
     # issue 11: truth schema, memory budget and disk space, decided before any heavy work
     limits.check_run(survey, writer.path.parent, rows_per_chunk=opt.rows_per_chunk,

@@ -151,8 +151,9 @@ def run_block(ctx: RunContext, block: Block, on_chunk: Callable[[int], None] | N
         # a folder of this attempt's own: a worker that died in the middle of a block may have
         # left part of its shard in another (removed with the run's scratch folder)
         scratch = ctx.scratch / f"block-{sw.index:04d}-{block.row0:09d}-{uuid.uuid4().hex[:12]}"
-        states = new_material_partials(ctx, ctx.grid, ctx.n_bands, scratch, ctx.truth is not None,
-                             ctx.plan, with_naive=ctx.with_naive)
+        states = new_material_partials(ctx, ctx.grid, ctx.n_bands, scratch,
+                                       ctx.truth is not None, ctx.plan,
+                                       with_naive=ctx.with_naive)
         confusion = np.zeros((n_classes, n_classes), dtype=np.int64)
         if ctx.truth is not None:
             truth_sw = ctx.truth.open_swath(sw.name, (sw.lines, sw.samples))
@@ -196,6 +197,9 @@ def run_block(ctx: RunContext, block: Block, on_chunk: Callable[[int], None] | N
                 on_chunk(rows)
     finally:
         cube.close()
+        if truth_sw is not None:
+            for raster in (truth_sw.labels, truth_sw.normals, truth_sw.geometry):
+                raster.close()
     if states is not None:
         for st in states:
             st.store.flush()

@@ -16,16 +16,18 @@ docs/RESULTS.md, "Scratch folders", lists every scratch folder.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 import socket
 import tempfile
 from pathlib import Path
+from typing import Iterator
 
 from .errors import InputError
 
-__all__ = ["LOCK_NAME", "SAMPLES_PREFIX", "make_scratch", "write_lock", "read_lock",
+__all__ = ["LOCK_NAME", "SAMPLES_PREFIX", "make_scratch", "scratch_folder", "write_lock", "read_lock",
            "lock_is_live", "process_start_time", "remove_stale_scratch", "scratch_prefixes",
            "demo_generator", "check_demo_target"]
 
@@ -99,6 +101,16 @@ def make_scratch(parent, prefix: str) -> Path:
         shutil.rmtree(path, ignore_errors=True)
         raise
     return path
+
+
+@contextlib.contextmanager
+def scratch_folder(parent, prefix: str) -> Iterator[Path]:
+    """:func:`make_scratch` for the duration of a ``with`` block, removed on every path."""
+    path = make_scratch(parent, prefix)
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def scratch_prefixes(out_name: str) -> tuple[str, ...]:

@@ -183,10 +183,9 @@ def merge_results(folders_in, out_dir, *, material_map: dict | None = None,
     first_dir, first_meta = paths[0], docs[0]["meta"]
     for p, doc, names in zip(paths[1:], docs[1:], names_of[1:]):
         _check_compatible(first_dir, first_meta, p, doc["meta"], names, names_of[0])
-    writer = ResultsWriter(out_dir, overwrite=overwrite)  # refuses the target now
-    writer.open()
-    scratch = folders.make_scratch(writer.path.parent, folders.SAMPLES_PREFIX)
-    try:
+    # ResultsWriter refuses the target now; the folder appears only if the block ends normally
+    with ResultsWriter(out_dir, overwrite=overwrite) as writer, \
+            folders.scratch_folder(writer.path.parent, folders.SAMPLES_PREFIX) as scratch:
         metas = [doc["meta"] for doc in docs]
         # the forecast reducers' suns are the plan's: equal plans, equal suns
         same_plans = all(m.get("forecast_plan") == first_meta.get("forecast_plan")
@@ -240,16 +239,9 @@ def merge_results(folders_in, out_dir, *, material_map: dict | None = None,
                            if any(m.get("truth") for m in metas) else "no ground truth"),
             "labels": labels,
         }
-        summary["state"] = {"saved": True, "run_id": meta["run_id"],
-                            "bytes": partials.state_size_bytes(writer.path)}
+        summary["state"] = partials.state_summary(writer.path, meta["run_id"])
         writer.write_summary(summary)
         writer.write_report(report_markdown(summary))
-        writer.commit()
-    except BaseException:
-        writer.abort()
-        raise
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
     report(1.0, "merged")
     return json_ready(summary)
 

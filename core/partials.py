@@ -338,6 +338,11 @@ def move_store(store: binning.SampleStore, directory) -> binning.SampleStore:
     return out
 
 
+def state_summary(folder, run_id: str, saved: bool = True) -> dict:
+    """summary.json's ``state`` entry of a results folder being written."""
+    return {"saved": bool(saved), "run_id": run_id, "bytes": state_size_bytes(folder)}
+
+
 def save_state(folder, meta: dict, partial: RunPartial) -> Path:
     """:meth:`RunPartial.save` (the function form)."""
     return partial.save(folder, meta)

@@ -34,6 +34,7 @@ import dataclasses
 import functools
 import math
 import shutil
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -151,30 +152,6 @@ class PipelineOptions:
 
 
 ProgressFn = Callable[[float, str], None]
-
-
-# --------------------------------------------------------------------------------------------
-# Geometry of the samples: normal refinement, noise floor, shadows on the DSM grid
-
-
-# --------------------------------------------------------------------------------------------
-# On-the-fly reductions (memory does not grow with the swath length)
-
-
-# --------------------------------------------------------------------------------------------
-# Per-material state
-
-
-# The per-material reductions live in core/partials.py (mergeable, saved in DIR/state/).
-_MaterialState = partials.MaterialPartial
-
-
-# --------------------------------------------------------------------------------------------
-# References
-
-
-# --------------------------------------------------------------------------------------------
-# Ground truth of a synthetic survey
 
 
 # --------------------------------------------------------------------------------------------
@@ -331,7 +308,7 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
         scheduler = scheduler_mod.SchedulerSpec()
     elif not isinstance(scheduler, scheduler_mod.SchedulerSpec):
         scheduler = scheduler_mod.parse_scheduler(scheduler, source="scheduler")
-    if sample_hook is not None and scheduler.kind not in ("serial", "threads"):
+    if sample_hook is not None and scheduler.needs_dask:
         raise ValueError("sample_hook needs an in-process scheduler (serial or threads)")
     scheduler_mod.check_available(scheduler)
     if not isinstance(survey, Survey):
@@ -345,31 +322,22 @@ def run_survey(survey: Survey | str | Path, out_dir, *, overwrite: bool = False,
         if progress is not None:
             progress(float(min(max(fraction, 0.0), 1.0)), message)
 
-    writer = ResultsWriter(out_dir, overwrite=overwrite)
-    writer.open()
-    scratch = folders.make_scratch(writer.path.parent, folders.SAMPLES_PREFIX)  # with a lock
-    try:
+    # the folder appears only if the block ends normally; the samples' scratch always goes
+    with ResultsWriter(out_dir, overwrite=overwrite) as writer, \
+            folders.scratch_folder(writer.path.parent, folders.SAMPLES_PREFIX) as scratch:
         summary, partial, meta = _run(survey, writer, scratch, options, report, say,
                                       sample_hook, scheduler, cancel)
-        states = partial.materials
         if keep_state:  # the stores' chunk files are moved from the scratch, not copied
             partial.save(writer.path, meta)
-        summary["state"] = {"saved": bool(keep_state), "run_id": meta["run_id"],
-                            "bytes": partials.state_size_bytes(writer.path)}
+        summary["state"] = partials.state_summary(writer.path, meta["run_id"], keep_state)
         summary["timing_s"] = round(time.perf_counter() - t_start, 3)
         writer.write_summary(summary)
         writer.write_report(report_markdown(summary))
         if accumulators_out is not None:
             folder = Path(accumulators_out)
             folder.mkdir(parents=True, exist_ok=True)
-            for st in states:
+            for st in partial.materials:
                 st.acc.save_npz(folder / f"{st.slug}.npz")
-        writer.commit()
-    except BaseException:
-        writer.abort()
-        raise
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
     return summary
 
 
@@ -594,8 +562,9 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
 
     plan = forecast.plan_flights_for_sun(survey.flights[0].sun,
                                          n_flights=max(opt.forecast_flights))
-    states = _new_states(survey, grid, wavelengths_used.size, scratch, truth is not None, plan,
-                         with_naive=truth is not None and sky_mode != "none")
+    states = partials.new_material_partials(
+        survey, grid, wavelengths_used.size, scratch, truth is not None, plan,
+        with_naive=truth is not None and sky_mode != "none")
     n_classes = len(survey.materials) + 1
     confusion = np.zeros((n_classes, n_classes), dtype=np.int64)
     flights_out, shadow_cache = [], {}
@@ -649,15 +618,16 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
                                       "[radiometry] sky = \"none\"") for sw in ctx.swaths]
     total_rows = sum(sw.lines for sw in ctx.swaths)
     passes = 2 if sky_mode != "none" else 1
-    done_rows = [0]
+    done_rows, progress_lock = [0], threading.Lock()
 
     def run_pass(blocks, on_result, what: str, pass_no: int) -> None:
         """Every block through the scheduler, merged in block order (the serial order)."""
-        def rows_done(rows: int) -> None:
-            done_rows[0] += rows
+        def rows_done(rows: int) -> None:  # threads call it from their blocks
+            with progress_lock:
+                done_rows[0] += rows
             report(0.05 + 0.8 * (pass_no + done_rows[0] / total_rows) / passes, what)
 
-        in_process = executor.spec.kind in ("serial", "threads")
+        in_process = not executor.spec.needs_dask
         # in-process: progress and cancellation after every chunk; else after every block
         task = functools.partial(work.run_block, on_chunk=rows_done) if in_process \
             else work.run_block
@@ -693,7 +663,7 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
             run_pass(work.plan_blocks(ctx, "sky", opt.block_rows), sky_result,
                      "labels and the sky", 0)
             for job, sw in zip(jobs, ctx.swaths):
-                skies[sw.index] = _swath_sky(survey, job, sky_accs[sw.index])
+                skies[sw.index] = _swath_sky(survey, job, sky_accs[sw.index], ctx.sky_options)
             del sky_accs
             blocks = work.plan_blocks(ctx, "samples", opt.block_rows, labels=labels,
                                       skies=skies)
@@ -751,15 +721,14 @@ def _run(survey: Survey, writer: ResultsWriter, scratch: Path, opt: PipelineOpti
     return summary, partial, meta
 
 
-def _swath_sky(survey: Survey, job: "_SwathJob", acc: "sky_mod.SkyAccumulator"
-               ) -> "sky_mod.SkyEstimate":
+def _swath_sky(survey: Survey, job: "_SwathJob", acc: "sky_mod.SkyAccumulator",
+               options: "sky_mod.SkyOptions") -> "sky_mod.SkyEstimate":
     """The sky of one swath from its measurement (core/sky.py), or none with the reason.
 
     ``[radiometry] sky`` left out ("auto"): measured where the swath has enough shadowed pixels,
     else none (said in summary.json). ``sky = "estimate"`` and too few pixels: an InputError.
     """
     n_mat = len(survey.materials)
-    options = sky_mod.SkyOptions(min_shadow_pixels=survey.radiometry.min_shadow_pixels)
     est = sky_mod.estimate_sky(acc, [m.name for m in survey.materials],
                                radiance=job.radiometry.is_radiance, options=options)
     if est is not None:
@@ -774,12 +743,3 @@ def _swath_sky(survey: Survey, job: "_SwathJob", acc: "sky_mod.SkyAccumulator"
                          f"'{job.swath.name}' has {reason}; set sky = \"none\" or lower "
                          "min_shadow_pixels")
     return sky_mod.SkyEstimate.none(n_mat, job.band_idx.size, reason)
-
-
-_new_states = partials.new_material_partials
-_mean_angles_deg = finish.mean_angles_deg
-
-
-# --------------------------------------------------------------------------------------------
-# Command line
-

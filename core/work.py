@@ -101,10 +101,6 @@ class Block:
     labels: np.ndarray | None = None
     sky: sky_mod.SkyEstimate | None = None
 
-    @property
-    def key(self) -> tuple[int, int]:
-        return (self.swath, self.row0)
-
 
 @dataclass
 class BlockResult:

@@ -704,14 +704,11 @@ def brdf_job(context, directory: str = "", overwrite: bool = True, pack_images: 
         if not add:
             return run_survey(survey, out, overwrite=overwrite, progress=progress, cancel=cancel,
                               scheduler=scheduler)
-        import shutil
-
-        from ..core.folders import make_scratch
+        from ..core.folders import scratch_folder
         from ..core.merge import merge_results
 
         # ".<DIR>.partial-" scratch: removed by the next run if this process is killed
-        tmp = make_scratch(os.path.dirname(out), f".{os.path.basename(out)}.partial-add-")
-        try:
+        with scratch_folder(os.path.dirname(out), f".{os.path.basename(out)}.partial-add-") as tmp:
             run_survey(survey, os.path.join(tmp, "run"), progress=lambda f, m: progress(
                 0.8 * f, m), cancel=cancel, scheduler=scheduler)
             if cancel():
@@ -719,8 +716,6 @@ def brdf_job(context, directory: str = "", overwrite: bool = True, pack_images: 
                 raise Cancelled("cancelled")
             return merge_results([out, os.path.join(tmp, "run")], out, overwrite=True,
                                  progress=lambda f, m: progress(0.8 + 0.2 * f, f"adding: {m}"))
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
 
     def finish(ctx, _summary):
         summary = attach_results(ctx, out, survey, pack_images=pack_images)

@@ -9,7 +9,8 @@ from pathlib import Path
 import bpy
 import numpy as np
 from test_shading_render import (STRENGTH_W_M2, _best_cells, _cell_geometry, aim_camera,  # noqa: F401
-                                 aim_sun, bench, render, results, rgb_of, show)
+                                 aim_sun, bench, render, results, rgb_of, show,
+                                 smooth_sphere)
 
 MEASURED_FIT = 5
 
@@ -93,7 +94,6 @@ def test_fill_tint_colours_only_the_fit(bench, tmp_path):  # noqa: F811
 def test_sphere_is_no_longer_mostly_magenta(bench, tmp_path):  # noqa: F811
     """The artist's view: a smooth sphere under the survey-like sun, Measured vs Measured + fit
     (kept as tests/artifacts/shading_sphere_measured.png and shading_sphere_measured_fit.png)."""
-    import bmesh
     from test_shading_render import ARTIFACTS, render_setup
 
     from spectral_brdf.operators.shader_nodes import group_node
@@ -101,15 +101,7 @@ def test_sphere_is_no_longer_mostly_magenta(bench, tmp_path):  # noqa: F811
     b = next(x for x in bench["built"] if x.name == "vegetation")
     scene = bench["scene"]
     bench["plane"].hide_render = True
-    mesh = bpy.data.meshes.new("sphere")
-    bm = bmesh.new()
-    bmesh.ops.create_uvsphere(bm, u_segments=64, v_segments=32, radius=1.0)
-    bm.to_mesh(mesh)
-    bm.free()
-    mesh.polygons.foreach_set("use_smooth", [True] * len(mesh.polygons))
-    sphere = bpy.data.objects.new("sphere", mesh)
-    scene.collection.objects.link(sphere)
-    mesh.materials.append(b.material)
+    smooth_sphere(scene, b.material)
     aim_sun(bench["sun"], np.array([0.3, -0.4, 0.87]) / np.linalg.norm([0.3, -0.4, 0.87]))
     cam = bench["cam"]
     cam.data.ortho_scale = 2.2

@@ -86,6 +86,22 @@ def aim_sun(sun, w_i):
     sun.rotation_quaternion = Vector(tuple(w_i)).to_track_quat("Z", "Y")
 
 
+def smooth_sphere(scene, material, u_segments: int = 64, v_segments: int = 32):
+    """A smooth-shaded unit UV sphere with ``material``, linked to ``scene``."""
+    import bmesh
+
+    mesh = bpy.data.meshes.new("sphere")
+    bm = bmesh.new()
+    bmesh.ops.create_uvsphere(bm, u_segments=u_segments, v_segments=v_segments, radius=1.0)
+    bm.to_mesh(mesh)
+    bm.free()
+    mesh.polygons.foreach_set("use_smooth", [True] * len(mesh.polygons))
+    sphere = bpy.data.objects.new("sphere", mesh)
+    scene.collection.objects.link(sphere)
+    mesh.materials.append(material)
+    return sphere
+
+
 def aim_camera(cam, w_o, distance=50.0):
     from mathutils import Vector
 
@@ -346,8 +362,6 @@ def test_node_math_on_a_sphere_equals_the_numpy_lookup(bench, tmp_path):
     core.atlas.shade_measured at the pixel's normal (pixels within 1.5 deg of a cell boundary,
     or with theta_o below 4.5 deg where phi_o turns fast, are left out: the mesh's interpolated
     normals differ from the sphere's by a fraction of a degree)."""
-    import bmesh
-
     from spectral_brdf.core.atlas import read_atlas_exr, shade_measured
     from spectral_brdf.core.frames import local_angles
 
@@ -355,15 +369,7 @@ def test_node_math_on_a_sphere_equals_the_numpy_lookup(bench, tmp_path):
     atlas = read_atlas_exr(b.atlas_path)
     scene = bench["scene"]
     bench["plane"].hide_render = True
-    mesh = bpy.data.meshes.new("sphere")
-    bm = bmesh.new()
-    bmesh.ops.create_uvsphere(bm, u_segments=256, v_segments=128, radius=1.0)
-    bm.to_mesh(mesh)
-    bm.free()
-    mesh.polygons.foreach_set("use_smooth", [True] * len(mesh.polygons))
-    sphere = bpy.data.objects.new("sphere", mesh)
-    scene.collection.objects.link(sphere)
-    mesh.materials.append(b.material)
+    smooth_sphere(scene, b.material, u_segments=256, v_segments=128)
     from spectral_brdf.operators.shader_nodes import group_node
 
     group_node(b.material).inputs["Mode"].default_value = 1
